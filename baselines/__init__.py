@@ -1,0 +1,1 @@
+"""Baseline forecasters of the LOPR paper's table. Imports ``ogmbench`` only."""

@@ -1,0 +1,1 @@
+"""The click application behind the ``ogmbench`` command: thin wrappers over library calls."""

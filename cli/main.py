@@ -1,0 +1,28 @@
+"""``ogmbench`` command group. Each sub-command lives in its own module and calls library code."""
+from __future__ import annotations
+
+import click
+
+import ogmbench
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(ogmbench.__version__, prog_name="ogmbench")
+def main() -> None:
+    """LiDAR occupancy-grid-map prediction: build grids, train and evaluate forecasters."""
+
+
+def _register() -> None:
+    # Imported here, not at module top, so `ogmbench --help` stays fast and a broken optional
+    # sub-command cannot take the whole CLI down with an import error.
+    from cli.bench import bench
+    from cli.selfcheck import selfcheck
+
+    main.add_command(bench)
+    main.add_command(selfcheck)
+
+
+_register()
+
+if __name__ == "__main__":
+    main()
