@@ -1,0 +1,235 @@
+"""The Zarr (v3) store of built grids: one group per scene, complete-or-absent.
+
+Layout (DESIGN.md §3)::
+
+    <store>/                       attrs: ogmbench_version, source, grid, fusion, created, ...
+      scenes/<scene>/ogm           uint8 (T, H, W), chunked along T
+      scenes/<scene>/camera        uint8 (T, n_cam, 3, H, W)      (when built with cameras)
+      scenes/<scene>/map           uint8 (T, n_layers, H, W)      (when built with maps)
+      scenes/<scene>/timestamp_us  int64 (T,)
+      scenes/<scene>/ego_pose      float64 (T, 4, 4)              (global_from_ego)
+                                   attrs: split, location, frames, complete (written last)
+
+A scene counts only when its ``complete`` attribute is true. Writing a scene first removes any
+incomplete leftover of the same name, writes every array, and sets ``complete`` last, so a crash
+leaves a scene that readers ignore and the next build rebuilds.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+import ogmbench
+from ogmbench.grid import GridSpec
+
+STORE_FORMAT = 1
+_SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
+_FRAME_CHUNK = 16
+
+
+class StoreError(ValueError):
+    """A store that is missing, of another format, or asked for something it does not hold."""
+
+
+def validate_scene_name(name: str) -> str:
+    """Return ``name`` if it is safe as a single path component, else raise ``ValueError``.
+
+    Allowed: letters, digits, ``_``, ``-``, ``.``; starting with a letter or digit; no ``..``.
+    """
+    if not isinstance(name, str) or not _SCENE_NAME.match(name) or ".." in name:
+        raise ValueError(f"invalid scene name {name!r}: use letters, digits, '_', '-', '.' "
+                         "(no path separators, no '..')")
+    return name
+
+
+def probability_to_uint8(p: np.ndarray) -> np.ndarray:
+    """Store encoding of occupancy probabilities: ``round(255 p)`` as uint8 (p clipped to [0, 1])."""
+    return np.rint(np.clip(p, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def uint8_to_probability(q: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`probability_to_uint8`: float32 ``q / 255``."""
+    return np.asarray(q, dtype=np.float32) / np.float32(255.0)
+
+
+@dataclass
+class Scene:
+    """Arrays of one complete scene (lazily read zarr arrays; index them to load)."""
+
+    name: str
+    group: zarr.Group
+
+    @property
+    def attrs(self) -> dict:
+        return dict(self.group.attrs)
+
+    @property
+    def split(self) -> str:
+        return self.group.attrs["split"]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.group.attrs["frames"])
+
+    @property
+    def ogm(self) -> zarr.Array:
+        """uint8 (T, H, W)."""
+        return self.group["ogm"]
+
+    @property
+    def timestamp_us(self) -> zarr.Array:
+        return self.group["timestamp_us"]
+
+    @property
+    def ego_pose(self) -> zarr.Array:
+        return self.group["ego_pose"]
+
+    @property
+    def camera(self) -> zarr.Array | None:
+        return self.group["camera"] if "camera" in self.group else None
+
+    @property
+    def map(self) -> zarr.Array | None:
+        return self.group["map"] if "map" in self.group else None
+
+
+class OgmStore:
+    """A built dataset on disk. Create with :meth:`create`, open with :meth:`open`."""
+
+    def __init__(self, root: zarr.Group, path: Path):
+        self.root = root
+        self.path = path
+
+    # -- opening ---------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | Path, *, source: str, grid: GridSpec, **attrs) -> "OgmStore":
+        """Create a store, or open an existing one for appending if its grid and source match.
+
+        :param attrs: further JSON-serialisable attributes (fusion parameters, layers, ...).
+        """
+        path = Path(path)
+        if (path / "zarr.json").exists():
+            store = cls.open(path, mode="r+")
+            if store.grid != grid or store.attrs.get("source") != source:
+                raise StoreError(f"{path}: existing store was built with source="
+                                 f"{store.attrs.get('source')!r}, grid={store.grid}; "
+                                 "use --overwrite to rebuild it")
+            store.root.attrs.update(attrs)
+            return store
+        root = zarr.open_group(str(path), mode="w", zarr_format=3)
+        root.attrs.update({
+            "ogmbench_store_format": STORE_FORMAT,
+            "ogmbench_version": ogmbench.__version__,
+            "source": source,
+            "grid": grid.to_dict(),
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            **attrs,
+        })
+        root.create_group("scenes")
+        return cls(root, path)
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> "OgmStore":
+        """Open an existing store; ``StoreError`` (one line, naming the path) if it is not one."""
+        path = Path(path)
+        if not (path / "zarr.json").is_file():
+            raise StoreError(f"{path}: not an ogmbench store (no zarr.json)")
+        try:
+            root = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        except Exception as exc:  # zarr raises several types for a damaged store
+            raise StoreError(f"{path}: cannot open as a Zarr v3 group ({exc})") from None
+        fmt = root.attrs.get("ogmbench_store_format")
+        if fmt != STORE_FORMAT:
+            raise StoreError(f"{path}: store format {fmt!r}, this ogmbench reads format {STORE_FORMAT}")
+        if "scenes" not in root:
+            raise StoreError(f"{path}: store has no 'scenes' group")
+        return cls(root, path)
+
+    # -- reading ---------------------------------------------------------------------------
+    @property
+    def attrs(self) -> dict:
+        return dict(self.root.attrs)
+
+    @property
+    def grid(self) -> GridSpec:
+        return GridSpec.from_dict(self.root.attrs["grid"])
+
+    def _scenes_group(self) -> zarr.Group:
+        return self.root["scenes"]
+
+    def scene_names(self, split: str | None = None, *, complete_only: bool = True) -> list[str]:
+        """Sorted names of the scenes (complete ones only, unless asked), optionally of one split."""
+        names = []
+        for name, group in self._scenes_group().groups():
+            attrs = group.attrs
+            if complete_only and not attrs.get("complete", False):
+                continue
+            if split is not None and attrs.get("split") != split:
+                continue
+            names.append(name)
+        return sorted(names)
+
+    def is_complete(self, name: str) -> bool:
+        scenes = self._scenes_group()
+        return name in scenes and bool(scenes[name].attrs.get("complete", False))
+
+    def scene(self, name: str) -> Scene:
+        validate_scene_name(name)
+        if not self.is_complete(name):
+            raise StoreError(f"{self.path}: no complete scene {name!r}")
+        return Scene(name, self._scenes_group()[name])
+
+    # -- writing ---------------------------------------------------------------------------
+    def remove_scene(self, name: str) -> None:
+        """Delete a scene group (complete or not)."""
+        validate_scene_name(name)
+        target = self.path / "scenes" / name
+        if target.exists():
+            shutil.rmtree(target)
+
+    def write_scene(self, name: str, *, ogm: np.ndarray, timestamp_us: np.ndarray,
+                    ego_pose: np.ndarray, split: str, location: str = "",
+                    camera: np.ndarray | None = None, map: np.ndarray | None = None,
+                    **attrs) -> Scene:
+        """Write one scene whole; ``complete`` is set only after every array is on disk.
+
+        :param ogm: <np.uint8: T, H, W> store-encoded probabilities (see probability_to_uint8).
+        :param timestamp_us: <np.int64: T>.
+        :param ego_pose: <np.float64: T, 4, 4> global_from_ego.
+        :param camera: <np.uint8: T, n_cam, 3, H, W> or None.
+        :param map: <np.uint8: T, n_layers, H, W> or None.
+        """
+        validate_scene_name(name)
+        grid = self.grid
+        t = len(ogm)
+        if ogm.dtype != np.uint8 or ogm.shape != (t, *grid.shape):
+            raise ValueError(f"ogm must be uint8 (T, {grid.height}, {grid.width}), got "
+                             f"{ogm.dtype} {ogm.shape}")
+        if np.shape(timestamp_us) != (t,) or np.shape(ego_pose) != (t, 4, 4):
+            raise ValueError("timestamp_us must be (T,) and ego_pose (T, 4, 4) with T = len(ogm)")
+        self.remove_scene(name)  # an incomplete leftover of an interrupted run
+        group = self._scenes_group().create_group(name)
+        group.attrs.update({"complete": False})
+        chunk = min(_FRAME_CHUNK, max(t, 1))
+
+        def put(key: str, data: np.ndarray) -> None:
+            arr = group.create_array(key, shape=data.shape, dtype=data.dtype,
+                                     chunks=(chunk, *data.shape[1:]))
+            arr[...] = data
+
+        put("ogm", ogm)
+        put("timestamp_us", np.asarray(timestamp_us, dtype=np.int64))
+        put("ego_pose", np.asarray(ego_pose, dtype=np.float64))
+        if camera is not None:
+            put("camera", np.asarray(camera, dtype=np.uint8))
+        if map is not None:
+            put("map", np.asarray(map, dtype=np.uint8))
+        group.attrs.update({"split": split, "location": location, "frames": t, **attrs})
+        group.attrs.update({"complete": True})  # last: only now does the scene count
+        return Scene(name, group)
