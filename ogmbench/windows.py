@@ -1,0 +1,271 @@
+"""Windows of P past + F future frames over a store, as a torch ``Dataset``.
+
+A window lies inside one scene and inside one gap-free run of frames: every step between two of
+its consecutive frames is 100 ms within ``WindowConfig.gap_tolerance_us`` (10 Hz, DESIGN.md §2).
+Windows are ordered by scene name, then by start frame, so index ``i`` means the same window on
+every run and machine.
+
+Each item is a dict with two separate parts (collate with torch's default collate)::
+
+    {"past":   {"ogm": <np.float32: P, H, W>, "timestamp_us": <np.int64: P>,
+                "camera": <np.uint8: P, n_cam, 3, H, W>   (only when asked),
+                "map":    <np.uint8: P, n_layers, H, W>   (only when asked)},
+     "future": {"ogm": <np.float32: F, H, W>, "timestamp_us": <np.int64: F>},
+     "scene": str, "start": int, "index": int}
+
+``past`` is read from frames ``start .. start+P-1`` only and is the only thing a model may see;
+camera and map are read for past frames only (the published LOPR loader leaked future map and
+camera frames; here no code path reads them). ``future`` is the ground truth.
+
+Reading: arrays are read in whole Zarr chunks (16 frames along T) into a bounded LRU cache of
+decoded uint8 blocks, so overlapping windows decode each chunk once. Zarr handles are opened once
+per scene and kept. Measured throughput is in ``docs/evaluation.md``.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from ogmbench.store import OgmStore, StoreError, uint8_to_probability
+
+FRAME_PERIOD_US = 100_000  # 10 Hz
+
+
+class WindowError(ValueError):
+    """Windows that cannot be made: no scene of the split, no gap-free run long enough, ..."""
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """Which windows to cut and what to read for them.
+
+    :param past: P, observed frames given to the model (5 = 0.5 s).
+    :param future: F, ground-truth frames to predict (30 = 3.0 s for evaluation, 15 for training).
+    :param stride: Frames between the starts of consecutive windows of a scene.
+    :param camera: Read the camera of past frames.
+    :param map: Read the map rasters of past frames.
+    :param gap_tolerance_us: A step between consecutive frames that differs from 100 ms by more
+        than this is a gap; no window spans a gap.
+    """
+
+    past: int = 5
+    future: int = 30
+    stride: int = 1
+    camera: bool = False
+    map: bool = False
+    gap_tolerance_us: int = 25_000
+
+    def __post_init__(self) -> None:
+        for name in ("past", "future", "stride"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise WindowError(f"WindowConfig.{name} must be a positive integer, got {value!r}")
+        if not 0 <= self.gap_tolerance_us < FRAME_PERIOD_US:
+            raise WindowError("WindowConfig.gap_tolerance_us must be in [0, 100000)")
+
+    @property
+    def length(self) -> int:
+        return self.past + self.future
+
+    @classmethod
+    def for_evaluation(cls, **overrides) -> "WindowConfig":
+        """The evaluation protocol's windows: 5 past, 30 future, stride 1."""
+        return cls(**{"past": 5, "future": 30, **overrides})
+
+    @classmethod
+    def for_training(cls, **overrides) -> "WindowConfig":
+        """Training windows: 5 past, 15 future (the paper trains on 1.5 s and rolls out to 3 s)."""
+        return cls(**{"past": 5, "future": 15, **overrides})
+
+
+def gap_free_runs(timestamp_us: np.ndarray, tolerance_us: int = 25_000) -> list[tuple[int, int]]:
+    """Maximal runs of frames whose consecutive steps are all 100 ms (within ``tolerance_us``).
+
+    :param timestamp_us: <np.int64: T>.
+    :return: ``[(first, end), ...]`` half-open frame ranges covering all T frames, in order.
+    """
+    ts = np.asarray(timestamp_us, dtype=np.int64)
+    if ts.size == 0:
+        return []
+    ok = np.abs(np.diff(ts) - FRAME_PERIOD_US) <= tolerance_us  # step i -> i+1 is regular
+    breaks = np.flatnonzero(~ok) + 1  # a new run starts after every irregular step
+    edges = [0, *breaks.tolist(), len(ts)]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def window_starts(timestamp_us: np.ndarray, config: WindowConfig) -> np.ndarray:
+    """Start frames of the windows of one scene: ``config.stride`` apart inside each gap-free run.
+
+    :return: <np.int64: n> sorted.
+    """
+    starts = []
+    for first, end in gap_free_runs(timestamp_us, config.gap_tolerance_us):
+        last_start = end - config.length
+        if last_start >= first:
+            starts.append(np.arange(first, last_start + 1, config.stride, dtype=np.int64))
+    return np.concatenate(starts) if starts else np.zeros(0, dtype=np.int64)
+
+
+class _ChunkCache:
+    """LRU cache of decoded Zarr chunks along T, bounded in bytes."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.bytes = 0
+        self._blocks: OrderedDict[tuple, np.ndarray] = OrderedDict()
+
+    def frames(self, key: str, array, start: int, stop: int) -> np.ndarray:
+        """``array[start:stop]`` assembled from cached chunks (read whole on a miss)."""
+        chunk = array.chunks[0]
+        parts = []
+        for c in range(start // chunk, (stop - 1) // chunk + 1):
+            block = self._get(key, c, array, chunk)
+            lo = max(start - c * chunk, 0)
+            hi = min(stop - c * chunk, block.shape[0])
+            parts.append(block[lo:hi])
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def _get(self, key: str, c: int, array, chunk: int) -> np.ndarray:
+        block = self._blocks.get((key, c))
+        if block is not None:
+            self._blocks.move_to_end((key, c))
+            return block
+        block = np.asarray(array[c * chunk:(c + 1) * chunk])
+        self._blocks[(key, c)] = block
+        self.bytes += block.nbytes
+        while self.bytes > self.max_bytes and len(self._blocks) > 1:
+            _, old = self._blocks.popitem(last=False)
+            self.bytes -= old.nbytes
+        return block
+
+
+class WindowDataset(Dataset):
+    """Windows of one split of a store (see the module docstring for items and guarantees).
+
+    :param store: An :class:`OgmStore` or the path of one.
+    :param split: Scene split to use (``"test"``, ``"train"``, ...); ``None`` takes every scene.
+    :param config: Window shape and what to read.
+    :param scenes: Restrict to these scene names (must be complete scenes of the split).
+    :param max_windows: Keep only the first ``max_windows`` windows of the deterministic order.
+    :param cache_bytes: Bound of the decoded-chunk cache (per process; each DataLoader worker has
+        its own).
+    """
+
+    def __init__(self, store: OgmStore | str | Path, split: str | None = "test",
+                 config: WindowConfig | None = None, *, scenes: list[str] | None = None,
+                 max_windows: int | None = None, cache_bytes: int = 1 << 30):
+        self.store = store if isinstance(store, OgmStore) else OgmStore.open(store)
+        self.split = split
+        self.config = config or WindowConfig.for_evaluation()
+        self.grid = self.store.grid
+        names = self.store.scene_names(split)
+        if not names:
+            present = _split_counts(self.store)
+            shown = ", ".join(f"{k} ({v})" for k, v in sorted(present.items())) or "none"
+            raise StoreError(f"{self.store.path}: no complete scene of split {split!r} "
+                             f"(complete scenes by split: {shown})")
+        if scenes is not None:
+            missing = sorted(set(scenes) - set(names))
+            if missing:
+                raise StoreError(f"{self.store.path}: scenes {missing} are not complete scenes of "
+                                 f"split {split!r}")
+            names = sorted(set(scenes))
+        self._scenes = {}
+        index_scene, index_start = [], []
+        for si, name in enumerate(names):
+            scene = self.store.scene(name)
+            self._check_modalities(scene)
+            starts = window_starts(np.asarray(scene.timestamp_us[:]), self.config)
+            self._scenes[name] = scene
+            index_scene.append(np.full(len(starts), si, dtype=np.int64))
+            index_start.append(starts)
+        self.scene_order = names
+        self._index_scene = np.concatenate(index_scene)
+        self._index_start = np.concatenate(index_start)
+        if max_windows is not None:
+            if max_windows < 1:
+                raise WindowError(f"max_windows must be positive, got {max_windows}")
+            self._index_scene = self._index_scene[:max_windows]
+            self._index_start = self._index_start[:max_windows]
+        if len(self._index_start) == 0:
+            raise WindowError(f"{self.store.path}: no window of {self.config.past}+"
+                              f"{self.config.future} gap-free frames in the {len(names)} scene(s) "
+                              f"of split {split!r}")
+        self._cache = _ChunkCache(cache_bytes)
+        self._arrays: dict[tuple[str, str], object] = {}
+
+    def _check_modalities(self, scene) -> None:
+        for wanted, key in ((self.config.camera, "camera"), (self.config.map, "map")):
+            if wanted and getattr(scene, key) is None:
+                raise StoreError(f"{self.store.path}: scene {scene.name!r} has no {key} "
+                                 f"(build the store with {key}s or evaluate a model that does not "
+                                 f"ask for them)")
+
+    # -- index --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._index_start)
+
+    def window(self, index: int) -> tuple[str, int]:
+        """(scene name, start frame) of window ``index``."""
+        return self.scene_order[self._index_scene[index]], int(self._index_start[index])
+
+    def windows(self) -> list[tuple[str, int]]:
+        """(scene, start) of every window, in order."""
+        return [self.window(i) for i in range(len(self))]
+
+    # -- reading ------------------------------------------------------------------------------
+    def _array(self, scene: str, key: str):
+        handle = self._arrays.get((scene, key))
+        if handle is None:  # open once, keep: opening a zarr array reads its metadata
+            handle = getattr(self._scenes[scene], key)
+            self._arrays[(scene, key)] = handle
+        return handle
+
+    def _frames(self, scene: str, key: str, start: int, stop: int) -> np.ndarray:
+        return self._cache.frames(f"{scene}/{key}", self._array(scene, key), start, stop)
+
+    def read_past(self, index: int) -> dict:
+        """Model input of window ``index``: arrays of its past frames only."""
+        scene, start = self.window(index)
+        stop = start + self.config.past  # exclusive: the first future frame is never read here
+        past = {"ogm": uint8_to_probability(self._frames(scene, "ogm", start, stop)),
+                "timestamp_us": self._frames(scene, "timestamp_us", start, stop).copy()}
+        if self.config.camera:
+            past["camera"] = self._frames(scene, "camera", start, stop).copy()
+        if self.config.map:
+            past["map"] = self._frames(scene, "map", start, stop).copy()
+        return past
+
+    def read_future(self, index: int) -> dict:
+        """Ground truth of window ``index``: OGMs and timestamps of its future frames."""
+        scene, start = self.window(index)
+        first, stop = start + self.config.past, start + self.config.length
+        return {"ogm": uint8_to_probability(self._frames(scene, "ogm", first, stop)),
+                "timestamp_us": self._frames(scene, "timestamp_us", first, stop).copy()}
+
+    def __getitem__(self, index: int) -> dict:
+        if not -len(self) <= index < len(self):
+            raise IndexError(index)
+        index = index % len(self)
+        scene, start = self.window(index)
+        return {"past": self.read_past(index), "future": self.read_future(index),
+                "scene": scene, "start": start, "index": index}
+
+    # DataLoader workers get a pickled copy: drop open handles and cached blocks on the way.
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_arrays"] = {}
+        state["_cache"] = _ChunkCache(self._cache.max_bytes)
+        return state
+
+
+def _split_counts(store: OgmStore) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for name in store.scene_names(None):
+        split = str(store.scene(name).split)
+        counts[split] = counts.get(split, 0) + 1
+    return counts
