@@ -20,6 +20,11 @@ def _register() -> None:
 
     main.add_command(bench)
     main.add_command(selfcheck)
+    from cli.evaluate import evaluate; main.add_command(evaluate)  # noqa: E702
+    from cli.models import models; main.add_command(models)  # noqa: E702
+    from cli.leaderboard import leaderboard; main.add_command(leaderboard)  # noqa: E702
+    from cli.plot import plot; main.add_command(plot)  # noqa: E702
+    from cli.visualize import visualize; main.add_command(visualize)  # noqa: E702
 
 
 _register()

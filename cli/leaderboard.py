@@ -1,0 +1,28 @@
+"""``ogmbench leaderboard``: results JSONs -> leaderboard CSV and Markdown table."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cli._user_errors import user_errors
+
+
+@click.command("leaderboard")
+@click.argument("results", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), default=Path("leaderboard.csv"),
+              show_default=True, help="CSV to write.")
+@click.option("--markdown", type=click.Path(path_type=Path), default=None,
+              help="Markdown table to write (default: the CSV path with .md).")
+@click.option("--sort-by", default=None, help="Sort rows ascending by this column (e.g. IS_5->30).")
+@click.option("--allow-mixed", is_flag=True,
+              help="Tabulate runs of different protocols/windows (they are not comparable).")
+def leaderboard(results, out, markdown, sort_by, allow_mixed):
+    """Gather RESULTS (from `ogmbench evaluate`) into the paper's table."""
+    from ogmbench.leaderboard import write_leaderboard
+
+    with user_errors():
+        csv_path, md_path = write_leaderboard(results, out, markdown, allow_mixed=allow_mixed,
+                                              sort_by=sort_by)
+    click.echo(md_path.read_text(), nl=False)
+    click.echo(f"leaderboard: {csv_path} and {md_path}")

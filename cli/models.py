@@ -1,0 +1,23 @@
+"""``ogmbench models``: the installed forecasters, one line each."""
+from __future__ import annotations
+
+import click
+
+
+@click.command("models")
+def models():
+    """List installed forecasters: name, stochastic or deterministic, inputs, parameters."""
+    from ogmbench.forecaster import describe_forecasters
+
+    infos = describe_forecasters()
+    if not infos:
+        click.echo("no forecasters installed (entry-point group ogmbench.forecasters is empty)")
+        return
+    width = max(len(i.name) for i in infos)
+    for i in infos:
+        if i.error:
+            click.echo(f"{i.name:<{width}}  unavailable: {i.error.splitlines()[0]}")
+            continue
+        kind = "stochastic" if i.stochastic else "deterministic"
+        params = "params unknown" if i.parameters is None else f"{i.parameters:,} params"
+        click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(i.inputs):<14}  {params}")

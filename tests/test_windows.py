@@ -1,0 +1,165 @@
+"""Window dataset: gaps, splits, order, contents, past-only modalities, throughput."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import SceneSpec
+from torch.utils.data import DataLoader
+
+from ogmbench.grid import GridSpec
+from ogmbench.store import StoreError, probability_to_uint8, uint8_to_probability
+from ogmbench.windows import (WindowConfig, WindowDataset, WindowError, gap_free_runs,
+                              window_starts)
+
+
+def test_gap_free_runs_split_at_irregular_steps():
+    ts = np.array([0, 100, 210, 300, 700, 800, 900, 1000, 1180]) * 1000
+    # 110 ms and 90 ms steps are within the 25 ms tolerance; 400 ms and 180 ms are gaps.
+    assert gap_free_runs(ts, 25_000) == [(0, 4), (4, 8), (8, 9)]
+    assert gap_free_runs(np.zeros(0, dtype=np.int64)) == []
+
+
+def test_window_starts_respect_stride_and_gaps():
+    ts = np.arange(50) * 100_000
+    cfg = WindowConfig(past=5, future=30)
+    assert window_starts(ts, cfg).tolist() == list(range(16))
+    assert window_starts(ts, WindowConfig(past=5, future=30, stride=5)).tolist() == [0, 5, 10, 15]
+    gapped = ts.copy()
+    gapped[20:] += 500_000  # gap between frames 19 and 20: runs of 20 and 30 frames
+    assert window_starts(gapped, WindowConfig(past=5, future=10)).tolist() == \
+        list(range(0, 6)) + list(range(20, 36))
+
+
+def test_windows_never_span_a_gap_and_stay_in_one_scene(make_store):
+    store = make_store({"a": SceneSpec(frames=80, gaps_after=(30,), jitter_us=8_000),
+                        "b": SceneSpec(frames=40), "c": SceneSpec(frames=20)})
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=10))
+    scenes = set()
+    for i in range(len(ds)):
+        item = ds[i]
+        ts = np.concatenate([item["past"]["timestamp_us"], item["future"]["timestamp_us"]])
+        steps = np.diff(ts)
+        assert np.all(np.abs(steps - 100_000) <= 25_000), (item["scene"], item["start"])
+        scenes.add(item["scene"])
+        full = np.asarray(store.scene(item["scene"]).timestamp_us[:])
+        assert np.array_equal(ts, full[item["start"]: item["start"] + 15])
+    # a: runs of 31 and 49 frames -> 17 + 35 windows; b: 26; c: 6.
+    assert len(ds) == 17 + 35 + 26 + 6
+    assert scenes == {"a", "b", "c"}
+
+
+def test_order_is_deterministic_and_sorted(make_store):
+    store = make_store({"z": SceneSpec(frames=40), "m": SceneSpec(frames=40),
+                        "a": SceneSpec(frames=40)})
+    one = WindowDataset(store, "test", WindowConfig(past=5, future=30, stride=2)).windows()
+    two = WindowDataset(store.path, "test", WindowConfig(past=5, future=30, stride=2)).windows()
+    assert one == two
+    assert one == sorted(one)
+    assert one[0] == ("a", 0) and one[-1] == ("z", 4)
+
+
+def test_item_contents_match_the_store(make_store):
+    store = make_store({"a": SceneSpec(frames=60)}, grid=GridSpec(16, 16, 1.0))
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=30, stride=7))
+    raw = np.asarray(store.scene("a").ogm[:])
+    for i in range(len(ds)):
+        item = ds[i]
+        s = item["start"]
+        assert item["past"]["ogm"].dtype == np.float32
+        assert item["past"]["ogm"].shape == (5, 16, 16)
+        assert item["future"]["ogm"].shape == (30, 16, 16)
+        np.testing.assert_array_equal(item["past"]["ogm"], uint8_to_probability(raw[s:s + 5]))
+        np.testing.assert_array_equal(item["future"]["ogm"], uint8_to_probability(raw[s + 5:s + 35]))
+    # the chunk cache crosses 16-frame chunk edges correctly: start 7 spans chunks 0..2
+    assert ds[1]["start"] == 7
+
+
+def test_camera_and_map_are_past_frames_only(make_store):
+    store = make_store({"a": SceneSpec(frames=50)}, camera=True, map=True)
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=30, camera=True, map=True))
+    for i in range(len(ds)):
+        item = ds[i]
+        s = item["start"]
+        assert set(item["past"]) == {"ogm", "timestamp_us", "camera", "map"}
+        assert set(item["future"]) == {"ogm", "timestamp_us"}  # nothing else from the future
+        # pixel values encode the frame index: exactly the past frames, never a future one
+        assert item["past"]["camera"][:, 0, 0, 0, 0].tolist() == list(range(s, s + 5))
+        assert item["past"]["map"][:, 0, 0, 0].tolist() == list(range(s, s + 5))
+    plain = WindowDataset(store, "test", WindowConfig())
+    assert set(plain[0]["past"]) == {"ogm", "timestamp_us"}
+
+
+def test_asking_for_a_missing_modality_is_an_error(make_store):
+    store = make_store({"a": SceneSpec(frames=50)})
+    with pytest.raises(StoreError, match="no camera"):
+        WindowDataset(store, "test", WindowConfig(camera=True))
+
+
+def test_split_filter_and_missing_split(make_store):
+    store = make_store({"a": SceneSpec(frames=40, split="train"),
+                        "b": SceneSpec(frames=40, split="test")})
+    assert {s for s, _ in WindowDataset(store, "train").windows()} == {"a"}
+    assert {s for s, _ in WindowDataset(store, "test").windows()} == {"b"}
+    with pytest.raises(StoreError, match=r"no complete scene of split 'val'.*test \(1\), train \(1\)"):
+        WindowDataset(store, "val")
+
+
+def test_incomplete_scenes_are_ignored(make_store):
+    store = make_store({"a": SceneSpec(frames=40), "b": SceneSpec(frames=40)})
+    store.root["scenes"]["b"].attrs["complete"] = False  # as a crash mid-scene leaves it
+    assert {s for s, _ in WindowDataset(store, "test").windows()} == {"a"}
+
+
+def test_too_short_scenes_and_max_windows(make_store):
+    store = make_store({"a": SceneSpec(frames=20)})
+    with pytest.raises(WindowError, match="no window of 5\\+30"):
+        WindowDataset(store, "test", WindowConfig())
+    assert len(WindowDataset(store, "test", WindowConfig(past=5, future=5), max_windows=3)) == 3
+
+
+def test_dataloader_workers_give_the_same_batches(make_store):
+    store = make_store({"a": SceneSpec(frames=45), "b": SceneSpec(frames=45)})
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=15, stride=3))
+    serial = list(DataLoader(ds, batch_size=4))
+    parallel = list(DataLoader(ds, batch_size=4, num_workers=2))
+    assert len(serial) == len(parallel)
+    for a, b in zip(serial, parallel):
+        assert a["scene"] == b["scene"]
+        assert torch.equal(a["past"]["ogm"], b["past"]["ogm"])
+        assert torch.equal(a["future"]["ogm"], b["future"]["ogm"])
+
+
+def test_throughput_on_full_size_grids(make_store):
+    """Training windows (5+15) of 128x128 grids through a DataLoader, batch 16, one process,
+    each pass on a fresh dataset (cold cache).
+
+    Prints windows/s (quoted in docs/evaluation.md). The bound is loose, far below a training
+    step on 2 cores, so the test checks the reader is not pathologically slow."""
+    store = make_store({f"s{i}": SceneSpec(frames=200) for i in range(3)}, grid=GridSpec())
+
+    def rate(shuffle: bool, cache_bytes: int = 1 << 30) -> tuple[int, float]:
+        ds = WindowDataset(store, "test", WindowConfig.for_training(), cache_bytes=cache_bytes)
+        loader = DataLoader(ds, batch_size=16, shuffle=shuffle,
+                            generator=torch.Generator().manual_seed(0))
+        t0 = time.perf_counter()
+        n = sum(batch["past"]["ogm"].shape[0] for batch in loader)
+        return n, n / (time.perf_counter() - t0)
+
+    n, seq = rate(False)
+    n2, rnd = rate(True)
+    n3, starved = rate(True, cache_bytes=4 * 16 * 128 * 128)  # 4 chunks: almost every read misses
+    print(f"\nwindow throughput (5+15, 128x128, batch 16, 0 workers, cold cache): sequential "
+          f"{seq:.0f} windows/s, shuffled {rnd:.0f} windows/s, shuffled with a 4-chunk cache "
+          f"{starved:.0f} windows/s, over {n} windows")
+    assert n == n2 == n3 == 3 * (200 - 20 + 1)
+    assert min(seq, rnd, starved) > 100
+
+
+def test_uint8_round_trip_of_window_values(make_store):
+    store = make_store({"a": SceneSpec(frames=40)})
+    item = WindowDataset(store, "test", WindowConfig())[0]
+    np.testing.assert_array_equal(probability_to_uint8(item["past"]["ogm"]),
+                                  np.asarray(store.scene("a").ogm[0:5]))
