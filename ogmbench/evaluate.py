@@ -44,7 +44,7 @@ from ogmbench.windows import WindowConfig, WindowDataset
 
 RESULTS_FORMAT = "ogmbench-results"
 RESULTS_FORMAT_VERSION = 1
-IS_CLASSES = ("occupied", "occluded", "free")
+IS_CLASSES = metrics.CLASS_NAMES  # order of the per-class parts: occupied, occluded, free
 
 
 @dataclass(frozen=True)
@@ -139,16 +139,13 @@ def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
 
 def _image_similarity_parts(pred: np.ndarray, truth: np.ndarray, opts: dict
                             ) -> tuple[np.ndarray, np.ndarray]:
-    """Adapter over ``metrics.image_similarity(per_class=True)``.
+    """``metrics.image_similarity(per_class=True)`` of two stacks.
 
     :return: (total <np.float64: N>, parts <np.float64: N, 3> in ``IS_CLASSES`` order).
     """
-    result = metrics.image_similarity(pred, truth, per_class=True, **opts)
-    if isinstance(result, dict):
-        parts = np.stack([np.asarray(result[c], dtype=np.float64) for c in IS_CLASSES], axis=-1)
-    else:
-        parts = np.asarray(result, dtype=np.float64)
-    return parts.sum(axis=-1), parts
+    total, parts = metrics.image_similarity(pred, truth, per_class=True, **opts)
+    parts = np.asarray(parts, dtype=np.float64).reshape(len(pred), len(IS_CLASSES))
+    return np.asarray(total, dtype=np.float64).reshape(len(pred)), parts
 
 
 @dataclass

@@ -1,0 +1,382 @@
+"""The evaluator: best-of-K, leakage, end to end through the CLI, speed, and bad input."""
+from __future__ import annotations
+
+import csv
+import json
+import re
+import time
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from conftest import SceneSpec
+
+from baselines.last_frame import LastFrame
+from ogmbench import metrics
+from ogmbench.evaluate import (EvalConfig, ResultsFormatError, evaluate, evaluate_model,
+                               read_results)
+from ogmbench.forecaster import ForecasterError, save_checkpoint
+from ogmbench.grid import GridSpec
+from ogmbench.store import uint8_to_probability
+from ogmbench.windows import WindowDataset
+
+LEADERBOARD_COLUMNS = [
+    "model", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se", "params",
+    "latency_ms", "windows", "K", "latency_p90_ms", "Acc_windows", "Acc_left_out",
+    "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean", "stochastic", "split",
+    "checkpoint_sha256", "results"]
+
+
+def _cli():
+    from cli.main import main
+    return main
+
+
+def _frame_index(store):
+    """timestamp -> (scene, frame) over the whole store (scenes have disjoint times)."""
+    where = {}
+    for name in store.scene_names(None):
+        for t, ts in enumerate(np.asarray(store.scene(name).timestamp_us[:]).tolist()):
+            where[ts] = (name, t)
+    return where
+
+
+def _truth(store, scene, start, past=5, future=30):
+    return uint8_to_probability(np.asarray(store.scene(scene).ogm[start + past:start + past + future]))
+
+
+def _se(v):
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    return v.std(ddof=1) / np.sqrt(len(v))
+
+
+class OracleSampler:
+    """Stochastic fake whose samples are known: for the window starting at frame s, sample
+    ``s % K`` is the true future read straight from the store (a test-only cheat, so the best
+    sample is known), every other sample k is the truth shifted right by 2(k+1) cells."""
+
+    name = "oracle-sampler"
+    stochastic = True
+    inputs = ("ogm",)
+
+    def __init__(self, store):
+        self.store = store
+        self.where = _frame_index(store)
+
+    def samples(self, scene, start, horizon, k):
+        truth = _truth(self.store, scene, start, future=horizon)
+        out = np.stack([truth if j == start % k else np.roll(truth, 2 * (j + 1), axis=-1)
+                        for j in range(k)])
+        return out.astype(np.float32)
+
+    def predict(self, batch, horizon, num_samples):
+        preds = []
+        for ts in batch["timestamp_us"][:, 0].tolist():
+            scene, start = self.where[ts]
+            preds.append(self.samples(scene, start, horizon, num_samples))
+        return torch.from_numpy(np.stack(preds))
+
+
+def test_best_of_k_picks_the_known_best_sample_and_reports_the_sample_mean(make_store):
+    store = make_store({"a": SceneSpec(frames=47), "b": SceneSpec(frames=40)})
+    model = OracleSampler(store)
+    k = 4
+    res = evaluate(model, store, EvalConfig(samples=k, batch_size=5), progress=False)
+    pw = res["per_window"]
+    windows = list(zip(pw["scene"], pw["start"]))
+    assert windows == [("a", s) for s in range(13)] + [("b", s) for s in range(6)]
+    assert res["protocol"]["K"] == k
+    # the truth sample wins in every window, and its index differs between windows
+    assert pw["best_sample"] == [s % k for _, s in windows]
+    assert len(set(pw["best_sample"])) == k
+    # direct computation with the metric functions
+    best15, best30, mean15, mean30, acc_best, acc_mean = [], [], [], [], [], []
+    for scene, start in windows:
+        truth = _truth(store, scene, start)
+        samples = model.samples(scene, start, 30, k)
+        is_ = np.stack([metrics.image_similarity(s, truth) for s in samples])  # (K, 30)
+        acc = np.array([metrics.occupied_accuracy(s[29], truth[29]) for s in samples])
+        j = start % k
+        assert np.argmin(is_.mean(axis=1)) == j
+        best15.append(is_[j, :15].mean()), best30.append(is_[j].mean())
+        mean15.append(is_[:, :15].mean()), mean30.append(is_.mean())
+        acc_best.append(acc[j]), acc_mean.append(acc.mean())
+    best, mean = res["metrics"]["best_of_k"], res["metrics"]["sample_mean"]
+    np.testing.assert_allclose(pw["IS_5->30_best"], best30)
+    np.testing.assert_allclose(pw["IS_5->30_sample_mean"], mean30)
+    np.testing.assert_allclose(best["IS_5->15"]["mean"], np.mean(best15))
+    np.testing.assert_allclose(best["IS_5->30"]["mean"], np.mean(best30))
+    np.testing.assert_allclose(best["IS_5->30"]["se"], _se(best30))
+    np.testing.assert_allclose(mean["IS_5->15"]["mean"], np.mean(mean15))
+    np.testing.assert_allclose(mean["IS_5->30"]["mean"], np.mean(mean30))
+    np.testing.assert_allclose(best["Acc"]["mean"], np.mean(acc_best))
+    np.testing.assert_allclose(mean["Acc"]["mean"], np.mean(acc_mean))
+    assert best["Acc"]["mean"] == pytest.approx(1.0)  # the truth sample has every occupied cell
+    assert mean["IS_5->30"]["mean"] > best["IS_5->30"]["mean"]
+    # per-class parts add up to the total, per frame and in the horizon means
+    parts = best["IS_parts"]
+    total = sum(parts[c]["IS_5->30"]["mean"] for c in ("occupied", "occluded", "free"))
+    assert total == pytest.approx(best["IS_5->30"]["mean"])
+    assert np.mean(best["IS_per_frame"]["mean"]) == pytest.approx(best["IS_5->30"]["mean"])
+
+
+class Spy:
+    """Deterministic fake that records everything it is handed."""
+
+    name = "spy"
+    stochastic = False
+    inputs = ("ogm", "camera", "map")
+
+    def __init__(self):
+        self.batches = []
+
+    def predict(self, batch, horizon, num_samples):
+        self.batches.append({k: v.clone() for k, v in batch.items()})
+        last = batch["ogm"][:, -1]
+        return last[:, None, None].expand(-1, 1, horizon, -1, -1).contiguous()
+
+
+def test_the_model_never_sees_a_future_frame(make_store):
+    store = make_store({"a": SceneSpec(frames=50, jitter_us=10_000),
+                        "b": SceneSpec(frames=45, gaps_after=(3,))}, camera=True, map=True)
+    spy = Spy()
+    res = evaluate(spy, store, EvalConfig(batch_size=4), progress=False)
+    where = _frame_index(store)
+    seen = []
+    for batch in spy.batches:
+        assert set(batch) <= {"ogm", "timestamp_us", "camera", "map"}
+        assert batch["ogm"].shape[1] == 5
+        for i, ts in enumerate(batch["timestamp_us"].tolist()):
+            scene, start = where[ts[0]]
+            full_ts = np.asarray(store.scene(scene).timestamp_us[:])
+            first_future = full_ts[start + 5]
+            assert max(ts) < first_future  # nothing at or after the first future frame
+            assert ts == full_ts[start:start + 5].tolist()
+            # camera and map pixels encode their frame index: past frames only
+            assert batch["camera"][i, :, 0, 0, 0, 0].tolist() == list(range(start, start + 5))
+            assert batch["map"][i, :, 0, 0, 0].tolist() == list(range(start, start + 5))
+            raw = uint8_to_probability(np.asarray(store.scene(scene).ogm[start:start + 5]))
+            assert np.array_equal(batch["ogm"][i].numpy(), raw)
+            seen.append((scene, start))
+    assert seen == list(zip(res["per_window"]["scene"], res["per_window"]["start"]))
+    assert len(seen) == 16 + 7  # a: 50 - 35 + 1; b: the gap after frame 3 leaves a 41-frame run
+
+
+def test_the_evaluator_refuses_a_window_whose_past_reaches_its_future(make_store, monkeypatch):
+    store = make_store({"a": SceneSpec(frames=40)})
+    original = WindowDataset.read_past
+
+    def leaky(self, index):
+        past = original(self, index)
+        past["timestamp_us"] = past["timestamp_us"] + 500_000  # claims frames of the future
+        return past
+
+    monkeypatch.setattr(WindowDataset, "read_past", leaky)
+    with pytest.raises(RuntimeError, match="past overlaps its future"):
+        evaluate(LastFrame(), store, EvalConfig(), progress=False)
+
+
+def test_predictions_that_break_the_protocol_are_errors(make_store):
+    store = make_store({"a": SceneSpec(frames=40)})
+
+    class WrongShape(LastFrame):
+        name = "wrong-shape"
+
+        def predict(self, batch, horizon, num_samples=1):
+            return super().predict(batch, horizon - 1, num_samples)
+
+    class OutOfRange(LastFrame):
+        name = "out-of-range"
+
+        def predict(self, batch, horizon, num_samples=1):
+            return super().predict(batch, horizon, num_samples) * 3.0
+
+    with pytest.raises(ForecasterError, match=r"shape \(4, 1, 29, 32, 32\).*\(4, 1, 30, 32, 32\)"):
+        evaluate(WrongShape(), store, EvalConfig(batch_size=4), progress=False)
+    with pytest.raises(ForecasterError, match="outside \\[0, 1\\]"):
+        evaluate(OutOfRange(), store, EvalConfig(), progress=False)
+
+
+class NoisySampler:
+    """Stochastic fake drawing from torch's RNG."""
+
+    name = "noisy"
+    stochastic = True
+    inputs = ("ogm",)
+
+    def predict(self, batch, horizon, num_samples):
+        b, _, h, w = batch["ogm"].shape
+        return torch.rand(b, num_samples, horizon, h, w)
+
+
+def test_seed_makes_stochastic_runs_repeatable(make_store):
+    store = make_store({"a": SceneSpec(frames=38)})
+    runs = [evaluate(NoisySampler(), store, EvalConfig(samples=3, seed=s), progress=False)
+            for s in (7, 7, 8)]
+    key = lambda r: r["per_window"]["sample_scores"]  # noqa: E731
+    assert key(runs[0]) == key(runs[1])
+    assert key(runs[0]) != key(runs[2])
+
+
+def test_results_record_what_reproduces_the_run(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=40), "t": SceneSpec(frames=40, split="train")})
+    ckpt = tmp_path / "lf.safetensors"
+    digest = save_checkpoint(ckpt, LastFrame(), store.grid)
+    out = evaluate_model("last-frame", store.path, EvalConfig(max_windows=3, seed=5),
+                         checkpoint=ckpt, out=tmp_path / "r.json", progress=False)
+    res = read_results(out)
+    assert res["format_version"] == 1 and res["format"] == "ogmbench-results"
+    assert res["model"]["name"] == "last-frame" and res["model"]["parameters"] == 0
+    assert res["model"]["checkpoint_sha256"] == digest
+    assert res["store"]["path"] == str(store.path.resolve())
+    assert res["store"]["attrs"]["source"] == "synthetic-test"
+    assert res["store"]["scenes"] == ["a"]
+    assert res["split"] == "test" and res["windows"]["count"] == 3
+    p = res["protocol"]
+    assert (p["K"], p["seed"], p["occupied_threshold"], p["free_threshold"],
+            p["empty_class_rule"], p["past"], p["future"]) == (1, 5, 0.85, 0.2, "reference", 5, 30)
+    assert res["ogmbench_version"] and res["machine"]["cpu_count"] >= 1
+    lat = res["latency_ms_per_window"]
+    assert 0 < lat["median"] <= lat["p90"]
+    assert len(res["windows"]["sha256"]) == 64
+
+
+def test_end_to_end_last_frame_through_the_cli(make_store, tmp_path):
+    """tiny store -> `ogmbench evaluate` -> `ogmbench leaderboard` -> CSV equal to a direct
+    computation with the metric functions."""
+    store = make_store({"a": SceneSpec(frames=44), "b": SceneSpec(frames=40),
+                        "empty": SceneSpec(frames=37, occupied=False),
+                        "t": SceneSpec(frames=40, split="train")})
+    runner = CliRunner()
+    results = tmp_path / "last_frame.json"
+    r = runner.invoke(_cli(), ["evaluate", "--model", "last-frame", "--store", str(store.path),
+                               "--batch-size", "4", "--out", str(results), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert re.search(r"evaluated 19 windows x 30 frames in [\d.]+ s", r.output)
+    lb = tmp_path / "board.csv"
+    r = runner.invoke(_cli(), ["leaderboard", str(results), "--out", str(lb)])
+    assert r.exit_code == 0, r.output
+    with open(lb) as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    assert reader.fieldnames == LEADERBOARD_COLUMNS
+    assert len(rows) == 1
+    row = rows[0]
+    # direct computation: windows a@0..9, b@0..5, empty@0..2; prediction = last past frame
+    per15, per30, acc = [], [], []
+    for scene, n in (("a", 10), ("b", 6), ("empty", 3)):
+        ogm = uint8_to_probability(np.asarray(store.scene(scene).ogm[:]))
+        for s in range(n):
+            truth = ogm[s + 5:s + 35]
+            pred = np.repeat(ogm[s + 4][None], 30, axis=0)
+            is_ = metrics.image_similarity(pred, truth)
+            per15.append(is_[:15].mean()), per30.append(is_.mean())
+            acc.append(metrics.occupied_accuracy(pred[29], truth[29]))
+    acc = np.asarray(acc, dtype=float)
+    assert int(row["windows"]) == 19 and int(row["K"]) == 1 and int(row["params"]) == 0
+    assert row["model"] == "last-frame" and row["stochastic"] == "False" and row["split"] == "test"
+    assert float(row["IS_5->15"]) == pytest.approx(np.mean(per15), rel=1e-12)
+    assert float(row["IS_5->15_se"]) == pytest.approx(_se(per15), rel=1e-9)
+    assert float(row["IS_5->30"]) == pytest.approx(np.mean(per30), rel=1e-12)
+    assert float(row["IS_5->30_se"]) == pytest.approx(_se(per30), rel=1e-9)
+    assert float(row["Acc"]) == pytest.approx(np.nanmean(acc), rel=1e-12)
+    assert float(row["Acc_se"]) == pytest.approx(_se(acc), rel=1e-9)
+    # the 3 windows of the scene without occupied cells are left out of Acc, and counted
+    assert np.isnan(acc).sum() == 3
+    assert int(row["Acc_windows"]) == 16 and int(row["Acc_left_out"]) == 3
+    assert float(row["latency_ms"]) > 0
+    md = lb.with_suffix(".md").read_text()
+    assert md.splitlines()[0].startswith("| model | IS_5->15 | IS_5->30 | Acc |")
+    assert md.count("\n") == 3 and "| last-frame |" in md
+
+
+def test_1000_windows_of_30_frames_with_last_frame_under_30_s(make_store, tmp_path):
+    """The acceptance speed figure: 1,000 windows x 30 future frames on 128x128 grids, metric
+    included, through the CLI; the run prints its own timing."""
+    store = make_store({f"s{i}": SceneSpec(frames=284) for i in range(4)}, grid=GridSpec())
+    out = tmp_path / "speed.json"
+    t0 = time.perf_counter()
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store", str(store.path),
+                                    "--out", str(out), "--no-progress"])
+    wall = time.perf_counter() - t0
+    assert r.exit_code == 0, r.output
+    print("\n" + r.output.strip() + f"\n(wall time around the command: {wall:.1f} s)")
+    res = read_results(out)
+    assert res["windows"]["count"] == 1000
+    assert res["timing"]["total_s"] < 30.0 and wall < 30.0
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input: one line, non-zero exit, no traceback
+# --------------------------------------------------------------------------------------------
+
+def _one_line_error(result, pattern: str) -> None:
+    assert result.exit_code != 0
+    lines = [ln for ln in result.output.splitlines() if ln.strip()]
+    assert len(lines) == 1, result.output
+    assert lines[0].startswith("Error: ") and "Traceback" not in result.output
+    assert re.search(pattern, lines[0]), lines[0]
+
+
+def test_bad_input_store_without_the_split(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=40, split="train")})
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store", str(store.path),
+                                    "--split", "test", "--out", str(tmp_path / "r.json")])
+    _one_line_error(r, r"no complete scene of split 'test' \(complete scenes by split: train \(1\)\)")
+
+
+def test_bad_input_not_a_store(tmp_path):
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store",
+                                    str(tmp_path / "nothing.zarr")])
+    _one_line_error(r, "not an ogmbench store")
+
+
+def test_bad_input_unknown_model_lists_known_ones(make_store):
+    store = make_store({"a": SceneSpec(frames=40)})
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "lorp", "--store", str(store.path)])
+    _one_line_error(r, r"unknown model 'lorp'; installed forecasters: .*last-frame")
+
+
+def test_bad_input_checkpoint_of_another_model_or_grid(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=40)})
+
+    class Other(torch.nn.Module):
+        name = "other-model"
+
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(3))
+
+    other = tmp_path / "other.safetensors"
+    save_checkpoint(other, Other(), store.grid)
+    wrong_grid = tmp_path / "lf_64.pt"
+    save_checkpoint(wrong_grid, LastFrame(), GridSpec(64, 64, 0.5))
+    base = ["evaluate", "--model", "last-frame", "--store", str(store.path), "--out",
+            str(tmp_path / "r.json"), "--checkpoint"]
+    _one_line_error(CliRunner().invoke(_cli(), base + [str(other)]),
+                    "belongs to model 'other-model', not 'last-frame'")
+    _one_line_error(CliRunner().invoke(_cli(), base + [str(wrong_grid)]),
+                    "trained on a 64x64 cells at 0.5 m grid; the store has a 32x32")
+    assert not (tmp_path / "r.json").exists()
+
+
+def test_bad_input_results_of_an_older_format(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=36)})
+    good = tmp_path / "good.json"
+    evaluate(LastFrame(), store, EvalConfig(), out=good, progress=False)
+    old = json.loads(good.read_text())
+    old["format_version"] = 0
+    old_path = tmp_path / "old.json"
+    old_path.write_text(json.dumps(old))
+    with pytest.raises(ResultsFormatError):
+        read_results(old_path)
+    for cmd in (["leaderboard", str(good), str(old_path), "--out", str(tmp_path / "lb.csv")],
+                ["plot", str(old_path), "--out", str(tmp_path / "p.png")],
+                ["visualize", "--results", str(old_path), "--out", str(tmp_path / "v.png")]):
+        _one_line_error(CliRunner().invoke(_cli(), cmd),
+                        r"old\.json: results format version 0; this ogmbench .* reads version 1")
+    junk = tmp_path / "junk.json"
+    junk.write_text("{not json")
+    _one_line_error(CliRunner().invoke(_cli(), ["leaderboard", str(junk)]), "not a JSON results file")
