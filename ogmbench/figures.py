@@ -195,14 +195,23 @@ def predict_windows(results: dict | str | Path, windows: Sequence[int], *,
     return out
 
 
+def _strip_rows(p: dict) -> list[tuple[str, np.ndarray]]:
+    """(label, <F, H, W>) rows of one window: truth, best and a random sample; a deterministic
+    model (K = 1) has one prediction row."""
+    if len(p["samples"]) == 1:
+        return [("truth", p["truth"]), ("prediction", p["samples"][0])]
+    return [("truth", p["truth"]), (f"best #{p['best']}", p["samples"][p["best"]]),
+            (f"random #{p['random']}", p["samples"][p["random"]])]
+
+
 def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
                           frames: Sequence[int] = (1, 5, 10, 15, 20, 25, 30),
                           fps: float = 10.0) -> Path:
     """Ground truth vs best and random sample for each window.
 
-    PNG: per window three rows (truth, best, random) over the chosen future ``frames``
-    (1-based), the last past frame first. GIF: every future frame in time, each window a row of
-    (truth | best | random).
+    PNG: per window three rows (truth, best, random; two for K = 1: truth, prediction) over the
+    chosen future ``frames`` (1-based), the last past frame first. GIF: every future frame in
+    time, each window a row of (truth | best | random).
     """
     out = _check_out(out, (".png", ".gif"))
     if not predictions:
@@ -215,21 +224,18 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
             rows = []
             for p in predictions:
                 name = f"{p['scene']}@{p['start']}"
-                rows.append(_hstack([
-                    _labelled(ogm_to_rgb(p["truth"][t]), f"truth {name} +{(t + 1) / 10:.1f}s", 2),
-                    _labelled(ogm_to_rgb(p["samples"][p["best"], t]), f"best (#{p['best']})", 2),
-                    _labelled(ogm_to_rgb(p["samples"][p["random"], t]),
-                              f"random (#{p['random']})", 2)]))
+                tiles = [_labelled(ogm_to_rgb(seq[t]), label, 2) for label, seq in _strip_rows(p)]
+                tiles[0] = _labelled(ogm_to_rgb(p["truth"][t]), f"truth {name} +{(t + 1) / 10:.1f}s", 2)
+                rows.append(_hstack(tiles))
             images.append(_vstack(rows))
         return save_gif(images, out, fps)
-    n_rows, n_cols = 3 * len(predictions), len(frames) + 1
+    per_window = len(_strip_rows(predictions[0]))
+    n_rows, n_cols = per_window * len(predictions), len(frames) + 1
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(1.3 * n_cols, 1.4 * n_rows), dpi=110,
                              squeeze=False)
     for i, p in enumerate(predictions):
-        rows = (("truth", p["truth"]), (f"best #{p['best']}", p["samples"][p["best"]]),
-                (f"random #{p['random']}", p["samples"][p["random"]]))
-        for r, (name, seq) in enumerate(rows):
-            ax_row = axes[3 * i + r]
+        for r, (name, seq) in enumerate(_strip_rows(p)):
+            ax_row = axes[per_window * i + r]
             first = p["past"][-1] if r == 0 else None
             for c in range(n_cols):
                 ax = ax_row[c]

@@ -1,0 +1,127 @@
+"""Leaderboard: rows from results files, comparability, Markdown, and the CLI."""
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+from click.testing import CliRunner
+from conftest import SceneSpec
+
+from baselines.last_frame import LastFrame
+from ogmbench.evaluate import EvalConfig, ResultsFormatError, evaluate
+from ogmbench.leaderboard import (LeaderboardError, leaderboard_rows, markdown_table,
+                                  write_leaderboard)
+
+
+class AllUnknown:
+    """Deterministic fake: every future cell 0.5."""
+
+    name = "all-unknown"
+    stochastic = False
+    inputs = ("ogm",)
+    num_parameters = 1234
+
+    def predict(self, batch, horizon, num_samples):
+        b, _, h, w = batch["ogm"].shape
+        return torch.full((b, 1, horizon, h, w), 0.5)
+
+
+class Jitter:
+    """Stochastic fake: the last frame with random cells flipped to free."""
+
+    name = "jitter"
+    stochastic = True
+    inputs = ("ogm",)
+
+    def predict(self, batch, horizon, num_samples):
+        last = batch["ogm"][:, -1][:, None, None].expand(-1, num_samples, horizon, -1, -1)
+        keep = torch.rand(last.shape) > 0.1
+        return torch.where(keep, last, torch.zeros(())).contiguous()
+
+
+@pytest.fixture
+def runs(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=45), "b": SceneSpec(frames=40)})
+    paths = {}
+    for model, cfg in ((LastFrame(), EvalConfig()), (AllUnknown(), EvalConfig()),
+                       (Jitter(), EvalConfig(samples=3)),
+                       (LastFrame(), EvalConfig(max_windows=4, label="last-frame (4 windows)"))):
+        name = cfg.label or model.name
+        paths[name] = tmp_path / f"{name.replace(' ', '_')}.json"
+        evaluate(model, store, cfg, out=paths[name], progress=False)
+    return paths
+
+
+def test_rows_carry_the_results_numbers(runs):
+    import json
+    rows = leaderboard_rows([runs["last-frame"], runs["all-unknown"], runs["jitter"]])
+    assert [r["model"] for r in rows] == ["last-frame", "all-unknown", "jitter"]
+    for row, key in zip(rows, ("last-frame", "all-unknown", "jitter")):
+        res = json.loads(runs[key].read_text())
+        best, mean = res["metrics"]["best_of_k"], res["metrics"]["sample_mean"]
+        assert row["IS_5->15"] == best["IS_5->15"]["mean"]
+        assert row["IS_5->30_se"] == best["IS_5->30"]["se"]
+        assert row["Acc"] == best["Acc"]["mean"]
+        assert row["IS_5->30_sample_mean"] == mean["IS_5->30"]["mean"]
+        assert row["latency_ms"] == res["latency_ms_per_window"]["median"]
+        assert row["windows"] == 11 + 6
+    assert [r["K"] for r in rows] == [1, 1, 3]
+    assert [r["params"] for r in rows] == [0, 1234, None]
+    # best-of-3 is never worse than the mean over the 3 samples
+    assert rows[2]["IS_5->30"] <= rows[2]["IS_5->30_sample_mean"]
+
+
+def test_sorting_and_markdown(runs):
+    rows = leaderboard_rows([runs["all-unknown"], runs["last-frame"]], sort_by="IS_5->30")
+    assert rows[0]["IS_5->30"] <= rows[1]["IS_5->30"]
+    md = markdown_table(rows).splitlines()
+    assert md[0] == ("| model | IS_5->15 | IS_5->30 | Acc | params | latency (ms/window) | "
+                     "windows | K |")
+    assert len(md) == 4 and " ± " in md[2]
+    assert "1.2k" in "\n".join(md)  # all-unknown's 1234 parameters
+    with pytest.raises(LeaderboardError, match="cannot sort by 'speed'"):
+        leaderboard_rows([runs["last-frame"]], sort_by="speed")
+
+
+def test_runs_on_other_windows_are_not_mixed(runs, tmp_path):
+    with pytest.raises(LeaderboardError, match=r"differ in windows\.sha256.*--allow-mixed"):
+        leaderboard_rows([runs["last-frame"], runs["last-frame (4 windows)"]])
+    rows = leaderboard_rows([runs["last-frame"], runs["last-frame (4 windows)"]], allow_mixed=True)
+    assert [r["windows"] for r in rows] == [17, 4]
+
+
+def test_write_leaderboard_files(runs, tmp_path):
+    csv_path, md_path = write_leaderboard([runs["last-frame"], runs["jitter"]],
+                                          tmp_path / "out" / "lb.csv")
+    assert md_path == tmp_path / "out" / "lb.md"
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    assert [r["model"] for r in rows] == ["last-frame", "jitter"]
+    assert rows[1]["params"] == ""  # unknown parameter count: empty cell, not a made-up number
+    assert md_path.read_text().count("\n") == 4
+
+
+def test_leaderboard_cli(runs, tmp_path):
+    from cli.main import main
+    out = tmp_path / "board.csv"
+    r = CliRunner().invoke(main, ["leaderboard", str(runs["last-frame"]), str(runs["jitter"]),
+                                  "--out", str(out), "--sort-by", "IS_5->30"])
+    assert r.exit_code == 0, r.output
+    assert out.exists() and out.with_suffix(".md").exists()
+    assert "| model | IS_5->15" in r.output
+    r = CliRunner().invoke(main, ["leaderboard", str(runs["last-frame"]),
+                                  str(runs["last-frame (4 windows)"]), "--out", str(out)])
+    assert r.exit_code == 1
+    assert r.output.count("\n") == 1 and r.output.startswith("Error: ") and "windows.sha256" in r.output
+
+
+def test_unknown_files_are_refused(tmp_path):
+    other = tmp_path / "other.json"
+    other.write_text('{"metrics": {}}')
+    with pytest.raises(ResultsFormatError, match="not an ogmbench results file"):
+        leaderboard_rows([other])
+    with pytest.raises(ResultsFormatError, match="not found"):
+        leaderboard_rows([tmp_path / "missing.json"])
+    with pytest.raises(LeaderboardError, match="no results"):
+        leaderboard_rows([])
