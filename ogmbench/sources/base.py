@@ -1,0 +1,108 @@
+"""What every source adapter hands to the build pipeline.
+
+A source (nuScenes, Waymo, a directory of point clouds, ...) is described by a small picklable
+config, so that worker processes and Ray tasks can each open it themselves. It lists its scenes
+as :class:`SceneInfo`; :meth:`Source.open_scene` gives a :class:`SceneReader` that yields the
+scene's LiDAR sweeps in time order at the sensor's own rate, the camera images, and a map
+rasterizer. Everything after that (ground segmentation, ray casting, fusion, 10 Hz emission,
+camera resize, the store) is shared by all sources.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Protocol
+
+import numpy as np
+
+from ogmbench.grid import GridSpec
+
+
+class SourceError(ValueError):
+    """The dataset as a whole cannot be read (wrong dataroot, version, missing tables...)."""
+
+
+class FrameError(ValueError):
+    """One sweep or image cannot be read; the pipeline skips and counts it unless --strict."""
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """A scene as listed by a source: enough to open it in another process."""
+
+    name: str
+    split: str
+    location: str = ""
+    key: str = ""          # source-specific handle (a scene token, a file path)
+
+
+@dataclass
+class LidarSweep:
+    """One LiDAR sweep.
+
+    :param timestamp_us: sweep time, microseconds.
+    :param points: <np.float32: 3+, n> returns in the SENSOR frame (x, y, z, ...), or a callable
+        returning them (so the pipeline can read lazily and count read failures per sweep).
+    :param ego_from_sensor: <np.float64: 4, 4> sensor calibration.
+    :param global_from_ego: <np.float64: 4, 4> ego pose at the sweep time.
+    :param path: the file the points come from, for messages.
+    """
+
+    timestamp_us: int
+    points: np.ndarray | Callable[[], np.ndarray]
+    ego_from_sensor: np.ndarray
+    global_from_ego: np.ndarray
+    path: str = ""
+
+    def load_points(self) -> np.ndarray:
+        return self.points() if callable(self.points) else self.points
+
+
+@dataclass
+class CameraImage:
+    """One camera image: timestamp and a loader returning <np.uint8: h, w, 3> RGB."""
+
+    timestamp_us: int
+    channel: str
+    load: Callable[[], np.ndarray]
+    path: str = ""
+
+
+class SceneReader(Protocol):
+    info: SceneInfo
+
+    def sweeps(self) -> list[LidarSweep]:
+        """All LiDAR sweeps of the scene in time order (points may load lazily)."""
+
+    def camera_images(self, channel: str) -> list[CameraImage]:
+        """All images of one camera channel in time order (empty if the channel is absent)."""
+
+    def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]
+                       ) -> Callable[[np.ndarray], np.ndarray] | None:
+        """A function global_from_ego -> <np.uint8: n_layers, H, W> (0/1), or None without maps."""
+
+
+class Source(Protocol):
+    """A dataset on disk. Implementations are frozen dataclasses (picklable configs)."""
+
+    name: str
+
+    def scenes(self) -> list[SceneInfo]:
+        ...
+
+    def open_scene(self, info: SceneInfo) -> SceneReader:
+        ...
+
+
+def hash_split(scene_name: str, fractions: tuple[float, float] = (0.7, 0.85)) -> str:
+    """Deterministic split of a scene no official split lists (simulated or a user's own).
+
+    ``u = int(sha256(name)[:8], 16) / 2**32``; train if u < 0.7, val if u < 0.85, else test.
+    The same name always lands in the same split, whatever other scenes exist.
+    """
+    u = int(hashlib.sha256(scene_name.encode()).hexdigest()[:8], 16) / 2 ** 32
+    if u < fractions[0]:
+        return "train"
+    if u < fractions[1]:
+        return "val"
+    return "test"
