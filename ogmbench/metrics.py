@@ -1,0 +1,538 @@
+"""The benchmark's metrics: image similarity (IS) and occupied-cell accuracy (Acc).
+
+Definitions (notes/metrics.md, docs/metrics.md):
+
+- Cells are classed from occupancy probability p: occupied ``p >= occupied_threshold`` (0.85),
+  free ``p < free_threshold`` (0.20), occluded (unknown) otherwise.
+- IS (Birk & Carpin 2006): ``psi(m1, m2) = sum_c d(m1, m2, c) + d(m2, m1, c)`` where
+  ``d(m1, m2, c)`` is the mean, over m1's class-c cells, of the Manhattan distance to the
+  nearest class-c cell of m2. Lower is better; a grid against itself scores 0.
+- A direction whose class is empty in m1 or absent from m2 scores ``H + W`` (rule
+  ``"reference"``, as the public reference code); rule ``"zero_if_both_empty"`` scores 0 when
+  both grids lack the class.
+- Acc: recall of occupied cells, ``|pred occ & truth occ| / |truth occ|``, NaN without
+  occupied truth.
+
+How IS is computed fast. The nearest same-class distance is an exact L1 distance transform,
+which is separable: a forward and a backward sweep ``x[i] = min(x[i], x[i-1] + 1)`` along one
+axis, then the same along the other. All three classes of a grid are transformed at once: each
+cell holds 4 lanes (occupied, occluded, free, padding) of a small unsigned integer, 0 on class
+cells and the lane maximum elsewhere, so a grid is an ``(H, W * 4)`` array whose rows are long
+contiguous vectors. A sweep along axis 0 then updates whole rows with SIMD min/add; the sweep
+along the other axis runs on the cell-wise transpose (one 4-byte move per cell), so both sweeps
+vectorize. The transform is 0 exactly on class cells, so the sums ``d`` needs come from one
+final pass over the two transposed transforms, each masked by the other grid's zeros.
+"""
+from __future__ import annotations
+
+import functools
+import math
+import threading
+
+import numba
+import numpy as np
+from numba import njit, prange, uintp
+
+__all__ = [
+    "CLASS_NAMES",
+    "EMPTY_CLASS_RULES",
+    "image_similarity",
+    "occupied_accuracy",
+]
+
+#: Order of the per-class parts returned by ``image_similarity(..., per_class=True)``.
+CLASS_NAMES = ("occupied", "occluded", "free")
+
+#: Accepted values of ``empty_class_rule``.
+EMPTY_CLASS_RULES = ("reference", "zero_if_both_empty")
+
+_RULE_CODES = {"reference": 0, "zero_if_both_empty": 1}
+_N_LANES = 4  # occupied, occluded, free, padding (keeps a cell a power-of-two bytes wide)
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernels
+# ---------------------------------------------------------------------------------------------
+
+@njit(cache=True)
+def _classify_to_lanes(p, occupied_from, free_below, cells, cell_occupied, cell_occluded, cell_free):
+    """Class every cell of a grid and write its distance-transform seed lanes.
+
+    Equals ``cells[i, j] = cell_occupied if p >= occupied_from else cell_free if
+    p < free_below else cell_occluded``, where the ``cell_*`` constants pack the lanes
+    (0 on the cell's own class, the lane maximum elsewhere).
+
+    :param p: <number: H, W> grid, compared as given (thresholds already in p's dtype, exact).
+    :param cells: <np.uint32 or np.uint64: H, W> output, a cell view of the <lane: H, W*4> seeds.
+    :return: (number occupied, number free, number of non-finite values).
+    """
+    n_rows, n_cols = p.shape
+    n_occupied = 0
+    n_free = 0
+    n_bad = 0
+    for i in range(n_rows):
+        row = p[i]
+        out = cells[i]
+        for j in range(n_cols):
+            v = row[j]
+            is_occupied = v >= occupied_from
+            is_free = v < free_below
+            n_occupied += is_occupied
+            n_free += is_free
+            n_bad += (v - v) != 0  # NaN and +-inf give NaN here; always 0 for integers
+            out[j] = cell_occupied if is_occupied else (cell_free if is_free else cell_occluded)
+    return n_occupied, n_free, n_bad
+
+
+@njit(cache=True)
+def _sweep_axis0(x):
+    """Exact 1-D L1 distance transform along axis 0, per column, in place.
+
+    Equals ``x[i, k] = min_r (x[r, k] + |i - r|)``: a forward sweep
+    ``x[i] = min(x[i], x[i-1] + 1)`` then a backward one. Each step updates a whole row, so
+    the inner loop runs over a contiguous axis and vectorizes. Values never overflow: ``+1`` is
+    only taken where it is below an existing value.
+
+    :param x: <np.uint8 or np.uint16: n, m>.
+    """
+    n, m = x.shape
+    for i in range(1, n):
+        prev = x[i - 1]
+        cur = x[i]
+        for k in range(m):
+            a = cur[k]
+            b = prev[k]
+            cur[k] = b + 1 if b < a else a
+    for i in range(n - 2, -1, -1):
+        prev = x[i + 1]
+        cur = x[i]
+        for k in range(m):
+            a = cur[k]
+            b = prev[k]
+            cur[k] = b + 1 if b < a else a
+
+
+@njit(cache=True)
+def _transpose_cells(cells, cells_t):
+    """``cells_t[:] = cells.T`` for 2-D C-contiguous arrays.
+
+    Works in tiles of 16 columns so each written row of ``cells_t`` gets 16 consecutive cells
+    before moving on (a plain row-by-row scatter thrashes the cache: the destination stride is a
+    power of two). Indices are unsigned so numba emits no negative-index wraparound code.
+
+    :param cells: <np.uint32 or np.uint64: H, W>.
+    :param cells_t: <same dtype: W, H> output.
+    """
+    n_rows, n_cols = cells.shape
+    src = cells.ravel()
+    dst = cells_t.ravel()
+    rows = uintp(n_rows)
+    cols = uintp(n_cols)
+    tile = uintp(16)
+    for j0_signed in range(0, n_cols, 16):
+        j0 = uintp(j0_signed)
+        width = min(tile, cols - j0)
+        for i_signed in range(n_rows):
+            i = uintp(i_signed)
+            src_at = i * cols + j0
+            dst_at = j0 * rows + i
+            for jj in range(width):
+                dst[dst_at + uintp(jj) * rows] = src[src_at + uintp(jj)]
+
+
+@njit(cache=True)
+def _cross_sums(dist_a, dist_b, sum_a_over_b, sum_b_over_a):
+    """Sums of each transform over the other grid's class cells, per lane position.
+
+    Equals ``sum_a_over_b = (dist_a * (dist_b == 0)).sum(axis=0)`` and the same with a and b
+    swapped: a transform is 0 exactly on its own class cells, so ``dist_b == 0`` marks grid b's
+    cells of that lane's class.
+
+    :param dist_a: <np.uint8 or np.uint16: W, H*4> transposed lane transforms of grid a.
+    :param dist_b: like ``dist_a``, grid b.
+    :param sum_a_over_b: <np.uint32: H*4> output.
+    :param sum_b_over_a: <np.uint32: H*4> output.
+    """
+    n, m = dist_a.shape
+    for k in range(m):
+        sum_a_over_b[k] = 0
+        sum_b_over_a[k] = 0
+    for j in range(n):
+        row_a = dist_a[j]
+        row_b = dist_b[j]
+        for k in range(m):
+            a = row_a[k]
+            b = row_b[k]
+            sum_a_over_b[k] += a if b == 0 else 0
+            sum_b_over_a[k] += b if a == 0 else 0
+
+
+@njit(cache=True)
+def _direction_score(cell_sum, n_from, n_to, far, rule):
+    """d(m_from, m_to, c) from the summed distances and the class counts of both grids."""
+    if n_from == 0 or n_to == 0:
+        if rule == 1 and n_from == 0 and n_to == 0:
+            return 0.0
+        return far
+    return cell_sum / n_from
+
+
+@njit(cache=True)
+def _pair_parts(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts):
+    """Per-class IS parts of one pair, ``out_parts[c] = d(m1, m2, c) + d(m2, m1, c)``.
+
+    :param p1: <number: H, W> first grid; ``p2`` likewise (dtypes may differ).
+    :param thr1: (occupied_from, free_below) in p1's dtype; ``thr2`` for p2.
+    :param cell_codes: <np.uint32 or np.uint64: 3> packed seeds of occupied, occluded, free.
+    :param work: scratch from ``_new_work``.
+    :param out_parts: <np.float64: 3> output.
+    :return: (non-finite values in p1, in p2).
+    """
+    seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21 = work
+    n_rows, n_cols = p1.shape
+    n_cells = n_rows * n_cols
+    occ1, free1, bad1 = _classify_to_lanes(p1, thr1[0], thr1[1], cells1,
+                                           cell_codes[0], cell_codes[1], cell_codes[2])
+    occ2, free2, bad2 = _classify_to_lanes(p2, thr2[0], thr2[1], cells2,
+                                           cell_codes[0], cell_codes[1], cell_codes[2])
+    _sweep_axis0(seeds1)
+    _sweep_axis0(seeds2)
+    _transpose_cells(cells1, cells1_t)
+    _transpose_cells(cells2, cells2_t)
+    _sweep_axis0(dist1_t)
+    _sweep_axis0(dist2_t)
+    # sum21[k]: transform of grid 1 summed over grid 2's cells -> numerator of d(m2, m1, c)
+    _cross_sums(dist1_t, dist2_t, sum21, sum12)
+    count1 = (occ1, n_cells - occ1 - free1, free1)
+    count2 = (occ2, n_cells - occ2 - free2, free2)
+    far = float(n_rows + n_cols)
+    for c in range(3):
+        s12 = 0
+        s21 = 0
+        for k in range(c, sum12.shape[0], _N_LANES):
+            s12 += sum12[k]
+            s21 += sum21[k]
+        out_parts[c] = (_direction_score(s12, count1[c], count2[c], far, rule)
+                        + _direction_score(s21, count2[c], count1[c], far, rule))
+    return bad1, bad2
+
+
+@njit(cache=True)
+def _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype):
+    """Scratch arrays for ``_pair_parts``: seeds <lane: H, W*4> and their cell views, the
+    transposed transforms <lane: W, H*4> and their cell views, two <np.uint32: H*4> sums."""
+    seeds1 = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
+    seeds2 = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
+    dist1_t = np.empty((n_cols, n_rows * _N_LANES), lane_dtype)
+    dist2_t = np.empty((n_cols, n_rows * _N_LANES), lane_dtype)
+    cells1 = seeds1.view(cell_dtype)
+    cells2 = seeds2.view(cell_dtype)
+    cells1_t = dist1_t.view(cell_dtype)
+    cells2_t = dist2_t.view(cell_dtype)
+    sum12 = np.empty(n_rows * _N_LANES, sum_dtype)
+    sum21 = np.empty(n_rows * _N_LANES, sum_dtype)
+    return seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21
+
+
+@njit(cache=True)
+def _is_parts_serial(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts, bad):
+    """IS parts of every pair of two stacks, one thread.
+
+    :param p1: <number: N, H, W>; ``p2`` likewise.
+    :param work: scratch from ``_new_work`` (reused across calls by the caller).
+    :param out_parts: <np.float64: N, 3> output, per-class parts.
+    :param bad: <np.int64: N, 2> output, non-finite value counts of p1[n] and p2[n].
+    """
+    for n in range(p1.shape[0]):
+        b1, b2 = _pair_parts(p1[n], p2[n], thr1, thr2, cell_codes, rule, work, out_parts[n])
+        bad[n, 0] = b1
+        bad[n, 1] = b2
+
+
+@njit(cache=True, parallel=True)
+def _is_parts_parallel(p1, p2, thr1, thr2, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype, out_parts,
+                       bad, n_chunks):
+    """``_is_parts_serial`` with the stack split into ``n_chunks`` contiguous chunks run on
+    numba's threads; each chunk allocates its scratch once."""
+    n_pairs, n_rows, n_cols = p1.shape
+    chunk = (n_pairs + n_chunks - 1) // n_chunks
+    for t in prange(n_chunks):
+        start = t * chunk
+        stop = min(start + chunk, n_pairs)
+        if start < stop:
+            work = _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype)
+            for n in range(start, stop):
+                b1, b2 = _pair_parts(p1[n], p2[n], thr1, thr2, cell_codes, rule, work, out_parts[n])
+                bad[n, 0] = b1
+                bad[n, 1] = b2
+
+
+@njit(cache=True)
+def _occupied_recall_counts(pred, truth, pred_from, truth_from, out_hits, out_truth, bad):
+    """Per pair, ``out_hits = ((pred >= pred_from) & (truth >= truth_from)).sum()`` and
+    ``out_truth = (truth >= truth_from).sum()``; ``bad[n]`` counts non-finite values of
+    pred[n] and truth[n].
+
+    :param pred: <number: N, H, W>; ``truth`` likewise.
+    :param out_hits: <np.int64: N>; ``out_truth`` <np.int64: N>; ``bad`` <np.int64: N, 2>.
+    """
+    n_pairs, n_rows, n_cols = pred.shape
+    for n in range(n_pairs):
+        hits = 0
+        n_truth = 0
+        bad_pred = 0
+        bad_truth = 0
+        for i in range(n_rows):
+            row_p = pred[n, i]
+            row_t = truth[n, i]
+            for j in range(n_cols):
+                vp = row_p[j]
+                vt = row_t[j]
+                is_truth = vt >= truth_from
+                n_truth += is_truth
+                hits += is_truth & (vp >= pred_from)
+                bad_pred += (vp - vp) != 0
+                bad_truth += (vt - vt) != 0
+        out_hits[n] = hits
+        out_truth[n] = n_truth
+        bad[n, 0] = bad_pred
+        bad[n, 1] = bad_truth
+
+
+# ---------------------------------------------------------------------------------------------
+# Input handling
+# ---------------------------------------------------------------------------------------------
+
+def _as_stack(a, name: str) -> tuple[np.ndarray, bool]:
+    """Validate one argument and return it as a C-contiguous <N, H, W> stack.
+
+    :return: (stack, whether the input was a single (H, W) grid).
+    """
+    a = np.asarray(a)
+    if a.dtype == np.float16:
+        a = a.astype(np.float32)  # exact widening
+    elif a.dtype not in (np.uint8, np.float32, np.float64):
+        raise ValueError(
+            f"{name} has dtype {a.dtype}; expected occupancy probabilities as float32/float64, or "
+            "uint8 in the store's encoding (p = q / 255). Other integer and bool arrays are "
+            "ambiguous (0/1 masks or q/255?): convert them explicitly.")
+    if a.ndim not in (2, 3):
+        raise ValueError(f"{name} must be a (H, W) grid or an (N, H, W) stack, got ndim {a.ndim} "
+                         f"(shape {a.shape})")
+    single = a.ndim == 2
+    if single:
+        a = a[np.newaxis]
+    if a.shape[1] == 0 or a.shape[2] == 0:
+        raise ValueError(f"{name} has an empty grid shape {a.shape[1:]}")
+    return np.ascontiguousarray(a), single
+
+
+def _as_dtype(a: np.ndarray, dtype) -> np.ndarray:
+    """``a`` as probabilities of a float dtype, exactly: uint8 becomes float32(q) / 255 (then
+    widened), float32 is widened to float64."""
+    if a.dtype == np.uint8:
+        a = a.astype(np.float32) / np.float32(255)
+    return a.astype(dtype, copy=False)
+
+
+def _check_pair(pred, truth) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Validate both arguments and bring them to one dtype.
+
+    Mixed dtypes are compared in the wider one (uint8 < float32 < float64); every conversion is
+    exact, so classes are unchanged, and the kernels need compiling for three dtypes only.
+    """
+    p, single_p = _as_stack(pred, "pred")
+    t, single_t = _as_stack(truth, "truth")
+    if p.shape != t.shape or single_p != single_t:
+        raise ValueError(f"pred and truth must have the same shape, got pred {np.shape(pred)} "
+                         f"and truth {np.shape(truth)}")
+    if p.dtype != t.dtype:
+        common = np.float64 if np.float64 in (p.dtype, t.dtype) else np.float32
+        p, t = _as_dtype(p, common), _as_dtype(t, common)
+    return p, t, single_p
+
+
+def _check_threshold(value, name: str) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+    return value
+
+
+def _threshold_in_dtype(threshold: float, dtype: np.dtype):
+    """A threshold t for comparing values of ``dtype`` exactly as probabilities ``v >= t``.
+
+    - float64: t itself.
+    - float32: the smallest float32 >= t, so ``v >= t32`` holds exactly when ``v >= t`` does
+      for every float32 v (comparing in float32 against a rounded-to-nearest t could differ).
+    - uint8 q: the smallest integer q with ``float32(q) / 255 >= t`` (0..256), where the
+      division is done in float32 exactly as the store reads q back.
+    """
+    if dtype == np.float64:
+        return np.float64(threshold)
+    if dtype == np.float32:
+        t32 = np.float32(threshold)
+        if float(t32) < threshold:
+            t32 = np.nextafter(t32, np.float32(np.inf))
+        return t32
+    if dtype == np.uint8:
+        p = np.arange(256, dtype=np.float32) / np.float32(255)
+        return np.int64(np.searchsorted(p.astype(np.float64), threshold, side="left"))
+    raise AssertionError(f"unhandled dtype {dtype}")
+
+
+@functools.lru_cache(maxsize=64)
+def _thresholds(occupied_threshold: float, free_threshold: float, dtype: np.dtype) -> tuple:
+    """(occupied_from, free_below) in ``dtype``, see ``_threshold_in_dtype``."""
+    return (_threshold_in_dtype(occupied_threshold, dtype), _threshold_in_dtype(free_threshold, dtype))
+
+
+def _lane_types(n_rows: int, n_cols: int):
+    """(lane, cell, sum) dtypes for the transforms of (H, W) grids.
+
+    A lane must hold every distance (at most H + W - 2) below its maximum value, which marks
+    'no class cell yet'. The per-position sums add W values of at most the lane maximum:
+    uint16 holds that for uint8 lanes (W < 256 there), uint32 for uint16 lanes.
+    """
+    if n_rows + n_cols <= 256:
+        return np.uint8, np.uint32, np.uint16
+    if n_rows + n_cols <= 65536:
+        return np.uint16, np.uint64, np.uint32
+    raise ValueError(f"grids of {n_rows} x {n_cols} cells are too large (H + W must be <= 65536)")
+
+
+@functools.lru_cache(maxsize=64)
+def _cell_codes(n_rows: int, n_cols: int) -> np.ndarray:
+    """<cell dtype: 3> packed seed cells of occupied, occluded, free: lane c is 0, the other
+    lanes the lane maximum."""
+    lane_dtype, cell_dtype, _ = _lane_types(n_rows, n_cols)
+    lanes = np.full((3, _N_LANES), np.iinfo(lane_dtype).max, dtype=lane_dtype)
+    lanes[np.arange(3), np.arange(3)] = 0
+    codes = lanes.view(cell_dtype).reshape(3)
+    codes.flags.writeable = False
+    return codes
+
+
+_thread_work = threading.local()
+
+
+def _work_for(n_rows: int, n_cols: int) -> tuple:
+    """Scratch for single-threaded calls, kept per Python thread and grid shape: allocating it
+    afresh costs page faults comparable to the whole computation."""
+    cache = getattr(_thread_work, "by_shape", None)
+    if cache is None:
+        cache = _thread_work.by_shape = {}
+    work = cache.get((n_rows, n_cols))
+    if work is None:
+        if len(cache) > 8:
+            cache.clear()
+        work = cache[(n_rows, n_cols)] = _new_work(n_rows, n_cols, *_lane_types(n_rows, n_cols))
+    return work
+
+
+def _raise_non_finite(bad: np.ndarray, single: bool) -> None:
+    for column, name in ((0, "pred"), (1, "truth")):
+        where = np.flatnonzero(bad[:, column])
+        if where.size:
+            at = "" if single else f" (first at index {int(where[0])} of the stack)"
+            raise ValueError(f"{name} contains NaN or infinite values{at}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------------------------
+
+def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_threshold: float = 0.20,
+                     empty_class_rule: str = "reference", per_class: bool = False,
+                     parallel: bool | None = None):
+    """Image similarity psi (Birk & Carpin 2006) of predicted and true occupancy grids.
+
+    ``psi(m1, m2) = sum over classes c of d(m1, m2, c) + d(m2, m1, c)``, ``d(m1, m2, c)`` the mean
+    over m1's class-c cells of the Manhattan distance to the nearest class-c cell of m2. Classes:
+    occupied ``p >= occupied_threshold``, free ``p < free_threshold``, occluded otherwise.
+    Symmetric in its arguments; lower is better.
+
+    :param pred: <np.float32 | np.float64 | np.uint8: H, W> or <...: N, H, W> occupancy
+        probabilities; uint8 means the store's encoding, read as ``p = float32(q) / 255``.
+    :param truth: same shape as ``pred`` (its dtype may differ).
+    :param occupied_threshold: class occupied from this probability up.
+    :param free_threshold: class free below this probability.
+    :param empty_class_rule: ``"reference"``: a direction d(m1, m2, c) scores H + W when c is
+        empty in m1 or absent from m2, even when both grids lack c (the public reference code);
+        ``"zero_if_both_empty"``: 0 when both lack c, H + W when exactly one does.
+    :param per_class: also return the per-class parts ``d(m1, m2, c) + d(m2, m1, c)``.
+    :param parallel: run a stack on numba's threads; default: stacks of more than one pair do,
+        single pairs don't.
+    :return: a float for two (H, W) grids, <np.float64: N> for two stacks; with ``per_class``,
+        ``(total, parts)`` where parts is <np.float64: 3> or <np.float64: N, 3> in the order of
+        ``CLASS_NAMES`` (occupied, occluded, free) and sums to total.
+    :raises ValueError: wrong ndim, shape mismatch, non-numeric or ambiguous dtype, NaN or
+        infinite values (naming ``pred`` or ``truth``), or bad options.
+    """
+    occupied_threshold = _check_threshold(occupied_threshold, "occupied_threshold")
+    free_threshold = _check_threshold(free_threshold, "free_threshold")
+    if free_threshold > occupied_threshold:
+        raise ValueError(f"free_threshold ({free_threshold}) must not exceed occupied_threshold "
+                         f"({occupied_threshold})")
+    if empty_class_rule not in _RULE_CODES:
+        raise ValueError(f"empty_class_rule must be one of {EMPTY_CLASS_RULES}, got {empty_class_rule!r}")
+    p1, p2, single = _check_pair(pred, truth)
+    n_pairs, n_rows, n_cols = p1.shape
+    cell_codes = _cell_codes(n_rows, n_cols)
+    thr1 = _thresholds(occupied_threshold, free_threshold, p1.dtype)
+    thr2 = _thresholds(occupied_threshold, free_threshold, p2.dtype)
+    rule = _RULE_CODES[empty_class_rule]
+    parts = np.empty((n_pairs, 3), np.float64)
+    bad = np.zeros((n_pairs, 2), np.int64)
+    if parallel is None:
+        parallel = n_pairs > 1
+    if parallel and n_pairs > 1:
+        lane_dtype, cell_dtype, sum_dtype = _lane_types(n_rows, n_cols)
+        n_chunks = min(n_pairs, 4 * numba.get_num_threads())
+        _is_parts_parallel(p1, p2, thr1, thr2, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype,
+                           parts, bad, n_chunks)
+    elif n_pairs:
+        _is_parts_serial(p1, p2, thr1, thr2, cell_codes, rule, _work_for(n_rows, n_cols), parts, bad)
+    if bad.any():
+        _raise_non_finite(bad, single)
+    total = parts.sum(axis=1)
+    if single:
+        return (float(total[0]), parts[0]) if per_class else float(total[0])
+    return (total, parts) if per_class else total
+
+
+def occupied_accuracy(pred, truth, *, occupied_threshold: float = 0.85, pred_threshold: float | None = None):
+    """Occupied-cell accuracy: recall of the true occupied cells.
+
+    ``|{pred >= pred_threshold} & {truth >= occupied_threshold}| / |{truth >= occupied_threshold}|``.
+
+    :param pred: <np.float32 | np.float64 | np.uint8: H, W> or <...: N, H, W>, as in
+        ``image_similarity`` (uint8 read as ``float32(q) / 255``).
+    :param truth: same shape as ``pred``.
+    :param occupied_threshold: truth cells are occupied from this probability up.
+    :param pred_threshold: predicted cells count as occupied from this probability up; default
+        ``occupied_threshold``.
+    :return: a float for two (H, W) grids, <np.float64: N> for stacks; NaN where the truth has
+        no occupied cell (leave those out of a mean and count them).
+    :raises ValueError: as ``image_similarity``.
+    """
+    occupied_threshold = _check_threshold(occupied_threshold, "occupied_threshold")
+    pred_threshold = occupied_threshold if pred_threshold is None else _check_threshold(
+        pred_threshold, "pred_threshold")
+    p, t, single = _check_pair(pred, truth)
+    n_pairs = p.shape[0]
+    hits = np.zeros(n_pairs, np.int64)
+    n_truth = np.zeros(n_pairs, np.int64)
+    bad = np.zeros((n_pairs, 2), np.int64)
+    if n_pairs:
+        _occupied_recall_counts(p, t, _thresholds(pred_threshold, pred_threshold, p.dtype)[0],
+                                _thresholds(occupied_threshold, occupied_threshold, t.dtype)[0],
+                                hits, n_truth, bad)
+    if bad.any():
+        _raise_non_finite(bad, single)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acc = np.where(n_truth > 0, hits / np.maximum(n_truth, 1), np.nan)
+    return float(acc[0]) if single else acc
