@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import BatchSampler, DataLoader, SequentialSampler
 from tqdm import tqdm
 
 import ogmbench
@@ -237,9 +237,11 @@ def _check_prediction(pred: Any, model: Forecaster, b: int, k: int, f: int, hw: 
     if pred.dtype != torch.float32:
         raise ForecasterError(f"{model.name}.predict returned {pred.dtype}, expected float32")
     arr = pred.detach().cpu().numpy()
-    if not np.all(np.isfinite(arr)) or arr.min() < -1e-6 or arr.max() > 1 + 1e-6:
-        raise ForecasterError(f"{model.name}.predict returned values outside [0, 1] or not finite")
-    return np.clip(arr, 0.0, 1.0)
+    lo, hi = float(arr.min()), float(arr.max())  # NaN propagates into both
+    if not (-1e-6 <= lo and hi <= 1 + 1e-6):
+        raise ForecasterError(f"{model.name}.predict returned values outside [0, 1] or not finite "
+                              f"(min {lo}, max {hi})")
+    return np.clip(arr, 0.0, 1.0) if lo < 0 or hi > 1 else arr
 
 
 def _machine(device: str) -> dict:
@@ -285,8 +287,11 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
     wcfg = WindowConfig(past=config.past, future=config.future, stride=config.stride,
                         camera="camera" in model.inputs, map="map" in model.inputs)
     dataset = WindowDataset(store, config.split, wcfg, max_windows=config.max_windows)
-    loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=False,
-                        num_workers=config.num_workers)
+    # Batches are built whole by the dataset (numpy, zero-copy to torch): see
+    # WindowDataset.__getitem__ for why not torch's collate.
+    loader = DataLoader(dataset, batch_size=None, num_workers=config.num_workers,
+                        sampler=BatchSampler(SequentialSampler(dataset), config.batch_size,
+                                             drop_last=False))
     k = config.samples if model.stochastic else 1
     hw = store.grid.shape
     if isinstance(model, torch.nn.Module):

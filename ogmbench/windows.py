@@ -5,7 +5,8 @@ its consecutive frames is 100 ms within ``WindowConfig.gap_tolerance_us`` (10 Hz
 Windows are ordered by scene name, then by start frame, so index ``i`` means the same window on
 every run and machine.
 
-Each item is a dict with two separate parts (collate with torch's default collate)::
+Each item is a dict with two separate parts (``ds[i]``; ``ds[[i, j, ...]]`` gives the same dict
+with a leading batch axis, see ``WindowDataset.__getitem__``)::
 
     {"past":   {"ogm": <np.float32: P, H, W>, "timestamp_us": <np.int64: P>,
                 "camera": <np.uint8: P, n_cam, 3, H, W>   (only when asked),
@@ -230,30 +231,66 @@ class WindowDataset(Dataset):
 
     def read_past(self, index: int) -> dict:
         """Model input of window ``index``: arrays of its past frames only."""
-        scene, start = self.window(index)
-        stop = start + self.config.past  # exclusive: the first future frame is never read here
-        past = {"ogm": uint8_to_probability(self._frames(scene, "ogm", start, stop)),
-                "timestamp_us": self._frames(scene, "timestamp_us", start, stop).copy()}
-        if self.config.camera:
-            past["camera"] = self._frames(scene, "camera", start, stop).copy()
-        if self.config.map:
-            past["map"] = self._frames(scene, "map", start, stop).copy()
-        return past
+        return _unbatch(self.read_batch([index])["past"])
 
     def read_future(self, index: int) -> dict:
         """Ground truth of window ``index``: OGMs and timestamps of its future frames."""
-        scene, start = self.window(index)
-        first, stop = start + self.config.past, start + self.config.length
-        return {"ogm": uint8_to_probability(self._frames(scene, "ogm", first, stop)),
-                "timestamp_us": self._frames(scene, "timestamp_us", first, stop).copy()}
+        return _unbatch(self.read_batch([index])["future"])
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, index):
+        """One window (``index`` an int) or a whole batch (``index`` a sequence of ints).
+
+        A batch is the same dict with a leading B axis on every array (``scene`` a list),
+        built straight into one array per key: no per-item arrays and no torch collate (whose
+        multi-threaded ``torch.stack`` contends with numba's metric threads on a small machine).
+        Load batches with ``DataLoader(ds, sampler=BatchSampler(...), batch_size=None)``.
+        """
+        if isinstance(index, (list, tuple, np.ndarray, range)):
+            return self.read_batch(index)
         if not -len(self) <= index < len(self):
             raise IndexError(index)
-        index = index % len(self)
-        scene, start = self.window(index)
-        return {"past": self.read_past(index), "future": self.read_future(index),
-                "scene": scene, "start": start, "index": index}
+        batch = self.read_batch([index % len(self)])
+        return {"past": _unbatch(batch["past"]), "future": _unbatch(batch["future"]),
+                "scene": batch["scene"][0], "start": int(batch["start"][0]),
+                "index": int(batch["index"][0])}
+
+    def read_batch(self, indices) -> dict:
+        """Windows ``indices`` stacked: past ``ogm`` <np.float32: B, P, H, W>, future ``ogm``
+        <np.float32: B, F, H, W>, timestamps <np.int64: B, P> / <B, F>, camera/map <B, P, ...>
+        when asked, ``scene`` list of B names, ``start`` and ``index`` <np.int64: B>."""
+        indices = [int(i) for i in indices]
+        for i in indices:
+            if not 0 <= i < len(self):
+                raise IndexError(i)
+        p, f = self.config.past, self.config.future
+        h, w = self.grid.shape
+        b = len(indices)
+        past_ogm = np.empty((b, p, h, w), np.float32)
+        future_ogm = np.empty((b, f, h, w), np.float32)
+        past_ts = np.empty((b, p), np.int64)
+        future_ts = np.empty((b, f), np.int64)
+        extra = {key: None for key in ("camera", "map") if getattr(self.config, key)}
+        scenes, starts = [], np.empty(b, np.int64)
+        for j, i in enumerate(indices):
+            scene, start = self.window(i)
+            scenes.append(scene)
+            starts[j] = start
+            first = start + p  # past: start .. first-1; future: first .. first+f-1
+            # float32(q) / float32(255), exactly as uint8_to_probability
+            np.divide(self._frames(scene, "ogm", start, first), np.float32(255.0),
+                      out=past_ogm[j], dtype=np.float32)
+            np.divide(self._frames(scene, "ogm", first, first + f), np.float32(255.0),
+                      out=future_ogm[j], dtype=np.float32)
+            past_ts[j] = self._frames(scene, "timestamp_us", start, first)
+            future_ts[j] = self._frames(scene, "timestamp_us", first, first + f)
+            for key in extra:
+                frames = self._frames(scene, key, start, first)
+                if extra[key] is None:
+                    extra[key] = np.empty((b, *frames.shape), frames.dtype)
+                extra[key][j] = frames
+        past = {"ogm": past_ogm, "timestamp_us": past_ts, **extra}
+        return {"past": past, "future": {"ogm": future_ogm, "timestamp_us": future_ts},
+                "scene": scenes, "start": starts, "index": np.asarray(indices, np.int64)}
 
     # DataLoader workers get a pickled copy: drop open handles and cached blocks on the way.
     def __getstate__(self):
@@ -261,6 +298,10 @@ class WindowDataset(Dataset):
         state["_arrays"] = {}
         state["_cache"] = _ChunkCache(self._cache.max_bytes)
         return state
+
+
+def _unbatch(arrays: dict) -> dict:
+    return {key: value[0] for key, value in arrays.items()}
 
 
 def _split_counts(store: OgmStore) -> dict[str, int]:

@@ -166,14 +166,14 @@ def test_the_model_never_sees_a_future_frame(make_store):
 
 def test_the_evaluator_refuses_a_window_whose_past_reaches_its_future(make_store, monkeypatch):
     store = make_store({"a": SceneSpec(frames=40)})
-    original = WindowDataset.read_past
+    original = WindowDataset.read_batch
 
-    def leaky(self, index):
-        past = original(self, index)
-        past["timestamp_us"] = past["timestamp_us"] + 500_000  # claims frames of the future
-        return past
+    def leaky(self, indices):
+        batch = original(self, indices)
+        batch["past"]["timestamp_us"] += 500_000  # claims frames of the future
+        return batch
 
-    monkeypatch.setattr(WindowDataset, "read_past", leaky)
+    monkeypatch.setattr(WindowDataset, "read_batch", leaky)
     with pytest.raises(RuntimeError, match="past overlaps its future"):
         evaluate(LastFrame(), store, EvalConfig(), progress=False)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import SceneSpec
-from torch.utils.data import DataLoader
+from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
 from ogmbench.grid import GridSpec
 from ogmbench.store import StoreError, probability_to_uint8, uint8_to_probability
@@ -77,6 +77,21 @@ def test_item_contents_match_the_store(make_store):
     assert ds[1]["start"] == 7
 
 
+def test_batches_equal_stacked_items(make_store):
+    store = make_store({"a": SceneSpec(frames=50), "b": SceneSpec(frames=40)}, camera=True)
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=20, camera=True))
+    picks = [0, 7, 30, 36]
+    batch = ds[picks]
+    assert batch["scene"] == [ds[i]["scene"] for i in picks] == ["a", "a", "b", "b"]
+    assert batch["start"].tolist() == [0, 7, 4, 10] and batch["index"].tolist() == picks
+    for part in ("past", "future"):
+        for key, value in batch[part].items():
+            assert value.shape[0] == 4
+            np.testing.assert_array_equal(value, np.stack([ds[i][part][key] for i in picks]))
+    with pytest.raises(IndexError):
+        ds[[0, len(ds)]]
+
+
 def test_camera_and_map_are_past_frames_only(make_store):
     store = make_store({"a": SceneSpec(frames=50)}, camera=True, map=True)
     ds = WindowDataset(store, "test", WindowConfig(past=5, future=30, camera=True, map=True))
@@ -123,11 +138,13 @@ def test_too_short_scenes_and_max_windows(make_store):
 def test_dataloader_workers_give_the_same_batches(make_store):
     store = make_store({"a": SceneSpec(frames=45), "b": SceneSpec(frames=45)})
     ds = WindowDataset(store, "test", WindowConfig(past=5, future=15, stride=3))
-    serial = list(DataLoader(ds, batch_size=4))
-    parallel = list(DataLoader(ds, batch_size=4, num_workers=2))
-    assert len(serial) == len(parallel)
+    serial = list(DataLoader(ds, batch_size=4))  # torch's default collate of single items
+    sampler = BatchSampler(SequentialSampler(ds), 4, drop_last=False)
+    parallel = list(DataLoader(ds, batch_size=None, sampler=sampler, num_workers=2))
+    assert len(serial) == len(parallel) == 5  # 2 scenes x 9 windows, 4 a batch
     for a, b in zip(serial, parallel):
         assert a["scene"] == b["scene"]
+        assert torch.equal(a["start"], b["start"])
         assert torch.equal(a["past"]["ogm"], b["past"]["ogm"])
         assert torch.equal(a["future"]["ogm"], b["future"]["ogm"])
 
@@ -142,8 +159,9 @@ def test_throughput_on_full_size_grids(make_store):
 
     def rate(shuffle: bool, cache_bytes: int = 1 << 30) -> tuple[int, float]:
         ds = WindowDataset(store, "test", WindowConfig.for_training(), cache_bytes=cache_bytes)
-        loader = DataLoader(ds, batch_size=16, shuffle=shuffle,
-                            generator=torch.Generator().manual_seed(0))
+        order = (RandomSampler(ds, generator=torch.Generator().manual_seed(0)) if shuffle
+                 else SequentialSampler(ds))
+        loader = DataLoader(ds, batch_size=None, sampler=BatchSampler(order, 16, False))
         t0 = time.perf_counter()
         n = sum(batch["past"]["ogm"].shape[0] for batch in loader)
         return n, n / (time.perf_counter() - t0)
