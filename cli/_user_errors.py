@@ -13,9 +13,10 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
     from ogmbench.figures import FigureError
     from ogmbench.forecaster import ForecasterError
     from ogmbench.leaderboard import LeaderboardError
+    from ogmbench.sources.base import SourceError
     from ogmbench.windows import WindowError
     return (StoreError, ForecasterError, ResultsFormatError, LeaderboardError, WindowError,
-            FigureError, FileNotFoundError, PermissionError)
+            FigureError, SourceError, FileNotFoundError, PermissionError)
 
 
 @contextlib.contextmanager

@@ -16,9 +16,12 @@ def _register() -> None:
     # Imported here, not at module top, so `ogmbench --help` stays fast and a broken optional
     # sub-command cannot take the whole CLI down with an import error.
     from cli.bench import bench
+    from cli.build_grids import build_grids, info
     from cli.selfcheck import selfcheck
 
     main.add_command(bench)
+    main.add_command(build_grids)
+    main.add_command(info)
     main.add_command(selfcheck)
     from cli.evaluate import evaluate; main.add_command(evaluate)  # noqa: E702
     from cli.models import models; main.add_command(models)  # noqa: E702

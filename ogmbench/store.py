@@ -233,3 +233,16 @@ class OgmStore:
         group.attrs.update({"split": split, "location": location, "frames": t, **attrs})
         group.attrs.update({"complete": True})  # last: only now does the scene count
         return Scene(name, group)
+
+
+def store_summary(store: OgmStore) -> dict:
+    """Scenes and frames per split, incomplete scene count and bytes on disk."""
+    splits: dict[str, dict[str, int]] = {}
+    for name in store.scene_names():
+        scene = store.scene(name)
+        row = splits.setdefault(scene.split, {"scenes": 0, "frames": 0})
+        row["scenes"] += 1
+        row["frames"] += scene.num_frames
+    incomplete = len(store.scene_names(complete_only=False)) - sum(r["scenes"] for r in splits.values())
+    size = sum(p.stat().st_size for p in Path(store.path).rglob("*") if p.is_file())
+    return {"splits": splits, "incomplete": incomplete, "bytes": size}

@@ -4,3 +4,22 @@ from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInf
 
 __all__ = ["CameraImage", "FrameError", "LidarSweep", "SceneInfo", "SceneReader", "Source",
            "SourceError", "hash_split"]
+
+DATASETS = ("nuscenes", "waymo", "pointclouds")
+
+
+def open_source(dataset: str, dataroot: str, **options) -> Source:
+    """The source adapter for ``dataset`` over ``dataroot`` (options as its constructor takes)."""
+    if dataset == "nuscenes":
+        from ogmbench.sources.nuscenes import NuScenesSource
+
+        return NuScenesSource(dataroot, **options)
+    if dataset == "waymo":
+        from ogmbench.sources.waymo import WaymoSource
+
+        return WaymoSource(dataroot, **options)
+    if dataset == "pointclouds":
+        from ogmbench.sources.pointclouds import PointCloudSource
+
+        return PointCloudSource(dataroot, **options)
+    raise SourceError(f"unknown dataset {dataset!r}; known: {', '.join(DATASETS)}")

@@ -1,0 +1,102 @@
+"""``ogmbench build-grids`` and ``ogmbench info``."""
+from __future__ import annotations
+
+import sys
+
+import click
+
+from cli._user_errors import user_errors
+
+EXIT_SCENES_FAILED = 3
+
+
+def _names(value: str) -> tuple[str, ...]:
+    value = value.strip()
+    return () if value.lower() in ("", "none") else tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+@click.command("build-grids")
+@click.option("--dataset", type=click.Choice(["nuscenes", "waymo", "pointclouds"]), required=True)
+@click.option("--dataroot", type=click.Path(file_okay=False), required=True,
+              help="nuScenes dataroot, folder of Waymo .tfrecord segments, or folder of scans.")
+@click.option("--version", default="v1.0-trainval", show_default=True,
+              help="nuScenes version folder (nuscenes only).")
+@click.option("--poses", "poses_csv", type=click.Path(dir_okay=False), default=None,
+              help="Poses CSV (pointclouds only; default: <dataroot>/poses.csv).")
+@click.option("--out", required=True, type=click.Path(), help="Store to create or resume (.zarr).")
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
+@click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (with --executor ray).")
+@click.option("--overwrite", is_flag=True, help="Delete the store and rebuild every scene.")
+@click.option("--strict", is_flag=True, help="Fail a scene on the first unreadable sweep or image.")
+@click.option("--scene", "scenes", multiple=True, help="Build only this scene (repeatable).")
+@click.option("--cameras", default="CAM_FRONT", show_default=True,
+              help="Comma-separated camera channels to keep, or 'none'.")
+@click.option("--map-layers", default="drivable_area,ped_crossing,stop_line", show_default=True,
+              help="Comma-separated map layers, or 'none'.")
+@click.option("--grid-size", default=128, show_default=True, type=click.IntRange(min=8))
+@click.option("--resolution", default=1 / 3, show_default=True, type=click.FloatRange(min=0, min_open=True),
+              help="Metres per cell.")
+@click.option("--fusion", type=click.Choice(["dempster_shafer", "log_odds", "single_scan"]),
+              default="dempster_shafer", show_default=True)
+@click.option("--decay", default=0.9, show_default=True, type=click.FloatRange(0, 1))
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def build_grids(dataset, dataroot, version, poses_csv, out, workers, executor, address, overwrite,
+                strict, scenes, cameras, map_layers, grid_size, resolution, fusion, decay, progress):
+    """Turn raw driving logs into a Zarr store of L-OGMs, camera frames and map rasters.
+
+    Exit status: 0 built (per-frame faults are skipped and counted), 1 a fatal error (bad
+    dataroot, store of other options), 2 bad arguments, 3 some scenes failed under --strict.
+    """
+    from ogmbench.build import BuildConfig, build_store
+    from ogmbench.fusion import FusionParams
+    from ogmbench.grid import GridSpec
+    from ogmbench.sources import open_source
+
+    if grid_size % 2:
+        raise click.BadParameter("must be even", param_hint="--grid-size")
+    options = {}
+    if dataset == "nuscenes":
+        options["version"] = version
+    elif dataset == "pointclouds" and poses_csv:
+        options["poses_csv"] = poses_csv
+    with user_errors():
+        source = open_source(dataset, dataroot, **options)
+        config = BuildConfig(grid=GridSpec(grid_size, grid_size, resolution),
+                             fusion=FusionParams(mode=fusion, decay=decay),
+                             cameras=_names(cameras), map_layers=_names(map_layers), strict=strict)
+        summary = build_store(source, out, config, workers=workers, executor=executor,
+                              address=address, overwrite=overwrite,
+                              scenes=list(scenes) or None, progress=progress)
+    click.echo(f"store: {summary.store}")
+    click.echo(f"scenes built: {len(summary.built)}, already complete: "
+               f"{len(summary.already_complete)}, failed: {len(summary.failed)}")
+    click.echo(f"frames: {summary.frames} in {summary.seconds:.1f} s "
+               f"({summary.frames_per_second:.1f} frames/s, --workers {workers})")
+    for reason, count in sorted(summary.skipped().items()):
+        click.echo(f"skipped: {count} x {reason}")
+    for reason, count in sorted(summary.dropped_points().items()):
+        if count:
+            click.echo(f"dropped points: {count} x {reason}")
+    for report in summary.failed:
+        click.echo(f"failed scene {report.name}: {report.error}", err=True)
+    if summary.failed:
+        sys.exit(EXIT_SCENES_FAILED)
+
+
+@click.command()
+@click.argument("store", type=click.Path())
+def info(store):
+    """Print a store's attributes, scenes per split, frames and size on disk."""
+    import json
+
+    from ogmbench.store import OgmStore, store_summary
+
+    with user_errors():
+        s = OgmStore.open(store)
+        summary = store_summary(s)
+    click.echo(json.dumps(s.attrs, indent=2))
+    for split, row in sorted(summary["splits"].items()):
+        click.echo(f"{split:<6} scenes {row['scenes']:>5}  frames {row['frames']:>8}")
+    click.echo(f"incomplete scenes (rebuilt on the next run): {summary['incomplete']}")
+    click.echo(f"size on disk: {summary['bytes'] / 2**20:.1f} MiB")

@@ -1,0 +1,240 @@
+"""nuScenes through nuscenes-devkit: scenes, LIDAR_TOP sweeps, cameras, map-expansion rasters.
+
+- Scenes come from ``NuScenes(version, dataroot).scene``; each scene's split from
+  ``nuscenes.utils.splits.create_splits_scenes()`` (train/val/test, and mini_train/mini_val as
+  train/val). Scenes no official split lists (simulated ones, a user's own) get
+  :func:`ogmbench.sources.base.hash_split`.
+- Sweeps: the scene's LIDAR_TOP ``sample_data`` chain (key frames and sweeps, ~20 Hz), walked by
+  ``next`` from the first sample's record. ``ego_from_sensor`` from its ``calibrated_sensor``,
+  ``global_from_ego`` from its ``ego_pose``; points read with ``LidarPointCloud.from_file``.
+- Cameras: each channel's chain walked the same way; JPEGs decoded with OpenCV.
+- Maps: ``NuScenesMap(dataroot, location)`` rasterized once per scene over the area the ego
+  covers (``get_map_mask`` at the grid resolution, north-aligned), then sampled per frame at the
+  grid's cell centres moved by ``global_from_ego`` (nearest cell). One devkit call per scene
+  instead of one per frame; the resampling shifts edges by at most half a cell.
+"""
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ogmbench.grid import GridSpec, transform_matrix
+from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
+                                   hash_split)
+
+NUSCENES_MAPS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
+                 "boston-seaport")
+_LIDAR = "LIDAR_TOP"
+
+
+@functools.lru_cache(maxsize=2)
+def load_nuscenes(dataroot: str, version: str):
+    """The devkit's ``NuScenes`` object, once per process (loading trainval takes a while)."""
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise SourceError(f"{dataroot}: dataroot is not a directory")
+    if not (root / version).is_dir():
+        found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
+        hint = f" (versions here: {', '.join(found)})" if found else " (no version folder with scene.json here)"
+        raise SourceError(f"{dataroot}: no nuScenes version {version!r}{hint}")
+    from nuscenes.nuscenes import NuScenes
+
+    try:
+        return NuScenes(version=version, dataroot=str(root), verbose=False)
+    except Exception as exc:  # the devkit raises bare AssertionError/KeyError/JSON errors
+        raise SourceError(f"{root / version}: not a readable nuScenes dataroot "
+                          f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+
+
+@functools.lru_cache(maxsize=1)
+def official_splits() -> dict[str, str]:
+    """scene name -> 'train' | 'val' | 'test' from the devkit's official split lists."""
+    from nuscenes.utils.splits import create_splits_scenes
+
+    table = {}
+    lists = create_splits_scenes()
+    for split, names in (("mini_train", "train"), ("mini_val", "val"), ("train", "train"),
+                         ("val", "val"), ("test", "test")):
+        for scene in lists.get(split, []):
+            table[scene] = names
+    return table
+
+
+def read_lidar_points(path: str) -> np.ndarray:
+    """Points of a ``.pcd.bin`` through the devkit, with the checks it does not make.
+
+    :return: <np.float32: 4, n> x, y, z, intensity in the sensor frame.
+    """
+    from nuscenes.utils.data_classes import LidarPointCloud
+
+    try:
+        size = os.path.getsize(path)
+    except OSError:
+        raise FrameError(f"{path}: lidar file is missing") from None
+    if size % (5 * 4):
+        raise FrameError(f"{path}: size {size} bytes is not a whole number of 5-float points "
+                         "(truncated or not a nuScenes .pcd.bin)")
+    try:
+        return LidarPointCloud.from_file(path).points
+    except Exception as exc:
+        raise FrameError(f"{path}: cannot read lidar points ({exc})") from None
+
+
+def read_rgb(path: str) -> np.ndarray:
+    """<np.uint8: h, w, 3> RGB of an image file, ``FrameError`` if missing or undecodable."""
+    import cv2
+
+    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    if image is None:
+        raise FrameError(f"{path}: image is missing or cannot be decoded")
+    return image[:, :, ::-1]
+
+
+@dataclass(frozen=True)
+class NuScenesSource:
+    """A nuScenes dataroot (real or simulated) of one version."""
+
+    dataroot: str
+    version: str = "v1.0-trainval"
+    name: str = field(default="nuscenes", init=False)
+
+    @property
+    def nusc(self):
+        return load_nuscenes(str(self.dataroot), self.version)
+
+    def scenes(self) -> list[SceneInfo]:
+        from ogmbench.store import validate_scene_name
+
+        nusc = self.nusc
+        splits = official_splits()
+        infos = []
+        for scene in nusc.scene:
+            try:
+                name = validate_scene_name(scene["name"])
+            except ValueError as exc:
+                raise SourceError(f"{self.dataroot}: scene {scene['token']}: {exc}") from None
+            location = nusc.get("log", scene["log_token"])["location"]
+            infos.append(SceneInfo(name=name, split=splits.get(name) or hash_split(name),
+                                   location=location, key=scene["token"]))
+        return infos
+
+    def open_scene(self, info: SceneInfo) -> "NuScenesSceneReader":
+        return NuScenesSceneReader(self, info)
+
+
+class NuScenesSceneReader:
+    """Sweeps, images and map of one nuScenes scene."""
+
+    def __init__(self, source: NuScenesSource, info: SceneInfo):
+        self.source = source
+        self.info = info
+        self.nusc = source.nusc
+        self.scene = self.nusc.get("scene", info.key)
+
+    def _chain(self, channel: str) -> list[dict]:
+        """The channel's sample_data records of this scene in time order ([] if absent)."""
+        sample = self.nusc.get("sample", self.scene["first_sample_token"])
+        token = sample["data"].get(channel)
+        if token is None:
+            return []
+        record = self.nusc.get("sample_data", token)
+        while record["prev"]:  # sweeps recorded before the first key frame of the scene
+            record = self.nusc.get("sample_data", record["prev"])
+        chain = [record]
+        while record["next"]:
+            record = self.nusc.get("sample_data", record["next"])
+            chain.append(record)
+        return chain
+
+    def sweeps(self) -> list[LidarSweep]:
+        nusc = self.nusc
+        out = []
+        for sd in self._chain(_LIDAR):
+            cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            pose = nusc.get("ego_pose", sd["ego_pose_token"])
+            path = os.path.join(nusc.dataroot, sd["filename"])
+            out.append(LidarSweep(
+                timestamp_us=int(sd["timestamp"]),
+                points=functools.partial(read_lidar_points, path),
+                ego_from_sensor=transform_matrix(cs["translation"], cs["rotation"]),
+                global_from_ego=transform_matrix(pose["translation"], pose["rotation"]),
+                path=path))
+        out.sort(key=lambda s: s.timestamp_us)
+        return out
+
+    def camera_images(self, channel: str) -> list[CameraImage]:
+        out = []
+        for sd in self._chain(channel):
+            path = os.path.join(self.nusc.dataroot, sd["filename"])
+            out.append(CameraImage(int(sd["timestamp"]), channel,
+                                   functools.partial(read_rgb, path), path))
+        out.sort(key=lambda c: c.timestamp_us)
+        return out
+
+    def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]):
+        location = self.info.location
+        if not layers:
+            return None
+        if location not in NUSCENES_MAPS:
+            raise SourceError(f"scene {self.info.name}: location {location!r} has no nuScenes map")
+        expansion = Path(self.nusc.dataroot) / "maps" / "expansion" / f"{location}.json"
+        if not expansion.is_file():
+            raise SourceError(f"{expansion}: map expansion file is missing (build without maps "
+                              "with --map-layers none)")
+        nusc_map = load_map(str(self.nusc.dataroot), location)
+        positions = np.array([s.global_from_ego[:2, 3] for s in self.sweeps()])
+        return GlobalRaster.from_nuscenes_map(nusc_map, positions, grid, layers)
+
+
+@functools.lru_cache(maxsize=4)
+def load_map(dataroot: str, location: str):
+    from nuscenes.map_expansion.map_api import NuScenesMap
+
+    return NuScenesMap(dataroot=dataroot, map_name=location)
+
+
+class GlobalRaster:
+    """Map layers rasterized once in the global frame, sampled per frame in the ego grid."""
+
+    def __init__(self, layers: np.ndarray, x_min: float, y_min: float, grid: GridSpec):
+        """:param layers: <np.uint8: n_layers, rows, cols>, row i covering global
+        y in [y_min + i res, y_min + (i + 1) res) and col j likewise in x."""
+        self.layers = layers
+        self.x_min = x_min
+        self.y_min = y_min
+        self.grid = grid
+        xs, ys = grid.cell_centres()
+        self._cells_ego = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+
+    @classmethod
+    def from_nuscenes_map(cls, nusc_map, positions_xy: np.ndarray, grid: GridSpec,
+                          layers: tuple[str, ...]) -> "GlobalRaster":
+        """Rasterize ``layers`` over the ego positions' bounding box plus the grid's half diagonal."""
+        margin = np.hypot(grid.extent[1], grid.extent[3]) + 4 * grid.resolution
+        lo = positions_xy.min(axis=0) - margin
+        hi = positions_xy.max(axis=0) + margin
+        res = grid.resolution
+        cols = int(np.ceil((hi[0] - lo[0]) / res))
+        rows = int(np.ceil((hi[1] - lo[1]) / res))
+        width, height = cols * res, rows * res
+        centre = (lo[0] + width / 2, lo[1] + height / 2)
+        mask = nusc_map.get_map_mask((centre[0], centre[1], height, width), 0.0,
+                                     list(layers), canvas_size=(rows, cols))
+        return cls(np.ascontiguousarray(mask.astype(np.uint8)), float(lo[0]), float(lo[1]), grid)
+
+    def __call__(self, global_from_ego: np.ndarray) -> np.ndarray:
+        """<np.uint8: n_layers, H, W> of the layers around one ego pose (0 outside the raster)."""
+        m = global_from_ego
+        gx = m[0, 0] * self._cells_ego[0] + m[0, 1] * self._cells_ego[1] + m[0, 3]
+        gy = m[1, 0] * self._cells_ego[0] + m[1, 1] * self._cells_ego[1] + m[1, 3]
+        col = np.floor((gx - self.x_min) / self.grid.resolution).astype(np.int64)
+        row = np.floor((gy - self.y_min) / self.grid.resolution).astype(np.int64)
+        n, rows, cols = self.layers.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        out = np.zeros((n, row.size), dtype=np.uint8)
+        out[:, inside] = self.layers[:, row[inside], col[inside]]
+        return out.reshape(n, *self.grid.shape)
