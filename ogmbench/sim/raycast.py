@@ -1,0 +1,214 @@
+"""Numba ray casting against a ground plane (z = 0) and upright oriented boxes.
+
+Culling: boxes are binned by the azimuth interval their footprint subtends from the sensor, each
+bin's list sorted by the footprint's nearest horizontal distance; a ray walks only its own bin and
+stops as soon as the next box cannot be nearer than the hit it already has. One set of bins
+serves every ray of a sweep or image from the same origin.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+N_BINS = 720  # 0.5 degree azimuth bins
+
+
+@nb.njit(cache=True)
+def build_bins(ox, oy, centre, half, cos_y, sin_y, max_range, n_bins):
+    """Azimuth bins of boxes seen from (ox, oy).
+
+    :param centre: <np.float64: m, 3>; ``half``: <np.float64: m, 3> half (length, width, height);
+        ``cos_y``, ``sin_y``: <np.float64: m> of each box's yaw.
+    :return: (start <np.int64: n_bins + 1>, items <np.int64: k>, dmin <np.float64: m>): the boxes of
+        bin b are ``items[start[b]:start[b+1]]``, nearest first; ``dmin`` is each box's nearest
+        horizontal distance from the origin (inf when beyond ``max_range``).
+    """
+    m = centre.shape[0]
+    lo = np.zeros(m, np.int64)
+    hi = np.zeros(m, np.int64)
+    dmin = np.full(m, np.inf)
+    two_pi = 2.0 * math.pi
+    bw = two_pi / n_bins
+    for i in range(m):
+        dx = ox - centre[i, 0]
+        dy = oy - centre[i, 1]
+        lx = cos_y[i] * dx + sin_y[i] * dy
+        ly = -sin_y[i] * dx + cos_y[i] * dy
+        ex = max(abs(lx) - half[i, 0], 0.0)
+        ey = max(abs(ly) - half[i, 1], 0.0)
+        d = math.sqrt(ex * ex + ey * ey)
+        if d > max_range:
+            continue
+        dmin[i] = d
+        if d == 0.0:  # origin above/inside the footprint: every azimuth
+            lo[i] = 0
+            hi[i] = n_bins - 1
+            continue
+        a0 = math.atan2(centre[i, 1] - oy, centre[i, 0] - ox)
+        amin = 0.0
+        amax = 0.0
+        for cx in (-1.0, 1.0):
+            for cy in (-1.0, 1.0):
+                px = centre[i, 0] + cos_y[i] * cx * half[i, 0] - sin_y[i] * cy * half[i, 1]
+                py = centre[i, 1] + sin_y[i] * cx * half[i, 0] + cos_y[i] * cy * half[i, 1]
+                da = math.atan2(py - oy, px - ox) - a0
+                da = (da + math.pi) % two_pi - math.pi
+                amin = min(amin, da)
+                amax = max(amax, da)
+        b0 = int(math.floor((a0 + amin + math.pi) / bw))
+        b1 = int(math.floor((a0 + amax + math.pi) / bw))
+        lo[i] = b0
+        hi[i] = b1
+    order = np.argsort(dmin)
+    count = np.zeros(n_bins + 1, np.int64)
+    for i in order:
+        if not np.isfinite(dmin[i]):
+            break
+        for b in range(lo[i], hi[i] + 1):
+            count[(b % n_bins) + 1] += 1
+    start = np.cumsum(count)
+    items = np.empty(start[-1], np.int64)
+    fill = start[:-1].copy()
+    for i in order:
+        if not np.isfinite(dmin[i]):
+            break
+        for b in range(lo[i], hi[i] + 1):
+            bb = b % n_bins
+            items[fill[bb]] = i
+            fill[bb] += 1
+    return start, items, dmin
+
+
+@nb.njit(cache=True)
+def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bins,
+              ground, g_x0, g_y0, g_res, max_range, exclude):
+    """First hit of each ray from ``origin`` (world frame).
+
+    :param origin: <np.float64: 3>. :param dirs: <np.float64: n, 3> unit directions.
+    :param ground: <np.uint8: H, W> ground codes; cell (r, c) covers x in g_x0 + c*g_res.., y in
+        g_y0 + r*g_res..; outside it the ground is code 0 (terrain).
+    :param exclude: a box index rays ignore (e.g. the ego body for a camera inside it), or -1.
+    :return: (t <np.float64: n> hit distance, inf for none; hit <np.int64: n> box index, -1 ground,
+        -2 nothing; normal <np.float64: n, 3> world unit normal at the hit; code <np.uint8: n>
+        ground code of ground hits).
+    """
+    n = dirs.shape[0]
+    t_out = np.full(n, np.inf)
+    hit = np.full(n, -2, np.int64)
+    normal = np.zeros((n, 3))
+    code = np.zeros(n, np.uint8)
+    two_pi = 2.0 * math.pi
+    bw = two_pi / n_bins
+    H, W = ground.shape
+    for r in range(n):
+        dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        best = max_range
+        best_i = -2
+        nx = 0.0
+        ny = 0.0
+        nz = 0.0
+        if dz < -1e-9:
+            tg = -origin[2] / dz
+            if tg < best:
+                best = tg
+                best_i = -1
+                nz = 1.0
+        hxy = math.sqrt(dx * dx + dy * dy)
+        b = int(math.floor((math.atan2(dy, dx) + math.pi) / bw)) % n_bins
+        for k in range(start[b], start[b + 1]):
+            i = items[k]
+            if dmin[i] > best * hxy + 1e-9:
+                break  # every later box in this bin is farther than the hit we have
+            if i == exclude:
+                continue
+            c, s = cos_y[i], sin_y[i]
+            px = origin[0] - centre[i, 0]
+            py = origin[1] - centre[i, 1]
+            pz = origin[2] - centre[i, 2]
+            lpx = c * px + s * py
+            lpy = -s * px + c * py
+            ldx = c * dx + s * dy
+            ldy = -s * dx + c * dy
+            tn = -np.inf
+            tf = np.inf
+            ax = -1
+            sg = 0.0
+            # slab test, remembering which face the ray enters through
+            for a in range(3):
+                if a == 0:
+                    p, d, h = lpx, ldx, half[i, 0]
+                elif a == 1:
+                    p, d, h = lpy, ldy, half[i, 1]
+                else:
+                    p, d, h = pz, dz, half[i, 2]
+                if abs(d) < 1e-12:
+                    if p < -h or p > h:
+                        tn = np.inf
+                        break
+                    continue
+                t1 = (-h - p) / d
+                t2 = (h - p) / d
+                if t1 > t2:
+                    t1, t2 = t2, t1
+                if t1 > tn:
+                    tn = t1
+                    ax = a
+                    sg = -1.0 if d > 0 else 1.0
+                if t2 < tf:
+                    tf = t2
+            if tn <= tf and tn > 1e-6 and tn < best:
+                best = tn
+                best_i = i
+                if ax == 0:
+                    nx, ny, nz = sg * c, sg * s, 0.0
+                elif ax == 1:
+                    nx, ny, nz = -sg * s, sg * c, 0.0
+                else:
+                    nx, ny, nz = 0.0, 0.0, sg
+        if best_i == -2:
+            continue
+        t_out[r] = best
+        hit[r] = best_i
+        normal[r, 0] = nx
+        normal[r, 1] = ny
+        normal[r, 2] = nz
+        if best_i == -1:
+            gx = origin[0] + best * dx
+            gy = origin[1] + best * dy
+            ci = int(math.floor((gx - g_x0) / g_res))
+            ri = int(math.floor((gy - g_y0) / g_res))
+            if 0 <= ri < H and 0 <= ci < W:
+                code[r] = ground[ri, ci]
+    return t_out, hit, normal, code
+
+
+class BoxScene:
+    """The boxes of one instant (statics + agents present) in the arrays the kernels want.
+
+    :param centre: <np.float64: m, 3>. :param size: <np.float64: m, 3> (length, width, height).
+    :param yaw: <np.float64: m>. :param label: <np.int64: m> lidarseg class.
+    :param rgb: <np.uint8: m, 3>. :param instance: <np.int64: m> agent index, -1 for statics.
+    """
+
+    def __init__(self, centre, size, yaw, label, rgb, instance):
+        self.centre = np.ascontiguousarray(centre, dtype=np.float64)
+        self.size = np.asarray(size, dtype=np.float64)
+        self.half = np.ascontiguousarray(self.size / 2)
+        self.yaw = np.asarray(yaw, dtype=np.float64)
+        self.cos = np.cos(self.yaw)
+        self.sin = np.sin(self.yaw)
+        self.label = np.asarray(label, dtype=np.int64)
+        self.rgb = np.asarray(rgb, dtype=np.uint8)
+        self.instance = np.asarray(instance, dtype=np.int64)
+
+    def cast(self, origin, dirs, world, max_range: float, exclude: int = -1):
+        """Cast ``dirs`` (<n, 3> world unit vectors) from ``origin``; see :func:`cast_rays`."""
+        origin = np.asarray(origin, dtype=np.float64)
+        start, items, dmin = build_bins(origin[0], origin[1], self.centre, self.half, self.cos, self.sin,
+                                        max_range, N_BINS)
+        return cast_rays(origin, np.ascontiguousarray(dirs, dtype=np.float64), self.centre, self.half,
+                         self.cos, self.sin, start, items, dmin, N_BINS, world.ground,
+                         world.ground_origin[0], world.ground_origin[1], world.ground_res,
+                         max_range, exclude)

@@ -1,0 +1,274 @@
+"""Sensor models on top of the ray caster: a spinning lidar (HDL-32E for nuScenes LIDAR_TOP,
+a 64-beam TOP laser for Waymo range images) and pinhole cameras rendering shaded colour images.
+
+Frames: ``ego_from_sensor`` and ``global_from_ego`` are 4x4 matrices (ogmbench.grid naming);
+"world" here is the scene's local frame. Lidar sweeps are instantaneous (no motion during the
+50 ms spin) and every ray gets one return.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ogmbench.grid import transform_matrix
+from ogmbench.sim import labels as L
+from ogmbench.sim.raycast import BoxScene
+
+
+def yaw_quaternion(yaw: float) -> list[float]:
+    """[w, x, y, z] of a rotation by ``yaw`` about z."""
+    return [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """A spinning lidar.
+
+    :param elevations_deg: beam elevations, index = ring (nuScenes: ring 0 is the lowest beam).
+    :param azimuth_steps: firings per revolution.
+    :param translation, rotation: ``ego_from_sensor`` as a calibrated_sensor record ([w,x,y,z]).
+    """
+
+    name: str
+    elevations_deg: tuple[float, ...]
+    azimuth_steps: int
+    translation: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]
+    max_range: float = 80.0
+    min_range: float = 1.0
+    range_noise: float = 0.02     # m, Gaussian
+    dropout: float = 0.02         # random missing returns
+
+    @property
+    def ego_from_sensor(self) -> np.ndarray:
+        return transform_matrix(self.translation, self.rotation)
+
+
+# Velodyne HDL-32E as nuScenes mounts it: 32 beams -30.67..+10.67 deg, ~1.84 m up, yawed -90 deg
+# (sensor y points forward). 1084 firings per turn at 20 Hz.
+HDL32E = LidarSpec("LIDAR_TOP", tuple(float(e) for e in np.linspace(-30.67, 10.67, 32)), 1084,
+                   (0.943713, 0.0, 1.84023), tuple(yaw_quaternion(-math.pi / 2)))
+
+# Waymo TOP laser: 64 rows, row 0 the highest beam; inclinations about +2.4..-17.6 deg.
+WAYMO_TOP_INCLINATIONS_DEG = tuple(float(e) for e in np.linspace(2.4, -17.6, 64))
+WAYMO_TOP = LidarSpec("TOP", WAYMO_TOP_INCLINATIONS_DEG, 2650, (1.43, 0.0, 2.184),
+                      tuple(yaw_quaternion(0.0)), max_range=75.0, min_range=1.0)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A pinhole camera. nuScenes camera frame: x right, y down, z forward.
+
+    :param yaw_deg: heading of the optical axis in the ego frame (0 = forward, + = left).
+    """
+
+    channel: str
+    width: int
+    height: int
+    focal: float
+    yaw_deg: float
+    translation: tuple[float, float, float]
+
+    @property
+    def intrinsic(self) -> np.ndarray:
+        """<np.float64: 3, 3>."""
+        return np.array([[self.focal, 0, self.width / 2], [0, self.focal, self.height / 2], [0, 0, 1.0]])
+
+    @property
+    def rotation(self) -> list[float]:
+        """[w, x, y, z] of ``ego_from_camera``: camera z along the heading, x to its right, y down."""
+        yaw = math.radians(self.yaw_deg)
+        fwd = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+        right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
+        down = np.array([0.0, 0.0, -1.0])
+        m = np.stack([right, down, fwd], axis=1)
+        return _quat_from_matrix(m)
+
+    @property
+    def ego_from_sensor(self) -> np.ndarray:
+        return transform_matrix(self.translation, self.rotation)
+
+    def pixel_rays(self) -> np.ndarray:
+        """<np.float64: H*W, 3> unit rays in the camera frame through pixel centres, row-major."""
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        d = np.stack([(u - self.width / 2) / self.focal, (v - self.height / 2) / self.focal,
+                      np.ones_like(u)], axis=-1).reshape(-1, 3)
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _quat_from_matrix(m: np.ndarray) -> list[float]:
+    w = math.sqrt(max(0.0, 1 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1 + m[0, 0] - m[1, 1] - m[2, 2])) / 2, m[2, 1] - m[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] + m[1, 1] - m[2, 2])) / 2, m[0, 2] - m[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1 - m[0, 0] - m[1, 1] + m[2, 2])) / 2, m[1, 0] - m[0, 1])
+    return [w, x, y, z]
+
+
+def nuscenes_cameras(width: int, height: int, all_cameras: bool) -> list[CameraSpec]:
+    """CAM_FRONT (and with ``all_cameras`` the other five) at nuScenes-like poses.
+
+    Focal lengths are nuScenes' 1266 px (CAM_BACK 800 px) at 1600 px width, scaled to ``width``.
+    """
+    f = 1266.4 * width / 1600
+    cams = [CameraSpec("CAM_FRONT", width, height, f, 0.0, (1.70, 0.016, 1.51))]
+    if all_cameras:
+        cams += [CameraSpec("CAM_FRONT_LEFT", width, height, f, 55.0, (1.52, 0.49, 1.51)),
+                 CameraSpec("CAM_FRONT_RIGHT", width, height, f, -55.0, (1.55, -0.49, 1.50)),
+                 CameraSpec("CAM_BACK_LEFT", width, height, f, 110.0, (1.04, 0.48, 1.56)),
+                 CameraSpec("CAM_BACK_RIGHT", width, height, f, -110.0, (1.05, -0.48, 1.56)),
+                 CameraSpec("CAM_BACK", width, height, 800.0 * width / 1600, 180.0, (0.05, -0.0, 1.57))]
+    return cams
+
+
+@dataclass
+class LidarReturn:
+    """One sweep. :param points: <np.float32: n, 5> (x, y, z, intensity, ring) in the sensor
+    frame. :param label: <np.uint8: n> lidarseg class. :param instance: <np.int64: n> agent
+    index, -1 for statics and ground. :param row, col: <np.int64: n> beam and firing indices."""
+
+    points: np.ndarray
+    label: np.ndarray
+    instance: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+
+
+def _reflectivity(boxes: BoxScene, hit: np.ndarray, code: np.ndarray) -> np.ndarray:
+    refl = np.full(hit.shape, 0.3)
+    g = hit == -1
+    refl[g] = np.asarray(L.GROUND_REFLECTIVITY)[code[g]]
+    b = hit >= 0
+    lab = boxes.label[hit[b]]
+    refl[b] = np.where(lab == L.VEGETATION, 0.35, np.where(lab == L.MANMADE, 0.3, 0.45))
+    return refl
+
+
+def scan(spec: LidarSpec, dirs_sensor: np.ndarray, global_from_sensor: np.ndarray, boxes: BoxScene,
+         world, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cast a lidar pattern and apply the sensor's noise model.
+
+    :param dirs_sensor: <np.float64: n, 3> unit beam directions in the sensor frame.
+    :return: (range <np.float64: n> with 0 where no return, intensity <np.float64: n> in [0, 1],
+        label <np.uint8: n>, instance <np.int64: n>, valid <bool: n>).
+    """
+    r = global_from_sensor[:3, :3]
+    dirs = dirs_sensor @ r.T
+    t, hit, normal, code = boxes.cast(global_from_sensor[:3, 3], dirs, world, spec.max_range)
+    n = len(t)
+    cos_inc = np.abs(np.sum(dirs * normal, axis=1))
+    valid = (hit != -2) & (t > spec.min_range)
+    # dropout: random, plus grazing returns that come back too weak
+    valid &= rng.random(n) >= spec.dropout
+    valid &= ~((cos_inc < 0.08) & (rng.random(n) < 0.7))
+    rng_noisy = np.where(valid, t + rng.normal(0.0, spec.range_noise, n), 0.0)
+    valid &= rng_noisy < spec.max_range
+    refl = _reflectivity(boxes, hit, code)
+    intensity = np.clip(refl * (0.3 + 0.7 * cos_inc) * (1.0 - 0.5 * t / spec.max_range), 0, 1)
+    label = np.zeros(n, np.uint8)
+    g = hit == -1
+    label[g] = np.asarray(L.GROUND_LIDARSEG, np.uint8)[code[g]]
+    b = hit >= 0
+    label[b] = boxes.label[hit[b]].astype(np.uint8)
+    instance = np.full(n, -1, np.int64)
+    instance[b] = boxes.instance[hit[b]]
+    return np.where(valid, rng_noisy, 0.0), intensity, label, instance, valid
+
+
+def hdl32e_directions(spec: LidarSpec, phase: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Beam directions of one sweep in the sensor frame.
+
+    :return: (dirs <np.float64: n, 3>, ring <np.int64: n>, col <np.int64: n>), firing-major.
+    """
+    el = np.radians(np.asarray(spec.elevations_deg))
+    az = phase + np.arange(spec.azimuth_steps) * (2 * math.pi / spec.azimuth_steps)
+    A, E = np.meshgrid(az, el, indexing="ij")        # <steps, beams>
+    dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
+    ring = np.tile(np.arange(len(el)), spec.azimuth_steps)
+    col = np.repeat(np.arange(spec.azimuth_steps), len(el))
+    return dirs, ring, col
+
+
+def nuscenes_sweep(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
+                   rng: np.random.Generator) -> LidarReturn:
+    """One LIDAR_TOP sweep as nuScenes stores it (points in the sensor frame)."""
+    dirs, ring, col = hdl32e_directions(spec, float(rng.uniform(0, 2 * math.pi / spec.azimuth_steps)))
+    rng_m, inten, label, inst, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, boxes,
+                                            world, rng)
+    p = dirs[valid] * rng_m[valid, None]
+    pts = np.empty((p.shape[0], 5), np.float32)
+    pts[:, :3] = p
+    pts[:, 3] = np.round(inten[valid] * 255.0)  # nuScenes intensities are 0..255
+    pts[:, 4] = ring[valid]
+    return LidarReturn(pts, label[valid], inst[valid], ring[valid], col[valid])
+
+
+def waymo_top_directions(spec: LidarSpec) -> np.ndarray:
+    """<np.float64: H*W, 3> sensor-frame directions of every range-image pixel, row-major.
+
+    Column j's azimuth is ((W - j - 0.5) / W * 2 - 1) * pi minus the extrinsic's yaw, as Waymo's
+    range-image convention (formats.md).
+    """
+    H, W = len(spec.elevations_deg), spec.azimuth_steps
+    yaw = math.atan2(spec.ego_from_sensor[1, 0], spec.ego_from_sensor[0, 0])
+    az = ((W - np.arange(W) - 0.5) / W * 2 - 1) * math.pi - yaw
+    incl = np.radians(np.asarray(spec.elevations_deg))
+    E, A = np.meshgrid(incl, az, indexing="ij")
+    return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
+
+
+def waymo_range_image(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
+                      rng: np.random.Generator):
+    """TOP range image.
+
+    :return: (image <np.float32: H, W, 4> (range, intensity, elongation, no-label-zone) with range
+        -1 where there is no return, label <np.uint8: H, W>, instance <np.int64: H, W>).
+    """
+    H, W = len(spec.elevations_deg), spec.azimuth_steps
+    dirs = waymo_top_directions(spec)
+    rng_m, inten, label, inst, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, boxes,
+                                            world, rng)
+    img = np.zeros((H * W, 4), np.float32)
+    img[:, 0] = np.where(valid, rng_m, -1.0)
+    img[:, 1] = np.where(valid, inten, 0.0)
+    img[:, 3] = -1.0
+    label = np.where(valid, label, 0)
+    inst = np.where(valid, inst, -1)
+    return img.reshape(H, W, 4), label.reshape(H, W).astype(np.uint8), inst.reshape(H, W)
+
+
+SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
+SKY_HORIZON = np.array([185.0, 205.0, 230.0])
+SKY_ZENITH = np.array([80.0, 130.0, 205.0])
+
+
+def shade(base_rgb: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Lambert shading with ambient light: base * (0.45 + 0.55 * max(0, n . sun)).
+
+    :param base_rgb: <float: n, 3>. :param normal: <float: n, 3>. :return: <np.float64: n, 3>.
+    """
+    lam = np.maximum(normal @ SUN, 0.0)
+    return base_rgb * (0.45 + 0.55 * lam)[:, None]
+
+
+def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world, exclude: int = -1,
+           max_range: float = 150.0):
+    """Render one image by casting a ray per pixel.
+
+    :return: (rgb <np.uint8: H, W, 3>, hit <np.int64: H, W> box index / -1 ground / -2 sky,
+        depth <np.float64: H, W> ray length, world_dirs <np.float64: H*W, 3>).
+    """
+    g_from_c = global_from_ego @ cam.ego_from_sensor
+    dirs = cam.pixel_rays() @ g_from_c[:3, :3].T
+    t, hit, normal, code = boxes.cast(g_from_c[:3, 3], dirs, world, max_range, exclude)
+    col = np.empty((len(t), 3))
+    b = hit >= 0
+    col[b] = shade(boxes.rgb[hit[b]].astype(np.float64), normal[b])
+    g = hit == -1
+    col[g] = shade(np.asarray(L.GROUND_RGB, np.float64)[code[g]], normal[g])
+    sky = hit == -2
+    elev = np.clip(dirs[sky, 2], 0.0, 1.0)[:, None] ** 0.5
+    col[sky] = SKY_HORIZON * (1 - elev) + SKY_ZENITH * elev
+    rgb = np.clip(np.round(col), 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
+    return rgb, hit.reshape(cam.height, cam.width), t.reshape(cam.height, cam.width), dirs
