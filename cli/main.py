@@ -28,6 +28,7 @@ def _register() -> None:
     from cli.leaderboard import leaderboard; main.add_command(leaderboard)  # noqa: E702
     from cli.plot import plot; main.add_command(plot)  # noqa: E702
     from cli.visualize import visualize; main.add_command(visualize)  # noqa: E702
+    from cli.simulate import simulate; main.add_command(simulate)  # noqa: E702
 
 
 _register()

@@ -1,0 +1,40 @@
+"""``ogmbench simulate``: write a simulated driving dataset in nuScenes or Waymo format."""
+from __future__ import annotations
+
+import click
+
+
+@click.command("simulate")
+@click.option("--out", required=True, type=click.Path(), help="Output directory (nuScenes dataroot or folder of Waymo segments).")
+@click.option("--format", "fmt", type=click.Choice(["nuscenes", "waymo"]), default="nuscenes", show_default=True)
+@click.option("--scenes", default=8, show_default=True, type=int, help="Number of scenes.")
+@click.option("--seconds", default=20.0, show_default=True, type=float, help="Length of each scene.")
+@click.option("--seed", default=0, show_default=True, type=int, help="Master seed; same seed, same bytes.")
+@click.option("--workers", default=0, show_default=True, type=int, help="Processes (0 = one per CPU).")
+@click.option("--overwrite", is_flag=True, help="Replace what a previous run wrote in --out.")
+@click.option("--all-cameras", is_flag=True, help="nuScenes: render all six cameras, not only CAM_FRONT.")
+@click.option("--camera-size", default="800x450", show_default=True, help="Image size WIDTHxHEIGHT.")
+@click.option("--version", default="v1.0-mini", show_default=True, help="nuScenes version folder.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, camera_size, version, progress):
+    """Simulate driving scenes (procedural world, IDM traffic, ray-cast lidar and cameras) and
+    write them in the real nuScenes or Waymo Open Dataset format.
+
+    Exit status: 0 written, 2 bad arguments or an unusable --out.
+    """
+    from ogmbench.sim.run import SimConfig, SimulationError, simulate as run
+
+    try:
+        w, h = (int(v) for v in camera_size.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT, got {camera_size!r}", param_hint="--camera-size") from None
+    cfg = SimConfig(out=out, format=fmt, scenes=scenes, seconds=seconds, seed=seed, workers=workers,
+                    overwrite=overwrite, all_cameras=all_cameras, camera_width=w, camera_height=h,
+                    version=version)
+    try:
+        cfg.validate()
+        summary = run(cfg, progress=progress)
+    except SimulationError as exc:
+        raise click.UsageError(str(exc).splitlines()[0]) from None
+    layouts = ", ".join(sorted({s["layout"] for s in summary["scenes"]}))
+    click.echo(f"wrote {len(summary['scenes'])} {fmt} scenes to {out} (layouts: {layouts})")
