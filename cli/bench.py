@@ -16,11 +16,13 @@ def bench() -> None:
               help="Grid pairs in the batched image-similarity timing.")
 @click.option("--reference-pairs", default=3, show_default=True, type=click.IntRange(min=1),
               help="Pairs timed with the pure-Python reference image similarity.")
+@click.option("--cold/--no-cold", default=True, show_default=True,
+              help="Also measure numba compile time in a fresh process with an empty cache.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
-def kernels(pairs: int, reference_pairs: int, as_json: bool) -> None:
+def kernels(pairs: int, reference_pairs: int, cold: bool, as_json: bool) -> None:
     """Image similarity, ground segmentation, ray casting and fusion timings."""
     from ogmbench.bench import format_report, machine_summary
-    from ogmbench.bench.kernels import bench_occupancy
+    from ogmbench.bench.kernels import bench_occupancy, cold_compile_s
     from ogmbench.bench.metrics_bench import bench_image_similarity
 
     results = {
@@ -28,6 +30,8 @@ def kernels(pairs: int, reference_pairs: int, as_json: bool) -> None:
         "image_similarity": bench_image_similarity(n_batch=pairs, n_reference=reference_pairs),
         "occupancy": bench_occupancy(),
     }
+    if cold:
+        results["occupancy"]["compile_cold_s"] = cold_compile_s()
     if as_json:
         click.echo(json.dumps(results, indent=2, default=float))
     else:

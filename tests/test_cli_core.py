@@ -37,7 +37,7 @@ def test_selfcheck_passes():
 
 def test_bench_kernels_json_reports_measured_figures():
     out = CliRunner().invoke(main, ["bench", "kernels", "--pairs", "200", "--reference-pairs", "1",
-                                    "--json"])
+                                    "--json", "--no-cold"])
     assert out.exit_code == 0, out.output
     results = json.loads(out.output)
     occ = results["occupancy"]

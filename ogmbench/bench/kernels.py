@@ -108,3 +108,37 @@ def bench_occupancy(n_points: int = 35_000, loops: int = 30, seed: int = 0) -> d
         lambda: sweep_measurement(sweep.points, sweep.ego_from_sensor, grid), loops)
     out["sweep_pipeline_plus_fusion_ms"] = out["sweep_pipeline_ms"] + out["fusion_ms"]
     return out
+
+
+def first_calls() -> dict:
+    """Seconds of the first call of each kernel group in this process (compile or cache load)."""
+    sweep = synthetic_sweep(n_points=2_000, seed=0)
+    grid = GridSpec()
+    params = GroundParams(origin_height=1.84)
+    out = {"ground": first_call_s(lambda: segment_ground(sweep.points, params))}
+    is_ground = segment_ground(sweep.points, params)
+    pts = apply_transform(sweep.ego_from_sensor, sweep.points[:3].astype(np.float64))
+    out["ray_cast"] = first_call_s(lambda: ray_cast_sweep(pts, is_ground, (0.94, 0.0), grid))
+    state = ray_cast_sweep(pts, is_ground, (0.94, 0.0), grid)
+    fusion = OccupancyFilter(grid)
+    out["fusion"] = first_call_s(lambda: (fusion.update(state, np.eye(4)),
+                                          fusion.update(state, transform_matrix((0.3, 0, 0))),
+                                          fusion.probability()))
+    return out
+
+
+def cold_compile_s() -> dict:
+    """Numba compile time of the occupancy kernels, measured in a fresh process whose numba
+    cache directory is empty (what a first run after install pays once; later runs load it)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        code = "import json; from ogmbench.bench.kernels import first_calls; print(json.dumps(first_calls()))"
+        result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                                text=True, check=True)
+    return json.loads(result.stdout.strip().splitlines()[-1])
