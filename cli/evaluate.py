@@ -33,6 +33,10 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
     from ogmbench.evaluate import EvalConfig, evaluate_model, read_results
 
+    if device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise click.UsageError(f"--device {device}: this torch has no CUDA device")
     config = EvalConfig(split=split, samples=samples, batch_size=batch_size,
                         max_windows=max_windows, stride=stride, seed=seed, device=device,
                         label=label)
