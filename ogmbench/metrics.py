@@ -46,7 +46,9 @@ CLASS_NAMES = ("occupied", "occluded", "free")
 #: Accepted values of ``empty_class_rule``.
 EMPTY_CLASS_RULES = ("reference", "zero_if_both_empty")
 
-_RULE_CODES = {"reference": 0, "zero_if_both_empty": 1}
+_RULE_REFERENCE = 0
+_RULE_ZERO_IF_BOTH_EMPTY = 1
+_RULE_CODES = {"reference": _RULE_REFERENCE, "zero_if_both_empty": _RULE_ZERO_IF_BOTH_EMPTY}
 _N_LANES = 4  # occupied, occluded, free, padding (keeps a cell a power-of-two bytes wide)
 
 
@@ -150,8 +152,9 @@ def _cross_sums(dist_a, dist_b, sum_a_over_b, sum_b_over_a):
 
     :param dist_a: <np.uint8 or np.uint16: W, H*4> transposed lane transforms of grid a.
     :param dist_b: like ``dist_a``, grid b.
-    :param sum_a_over_b: <np.uint32: H*4> output.
-    :param sum_b_over_a: <np.uint32: H*4> output.
+    :param sum_a_over_b: <np.uint16 or np.uint32: H*4> output (see ``_lane_types`` on why it
+        cannot overflow).
+    :param sum_b_over_a: like ``sum_a_over_b``.
     """
     n, m = dist_a.shape
     for k in range(m):
@@ -171,18 +174,22 @@ def _cross_sums(dist_a, dist_b, sum_a_over_b, sum_b_over_a):
 def _direction_score(cell_sum, n_from, n_to, far, rule):
     """d(m_from, m_to, c) from the summed distances and the class counts of both grids."""
     if n_from == 0 or n_to == 0:
-        if rule == 1 and n_from == 0 and n_to == 0:
+        if rule == _RULE_ZERO_IF_BOTH_EMPTY and n_from == 0 and n_to == 0:
             return 0.0
         return far
     return cell_sum / n_from
 
 
 @njit(cache=True)
-def _pair_parts(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts):
+def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts):
     """Per-class IS parts of one pair, ``out_parts[c] = d(m1, m2, c) + d(m2, m1, c)``.
 
-    :param p1: <number: H, W> first grid; ``p2`` likewise (dtypes may differ).
-    :param thr1: (occupied_from, free_below) in p1's dtype; ``thr2`` for p2.
+    After the sweeps, lane c of ``dist1_t`` equals, for a class c present in grid 1,
+    ``scipy.ndimage.distance_transform_cdt(class_c_mask_1 == 0, metric="taxicab").T`` (and the
+    lane maximum everywhere when grid 1 lacks c); likewise grid 2.
+
+    :param p1: <number: H, W> first grid; ``p2`` likewise, same dtype.
+    :param thresholds: (occupied_from, free_below) in that dtype, see ``_threshold_in_dtype``.
     :param cell_codes: <np.uint32 or np.uint64: 3> packed seeds of occupied, occluded, free.
     :param work: scratch from ``_new_work``.
     :param out_parts: <np.float64: 3> output.
@@ -191,9 +198,10 @@ def _pair_parts(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts):
     seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21 = work
     n_rows, n_cols = p1.shape
     n_cells = n_rows * n_cols
-    occ1, free1, bad1 = _classify_to_lanes(p1, thr1[0], thr1[1], cells1,
+    occupied_from, free_below = thresholds
+    occ1, free1, bad1 = _classify_to_lanes(p1, occupied_from, free_below, cells1,
                                            cell_codes[0], cell_codes[1], cell_codes[2])
-    occ2, free2, bad2 = _classify_to_lanes(p2, thr2[0], thr2[1], cells2,
+    occ2, free2, bad2 = _classify_to_lanes(p2, occupied_from, free_below, cells2,
                                            cell_codes[0], cell_codes[1], cell_codes[2])
     _sweep_axis0(seeds1)
     _sweep_axis0(seeds2)
@@ -219,8 +227,9 @@ def _pair_parts(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts):
 
 @njit(cache=True)
 def _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype):
-    """Scratch arrays for ``_pair_parts``: seeds <lane: H, W*4> and their cell views, the
-    transposed transforms <lane: W, H*4> and their cell views, two <np.uint32: H*4> sums."""
+    """Scratch arrays for ``_pair_parts``: the seeds <lane: H, W*4> of both grids and their
+    <cell: H, W> views, the transposed transforms <lane: W, H*4> and their <cell: W, H> views,
+    two <sum: H*4> position sums (dtypes from ``_lane_types``)."""
     seeds1 = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
     seeds2 = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
     dist1_t = np.empty((n_cols, n_rows * _N_LANES), lane_dtype)
@@ -235,7 +244,7 @@ def _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype):
 
 
 @njit(cache=True)
-def _is_parts_serial(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts, bad):
+def _is_parts_serial(p1, p2, thresholds, cell_codes, rule, work, out_parts, bad):
     """IS parts of every pair of two stacks, one thread.
 
     :param p1: <number: N, H, W>; ``p2`` likewise.
@@ -244,13 +253,13 @@ def _is_parts_serial(p1, p2, thr1, thr2, cell_codes, rule, work, out_parts, bad)
     :param bad: <np.int64: N, 2> output, non-finite value counts of p1[n] and p2[n].
     """
     for n in range(p1.shape[0]):
-        b1, b2 = _pair_parts(p1[n], p2[n], thr1, thr2, cell_codes, rule, work, out_parts[n])
+        b1, b2 = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work, out_parts[n])
         bad[n, 0] = b1
         bad[n, 1] = b2
 
 
 @njit(cache=True, parallel=True)
-def _is_parts_parallel(p1, p2, thr1, thr2, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype, out_parts,
+def _is_parts_parallel(p1, p2, thresholds, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype, out_parts,
                        bad, n_chunks):
     """``_is_parts_serial`` with the stack split into ``n_chunks`` contiguous chunks run on
     numba's threads; each chunk allocates its scratch once."""
@@ -262,7 +271,7 @@ def _is_parts_parallel(p1, p2, thr1, thr2, cell_codes, rule, lane_dtype, cell_dt
         if start < stop:
             work = _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype)
             for n in range(start, stop):
-                b1, b2 = _pair_parts(p1[n], p2[n], thr1, thr2, cell_codes, rule, work, out_parts[n])
+                b1, b2 = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work, out_parts[n])
                 bad[n, 0] = b1
                 bad[n, 1] = b2
 
@@ -384,10 +393,7 @@ def _threshold_in_dtype(threshold: float, dtype: np.dtype):
     raise AssertionError(f"unhandled dtype {dtype}")
 
 
-@functools.lru_cache(maxsize=64)
-def _thresholds(occupied_threshold: float, free_threshold: float, dtype: np.dtype) -> tuple:
-    """(occupied_from, free_below) in ``dtype``, see ``_threshold_in_dtype``."""
-    return (_threshold_in_dtype(occupied_threshold, dtype), _threshold_in_dtype(free_threshold, dtype))
+_cached_threshold = functools.lru_cache(maxsize=256)(_threshold_in_dtype)
 
 
 def _lane_types(n_rows: int, n_cols: int):
@@ -482,8 +488,8 @@ def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_thre
     p1, p2, single = _check_pair(pred, truth)
     n_pairs, n_rows, n_cols = p1.shape
     cell_codes = _cell_codes(n_rows, n_cols)
-    thr1 = _thresholds(occupied_threshold, free_threshold, p1.dtype)
-    thr2 = _thresholds(occupied_threshold, free_threshold, p2.dtype)
+    thresholds = (_cached_threshold(occupied_threshold, p1.dtype),
+                  _cached_threshold(free_threshold, p1.dtype))  # p1 and p2 share a dtype here
     rule = _RULE_CODES[empty_class_rule]
     parts = np.empty((n_pairs, 3), np.float64)
     bad = np.zeros((n_pairs, 2), np.int64)
@@ -492,10 +498,10 @@ def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_thre
     if parallel and n_pairs > 1:
         lane_dtype, cell_dtype, sum_dtype = _lane_types(n_rows, n_cols)
         n_chunks = min(n_pairs, 4 * numba.get_num_threads())
-        _is_parts_parallel(p1, p2, thr1, thr2, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype,
+        _is_parts_parallel(p1, p2, thresholds, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype,
                            parts, bad, n_chunks)
     elif n_pairs:
-        _is_parts_serial(p1, p2, thr1, thr2, cell_codes, rule, _work_for(n_rows, n_cols), parts, bad)
+        _is_parts_serial(p1, p2, thresholds, cell_codes, rule, _work_for(n_rows, n_cols), parts, bad)
     if bad.any():
         _raise_non_finite(bad, single)
     total = parts.sum(axis=1)
@@ -528,9 +534,8 @@ def occupied_accuracy(pred, truth, *, occupied_threshold: float = 0.85, pred_thr
     n_truth = np.zeros(n_pairs, np.int64)
     bad = np.zeros((n_pairs, 2), np.int64)
     if n_pairs:
-        _occupied_recall_counts(p, t, _thresholds(pred_threshold, pred_threshold, p.dtype)[0],
-                                _thresholds(occupied_threshold, occupied_threshold, t.dtype)[0],
-                                hits, n_truth, bad)
+        _occupied_recall_counts(p, t, _cached_threshold(pred_threshold, p.dtype),
+                                _cached_threshold(occupied_threshold, t.dtype), hits, n_truth, bad)
     if bad.any():
         _raise_non_finite(bad, single)
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -231,6 +231,24 @@ def test_empty_stack_and_noncontiguous_input():
     np.testing.assert_allclose(image_similarity(pred, truth), expected, rtol=0, atol=1e-9)
 
 
+def test_kernel_transform_equals_scipy():
+    # the docstring claim of _pair_parts: after the sweeps, lane c is the taxicab transform
+    from ogmbench import metrics
+
+    rng = np.random.default_rng(9)
+    for shape in [(128, 128), (37, 53), (300, 20)]:
+        p = make_grid(rng, shape, "ogm")
+        p[0, 0], p[-1, -1] = 0.0, 1.0  # occupied and free present; occluded from the ogm
+        work = metrics._new_work(*shape, *metrics._lane_types(*shape))
+        parts = np.empty(3)
+        thresholds = (np.float64(OCC), np.float64(FREE))
+        metrics._pair_parts(p, p, thresholds, metrics._cell_codes(*shape), 0, work, parts)
+        dist_t = work[4].reshape(shape[1], shape[0], 4)
+        for c, mask in enumerate((p >= OCC, (p >= FREE) & (p < OCC), p < FREE)):
+            np.testing.assert_array_equal(dist_t[:, :, c].T, distance_transform_cdt(~mask, metric="taxicab"))
+        assert (dist_t[:, :, 3] == np.iinfo(dist_t.dtype).max).all()  # padding lane untouched
+
+
 # ---------------------------------------------------------------------------------------------
 # Acc
 # ---------------------------------------------------------------------------------------------
