@@ -1,4 +1,4 @@
-"""Last-frame baseline: the future is the last observed grid, repeated (the paper's sanity floor)."""
+"""Last-frame baseline: the last observed grid, repeated (the paper's sanity floor)."""
 from __future__ import annotations
 
 import torch

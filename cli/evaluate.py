@@ -10,13 +10,15 @@ from cli._user_errors import user_errors
 
 
 @click.command("evaluate")
-@click.option("--model", "model_name", required=True, help="Installed forecaster name (see `ogmbench models`).")
-@click.option("--store", required=True, type=click.Path(path_type=Path), help="Zarr store built by build-grids.")
+@click.option("--model", "model_name", required=True,
+              help="Installed forecaster name (see `ogmbench models`).")
+@click.option("--store", required=True, type=click.Path(path_type=Path),
+              help="Zarr store built by build-grids.")
 @click.option("--split", default="test", show_default=True, help="Scene split to evaluate on.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
               help="Weights (.safetensors or .pt) written by ogmbench.forecaster.save_checkpoint.")
 @click.option("--samples", "-k", type=click.IntRange(min=1), default=10, show_default=True,
-              help="Samples K drawn from a stochastic model (best-of-K); deterministic models use 1.")
+              help="Samples K from a stochastic model (best-of-K); deterministic models use 1.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
 @click.option("--max-windows", type=click.IntRange(min=1), default=None,
               help="Evaluate only the first N windows (deterministic order).")
@@ -49,7 +51,8 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
     parts = [f"{key} {m[key]['mean']:.3f}" for key in m if key.startswith("IS_") and "->" in key]
     acc = m["Acc"]["mean"]
     parts.append(f"Acc {acc:.3f}" if acc is not None else "Acc n/a")
-    click.echo(f"{run['label']}: " + ", ".join(parts) + f" over {n} windows (K={run['protocol']['K']})")
+    k = run["protocol"]["K"]
+    click.echo(f"{run['label']}: " + ", ".join(parts) + f" over {n} windows (K={k})")
     click.echo(f"evaluated {n} windows x {f} frames in {t['total_s']:.1f} s "
                f"({t['windows_per_s']:.1f} windows/s; predict {t['predict_s']:.1f} s, "
                f"metrics {t['metric_s']:.1f} s)")

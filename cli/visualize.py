@@ -26,7 +26,8 @@ def _indices(text: str | None) -> list[int] | None:
               help="Window indices of the run (comma-separated; default 3 spread over the run).")
 @click.option("--frames", default=None, callback=lambda c, p, v: _indices(v),
               help="Scene frames to show (comma-separated; default all for GIF, 8 for PNG).")
-@click.option("--seed", type=int, default=None, help="Seed for redrawn samples (default: the run's).")
+@click.option("--seed", type=int, default=None,
+              help="Seed for redrawn samples (default: the run's).")
 @click.option("--out", type=click.Path(path_type=Path), required=True, help="FILE.gif or FILE.png")
 def visualize(store, scene, results, windows, frames, seed, out):
     """Show STORE --scene NAME, or --results RESULTS.json predictions, as a GIF or PNG."""

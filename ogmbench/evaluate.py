@@ -1,4 +1,4 @@
-"""The common evaluator (DESIGN.md §4): one protocol for every forecaster, one results JSON per run.
+"""The common evaluator (DESIGN.md §4): one protocol for every forecaster, one results JSON a run.
 
 Protocol, exactly (see ``docs/evaluation.md``):
 
@@ -26,7 +26,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -227,7 +227,8 @@ def summarize(is_frames: np.ndarray, is_parts: np.ndarray, acc: np.ndarray,
 # The run
 # --------------------------------------------------------------------------------------------
 
-def _check_prediction(pred: Any, model: Forecaster, b: int, k: int, f: int, hw: tuple) -> np.ndarray:
+def _check_prediction(pred: Any, model: Forecaster, b: int, k: int, f: int,
+                      hw: tuple) -> np.ndarray:
     if not isinstance(pred, torch.Tensor):
         raise ForecasterError(f"{model.name}.predict returned {type(pred).__name__}, not a tensor")
     want = (b, k, f, *hw)
@@ -299,7 +300,7 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
     torch.manual_seed(config.seed)
     np.random.seed(config.seed % 2**32)
 
-    acc_ = _Accumulator()
+    gathered = _Accumulator()
     latencies_ms, predict_s, metric_s = [], 0.0, 0.0
     t_run = time.perf_counter()
     with tqdm(total=len(dataset), unit="window", desc=f"evaluate {model.name}",
@@ -308,7 +309,8 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
             past = batch["past"]
             future_ts = batch["future"]["timestamp_us"]
             # The model gets past frames only; a window whose past reaches its future is a bug.
-            if not bool((past["timestamp_us"].max(dim=1).values < future_ts.min(dim=1).values).all()):
+            past_end = past["timestamp_us"].max(dim=1).values
+            if not bool((past_end < future_ts.min(dim=1).values).all()):
                 raise RuntimeError("window past overlaps its future; refusing to evaluate")
             model_input = {key: value.to(config.device) for key, value in past.items()}
             b = past["ogm"].shape[0]
@@ -323,18 +325,18 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
             t0 = time.perf_counter()
             is_total, is_parts, acc = frame_scores(pred, batch["future"]["ogm"].numpy(), config)
             metric_s += time.perf_counter() - t0
-            acc_.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc)
+            gathered.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc)
             bar.update(b)
     total_s = time.perf_counter() - t_run
 
-    n = len(acc_.scene)
-    is_best, is_mean = np.stack(acc_.is_best), np.stack(acc_.is_mean)
-    parts_best, parts_mean = np.stack(acc_.parts_best), np.stack(acc_.parts_mean)
-    acc_best, acc_mean = np.asarray(acc_.acc_best), np.asarray(acc_.acc_mean)
+    n = len(gathered.scene)
+    is_best, is_mean = np.stack(gathered.is_best), np.stack(gathered.is_mean)
+    parts_best, parts_mean = np.stack(gathered.parts_best), np.stack(gathered.parts_mean)
+    acc_best, acc_mean = np.asarray(gathered.acc_best), np.asarray(gathered.acc_mean)
     # The first batch carries one-off costs (allocation, JIT, cudnn autotune): left out when
     # there are others.
     timed = latencies_ms[1:] if len(latencies_ms) > 1 else latencies_ms
-    windows = [[s, st] for s, st in zip(acc_.scene, acc_.start)]
+    windows = [[s, st] for s, st in zip(gathered.scene, gathered.start)]
     windows_sha = hashlib.sha256(json.dumps(windows).encode()).hexdigest()
     store_path = str(Path(store.path).resolve())
     label = config.label or model.name
@@ -382,13 +384,13 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
         "timing": {"total_s": total_s, "predict_s": predict_s, "metric_s": metric_s,
                    "windows_per_s": n / total_s if total_s > 0 else None},
         "per_window": {
-            "scene": acc_.scene, "start": acc_.start, "best_sample": acc_.best_sample,
+            "scene": gathered.scene, "start": gathered.start, "best_sample": gathered.best_sample,
             **{is_key(config.past, h) + "_best": is_best[:, :h].mean(axis=1).tolist()
                for h in config.is_horizons},
             **{is_key(config.past, h) + "_sample_mean": is_mean[:, :h].mean(axis=1).tolist()
                for h in config.is_horizons},
             "Acc_best": _nan_to_none(acc_best), "Acc_sample_mean": _nan_to_none(acc_mean),
-            "sample_scores": [np.asarray(s).tolist() for s in acc_.sample_scores],
+            "sample_scores": [np.asarray(s).tolist() for s in gathered.sample_scores],
         },
         "ogmbench_version": ogmbench.__version__,
         "machine": _machine(config.device),
@@ -440,7 +442,8 @@ def read_results(path: str | Path) -> dict:
     except FileNotFoundError:
         raise ResultsFormatError(f"{path}: results file not found") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ResultsFormatError(f"{path}: not a JSON results file ({type(exc).__name__})") from None
+        raise ResultsFormatError(f"{path}: not a JSON results file ({type(exc).__name__})") \
+            from None
     if not isinstance(data, dict) or data.get("format") != RESULTS_FORMAT:
         raise ResultsFormatError(f"{path}: not an ogmbench results file (no "
                                  f"'format': {RESULTS_FORMAT!r})")

@@ -225,7 +225,8 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
             for p in predictions:
                 name = f"{p['scene']}@{p['start']}"
                 tiles = [_labelled(ogm_to_rgb(seq[t]), label, 2) for label, seq in _strip_rows(p)]
-                tiles[0] = _labelled(ogm_to_rgb(p["truth"][t]), f"truth {name} +{(t + 1) / 10:.1f}s", 2)
+                tiles[0] = _labelled(ogm_to_rgb(p["truth"][t]),
+                                     f"truth {name} +{(t + 1) / 10:.1f}s", 2)
                 rows.append(_hstack(tiles))
             images.append(_vstack(rows))
         return save_gif(images, out, fps)
@@ -268,7 +269,8 @@ def visualize_results(results: str | Path, out: str | Path, *,
     run = read_results(results)
     if windows is None:
         count = run["windows"]["count"]
-        windows = sorted({int(round(x)) for x in np.linspace(0, count - 1, min(num_windows, count))})
+        spread = np.linspace(0, count - 1, min(num_windows, count))
+        windows = sorted({int(round(x)) for x in spread})
     return draw_prediction_strip(predict_windows(run, list(windows), seed=seed), out)
 
 

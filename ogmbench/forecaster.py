@@ -266,7 +266,8 @@ def load_checkpoint(path: str | Path, *, model: str | None = None,
         raise CheckpointError(f"{path}: cannot read checkpoint safely ({first_line})") from None
     if header.get("ogmbench_checkpoint") != CHECKPOINT_FORMAT or "model" not in header:
         raise CheckpointError(f"{path}: not an ogmbench checkpoint of format {CHECKPOINT_FORMAT}")
-    ckpt = Checkpoint(path=path, model=str(header["model"]), grid=GridSpec.from_dict(header["grid"]),
+    ckpt = Checkpoint(path=path, model=str(header["model"]),
+                      grid=GridSpec.from_dict(header["grid"]),
                       config=dict(header.get("config") or {}), state_dict=dict(state),
                       sha256=file_sha256(path), extra=dict(header.get("extra") or {}))
     if model is not None and ckpt.model != model:

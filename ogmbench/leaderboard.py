@@ -123,7 +123,8 @@ def markdown_table(rows: list[dict]) -> str:
     """The paper's columns as a Markdown table, ``mean ± se``."""
     keys = [k for k in rows[0] if k.startswith("IS_") and not k.endswith(("_se", "_sample_mean"))]
     head = ["model", *keys, "Acc", "params", "latency (ms/window)", "windows", "K"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (len(head) - 1)) + "|"]
+    align = ["---"] + ["---:"] * (len(head) - 1)  # numbers right-aligned
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
     for r in rows:
         cells = [str(r["model"]).replace("|", "\\|")]
         cells += [_pm(r[k], r[k + "_se"]) for k in keys]
