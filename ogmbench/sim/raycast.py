@@ -89,7 +89,8 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
     :param origin: <np.float64: 3>. :param dirs: <np.float64: n, 3> unit directions.
     :param ground: <np.uint8: H, W> ground codes; cell (r, c) covers x in g_x0 + c*g_res.., y in
         g_y0 + r*g_res..; outside it the ground is code 0 (terrain).
-    :param exclude: a box index rays ignore (e.g. the ego body for a camera inside it), or -1.
+    :param exclude: rays ignore boxes with index >= exclude (the ego's body, kept last, for a
+        camera that sits inside it), or -1 for none.
     :return: (t <np.float64: n> hit distance, inf for none; hit <np.int64: n> box index, -1 ground,
         -2 nothing; normal <np.float64: n, 3> world unit normal at the hit; code <np.uint8: n>
         ground code of ground hits).
@@ -121,7 +122,7 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
             i = items[k]
             if dmin[i] > best * hxy + 1e-9:
                 break  # every later box in this bin is farther than the hit we have
-            if i == exclude:
+            if exclude >= 0 and i >= exclude:
                 continue
             c, s = cos_y[i], sin_y[i]
             px = origin[0] - centre[i, 0]

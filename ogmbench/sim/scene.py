@@ -19,6 +19,8 @@ from ogmbench.sim.world import World, generate_world
 
 LOCATIONS = ("boston-seaport", "singapore-onenorth", "singapore-queenstown", "singapore-hollandvillage")
 TILE = 1000.0  # m between scene worlds that share one location's map
+# ego body for the sensors (m): lower body, cabin (narrower, shorter, offset back from the centre)
+EGO_BODY_HEIGHT, EGO_CABIN_HEIGHT, EGO_CABIN_LENGTH, EGO_CABIN_WIDTH, EGO_CABIN_OFFSET = 0.95, 1.45, 2.0, 1.1, -0.2
 
 
 @dataclass
@@ -52,7 +54,8 @@ class SceneSim:
         return transform_matrix((x, y, 0.0), yaw_quaternion(yaw))
 
     def boxes_at(self, t: float) -> tuple[BoxScene, int]:
-        """Statics, the agents present at t and the ego body (last box; its index is returned)."""
+        """Statics, the agents present at t and the ego body (the last two boxes; the index of the
+        first of them is returned, for ``exclude``)."""
         st = self.world.statics
         pose, _, present = self.traj.interpolate(t)
         specs = self.traj.specs
@@ -65,15 +68,21 @@ class SceneSim:
         yaw = pose[idx, 2] if idx else np.zeros(0)
         lab = np.array([L.INDEX[L.KINDS[specs[i].kind][0]] for i in idx], np.int64)
         rgb = np.array([specs[i].rgb for i in idx], np.uint8).reshape(-1, 3)
+        # the ego body as lidar sees it: lower body and a narrower cabin, so the lowest beams
+        # clear the roof to the sides (as they do on the nuScenes car) and hit the bonnet ahead
         e = specs[0]
-        ego_c = np.array([[pose[0, 0], pose[0, 1], e.height / 2]])
+        c, s_ = math.cos(pose[0, 2]), math.sin(pose[0, 2])
+        cab = pose[0, :2] + EGO_CABIN_OFFSET * np.array([c, s_])
+        ego_c = np.array([[pose[0, 0], pose[0, 1], EGO_BODY_HEIGHT / 2],
+                          [cab[0], cab[1], EGO_CABIN_HEIGHT / 2]])
+        ego_size = np.array([[e.length, e.width, EGO_BODY_HEIGHT], [EGO_CABIN_LENGTH, EGO_CABIN_WIDTH, EGO_CABIN_HEIGHT]])
         boxes = BoxScene(np.concatenate([st.centre, centre, ego_c]),
-                         np.concatenate([st.size, size, [[e.length, e.width, e.height]]]),
-                         np.concatenate([st.yaw, yaw, [pose[0, 2]]]),
-                         np.concatenate([st.label, lab, [L.EGO]]),
-                         np.concatenate([st.rgb, rgb, np.array([e.rgb], np.uint8)]),
-                         np.concatenate([np.full(len(st.yaw), -1), idx, [0]]).astype(np.int64))
-        return boxes, len(boxes.yaw) - 1
+                         np.concatenate([st.size, size, ego_size]),
+                         np.concatenate([st.yaw, yaw, [pose[0, 2]] * 2]),
+                         np.concatenate([st.label, lab, [L.EGO] * 2]),
+                         np.concatenate([st.rgb, rgb, np.array([e.rgb] * 2, np.uint8)]),
+                         np.concatenate([np.full(len(st.yaw), -1), idx, [0, 0]]).astype(np.int64))
+        return boxes, len(boxes.yaw) - 2
 
 
 def scene_rng(seed: int, index: int) -> np.random.Generator:
