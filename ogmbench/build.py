@@ -125,7 +125,8 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
                 report.skipped["frame dropped (its sweep unreadable)"] += 1
             continue
         report.dropped_points["non-finite"] += stats.n_nonfinite
-        report.dropped_points["ego body (min_range)"] += stats.n_close
+        report.dropped_points["within min_range of the sensor"] += stats.n_close
+        report.dropped_points["on the ego body"] += stats.n_ego_body
         filt.update(state, sweep.global_from_ego)
         if i in emit:
             ogm.append(probability_to_uint8(filt.probability()))
@@ -137,7 +138,7 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
     if config.cameras:
         camera = np.zeros((t, len(config.cameras), 3, grid.height, grid.width), dtype=np.uint8)
         for c, channel in enumerate(config.cameras):
-            images = reader.camera_images(channel)
+            images = reader.camera_images(channel, min_size=grid.shape)
             if not images:
                 report.skipped[f"no {channel} images (frames left black)"] += t
                 continue

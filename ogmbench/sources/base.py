@@ -74,8 +74,13 @@ class SceneReader(Protocol):
     def sweeps(self) -> list[LidarSweep]:
         """All LiDAR sweeps of the scene in time order (points may load lazily)."""
 
-    def camera_images(self, channel: str) -> list[CameraImage]:
-        """All images of one camera channel in time order (empty if the channel is absent)."""
+    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
+                      ) -> list[CameraImage]:
+        """All images of one camera channel in time order (empty if the channel is absent).
+
+        ``min_size`` (rows, cols): the loaders may decode at a reduced scale (JPEG DCT scaling)
+        as long as the image stays at least this large; the pipeline only needs grid-sized RGB.
+        """
 
     def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]
                        ) -> Callable[[np.ndarray], np.ndarray] | None:

@@ -84,11 +84,24 @@ def read_lidar_points(path: str) -> np.ndarray:
         raise FrameError(f"{path}: cannot read lidar points ({exc})") from None
 
 
-def read_rgb(path: str) -> np.ndarray:
-    """<np.uint8: h, w, 3> RGB of an image file, ``FrameError`` if missing or undecodable."""
+def jpeg_reduction(height: int, width: int, min_size: tuple[int, int] | None) -> int:
+    """Largest JPEG decode reduction in (1, 2, 4, 8) that keeps the image >= ``min_size``."""
+    if not min_size or not height or not width:
+        return 1
+    for factor in (8, 4, 2):
+        if height // factor >= min_size[0] and width // factor >= min_size[1]:
+            return factor
+    return 1
+
+
+def read_rgb(path: str, reduce: int = 1) -> np.ndarray:
+    """<np.uint8: h, w, 3> RGB of an image file, decoded at 1/``reduce`` scale (1, 2, 4, 8);
+    ``FrameError`` if missing or undecodable."""
     import cv2
 
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
+    image = cv2.imread(path, flag)
     if image is None:
         raise FrameError(f"{path}: image is missing or cannot be decoded")
     return image[:, :, ::-1]
@@ -166,12 +179,14 @@ class NuScenesSceneReader:
         out.sort(key=lambda s: s.timestamp_us)
         return out
 
-    def camera_images(self, channel: str) -> list[CameraImage]:
+    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
+                      ) -> list[CameraImage]:
         out = []
         for sd in self._chain(channel):
             path = os.path.join(self.nusc.dataroot, sd["filename"])
+            reduce = jpeg_reduction(sd.get("height", 0), sd.get("width", 0), min_size)
             out.append(CameraImage(int(sd["timestamp"]), channel,
-                                   functools.partial(read_rgb, path), path))
+                                   functools.partial(read_rgb, path, reduce), path))
         out.sort(key=lambda c: c.timestamp_us)
         return out
 
