@@ -400,21 +400,27 @@ def test_no_map_features_gives_no_rasterizer(tmp_path):
 
 def test_scene_names_splits_pickling_and_bad_roots(tmp_path):
     frames = [make_frame(0)]
-    write_segment(tmp_path / "d" / "validation" / "segment-123_456_with_camera_labels.tfrecord",
+    # names chosen so that the directory's split differs from the hash rule's
+    assert (hash_split("1001_2"), hash_split("1007_8"), hash_split("1003_4")) == ("train", "test",
+                                                                                  "val")
+    write_segment(tmp_path / "d" / "validation" / "segment-1001_2_with_camera_labels.tfrecord",
                   frames)
-    write_segment(tmp_path / "d" / "training" / "segment-77_with_camera_labels.tfrecord", frames)
+    write_segment(tmp_path / "d" / "training" / "segment-1007_8_with_camera_labels.tfrecord", frames)
+    write_segment(tmp_path / "d" / "testing" / "segment-1003_4_with_no_camera_labels.tfrecord",
+                  frames)
     write_segment(tmp_path / "d" / "mine" / "my drive..1.tfrecord", frames)
     src = WaymoSource(str(tmp_path / "d"))
     got = {s.name: s.split for s in src.scenes()}
-    assert got == {"123_456": "val", "77": "train", "my_drive_1": hash_split("my_drive_1")}
+    assert got == {"1001_2": "val", "1007_8": "train", "1003_4": "test",
+                   "my_drive_1": hash_split("my_drive_1")}
     assert scene_name_from_path("/x/-..-a.tfrecord") == "a"
     src2 = pickle.loads(pickle.dumps(src))
     assert src2 == src
-    info = next(s for s in src.scenes() if s.name == "77")
+    info = next(s for s in src.scenes() if s.name == "1007_8")
     sweep = src2.open_scene(info).sweeps()[0]
     assert pickle.loads(pickle.dumps(sweep.points))().shape[1] > 0
     both = WaymoSource([str(tmp_path / "d" / "training"), str(tmp_path / "d" / "validation")])
-    assert [s.name for s in both.scenes()] == ["77", "123_456"]
+    assert [s.name for s in both.scenes()] == ["1007_8", "1001_2"]
     with pytest.raises(SourceError, match=r"^waymo: .*nowhere does not exist"):
         WaymoSource(str(tmp_path / "nowhere")).scenes()
     (tmp_path / "empty").mkdir()
