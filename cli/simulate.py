@@ -4,6 +4,12 @@ from __future__ import annotations
 import click
 
 
+class _BadRequest(click.ClickException):
+    """A bad argument or an unusable --out: one line on stderr, exit status 2 (as click's usage errors)."""
+
+    exit_code = 2
+
+
 @click.command("simulate")
 @click.option("--out", required=True, type=click.Path(), help="Output directory (nuScenes dataroot or folder of Waymo segments).")
 @click.option("--format", "fmt", type=click.Choice(["nuscenes", "waymo"]), default="nuscenes", show_default=True)
@@ -27,7 +33,7 @@ def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, c
     try:
         w, h = (int(v) for v in camera_size.lower().split("x"))
     except ValueError:
-        raise click.BadParameter(f"expected WIDTHxHEIGHT, got {camera_size!r}", param_hint="--camera-size") from None
+        raise _BadRequest(f"--camera-size: expected WIDTHxHEIGHT, got {camera_size!r}") from None
     cfg = SimConfig(out=out, format=fmt, scenes=scenes, seconds=seconds, seed=seed, workers=workers,
                     overwrite=overwrite, all_cameras=all_cameras, camera_width=w, camera_height=h,
                     version=version)
@@ -35,6 +41,6 @@ def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, c
         cfg.validate()
         summary = run(cfg, progress=progress)
     except SimulationError as exc:
-        raise click.UsageError(str(exc).splitlines()[0]) from None
+        raise _BadRequest(str(exc).splitlines()[0]) from None
     layouts = ", ".join(sorted({s["layout"] for s in summary["scenes"]}))
     click.echo(f"wrote {len(summary['scenes'])} {fmt} scenes to {out} (layouts: {layouts})")

@@ -470,7 +470,7 @@ class TrafficSim:
         """Simulate ``seconds`` and return every agent's trajectory."""
         n_steps = int(round(self.seconds / DT)) + 1
         poses, speeds, present = [], [], []
-        ego_stops, was_moving = 0, True
+        ego_stops, was_moving = 0, self.agents[0].v >= 0.1  # a standing start is not a stop
         for k in range(n_steps):
             poses.append([a.pose for a in self.agents])
             speeds.append([a.v for a in self.agents])

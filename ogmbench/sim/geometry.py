@@ -41,6 +41,21 @@ def offset(poly: np.ndarray, d: float) -> np.ndarray:
     return poly + d * normals(poly)
 
 
+def smooth_offset(poly: np.ndarray, d: float, window: float = 4.0) -> np.ndarray:
+    """Polyline rounded over ``window`` metres, then shifted ``d`` to the left.
+
+    Rounding first keeps the turning radius above ``|d|`` at sharp corners, so the shifted line
+    has no cusp (a walker on it never steps backwards).
+    """
+    p = resample(np.asarray(poly, dtype=np.float64), 0.5)
+    k = max(1, int(window / 0.5))
+    if len(p) > 2 * k + 1:
+        pad = np.concatenate([np.repeat(p[:1], k, 0), p, np.repeat(p[-1:], k, 0)])
+        ker = np.ones(2 * k + 1) / (2 * k + 1)
+        p = np.stack([np.convolve(pad[:, 0], ker, "valid"), np.convolve(pad[:, 1], ker, "valid")], axis=1)
+    return offset(p, d)
+
+
 def strip_polygon(poly: np.ndarray, d_right: float, d_left: float) -> np.ndarray:
     """Closed outline of the band between lateral offsets ``d_right < d_left`` along ``poly``.
 
@@ -71,7 +86,10 @@ class Path:
         self.length = float(self.s[-1])
         self.ds = self.length / (len(self.points) - 1)   # resample() spaces vertices evenly
         d = np.diff(self.points, axis=0)
-        self._heading = np.arctan2(d[:, 1], d[:, 0])
+        seg = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        # heading at vertices (mean of the adjacent segments), interpolated like the position,
+        # so yaw turns smoothly instead of stepping at every vertex
+        self._heading = np.concatenate([seg[:1], 0.5 * (seg[1:] + seg[:-1]), seg[-1:]])
 
     def pose(self, s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, heading) at arc lengths ``s`` (clamped to the path). Each <np.float64: k>
@@ -80,7 +98,8 @@ class Path:
         i = np.minimum(f.astype(np.int64), len(self.points) - 2)
         w = f - i
         p = self.points[i] * (1 - w)[..., None] + self.points[i + 1] * w[..., None]
-        return p[..., 0], p[..., 1], self._heading[i]
+        h = self._heading[i] * (1 - w) + self._heading[i + 1] * w
+        return p[..., 0], p[..., 1], (h + np.pi) % (2 * np.pi) - np.pi
 
     def xy(self, s) -> np.ndarray:
         """<np.float64: k, 2> positions at arc lengths ``s``."""

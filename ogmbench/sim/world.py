@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from ogmbench.sim import labels as L
-from ogmbench.sim.geometry import Path, arc_length, normals, offset, rect_polygon, resample, strip_polygon, tangents
+from ogmbench.sim.geometry import (Path, arc_length, normals, offset, rect_polygon, resample, smooth_offset,
+                                   strip_polygon, tangents)
 
 LAYOUTS = ("straight", "curved", "4-way", "T")
 GROUND_RES = 0.2  # m per ground-raster cell: lane markings (0.15 m) stay visible in the camera
@@ -165,7 +166,7 @@ def _speed_cap(path: Path, limit: float, a_lat: float = 2.0, b: float = 1.5) -> 
     h = np.unwrap(np.arctan2(np.gradient(p[:, 1]), np.gradient(p[:, 0])))
     ds = np.gradient(path.s)
     kappa = np.abs(np.gradient(h)) / np.maximum(ds, 1e-6)
-    kappa = np.convolve(kappa, np.ones(5) / 5, mode="same")
+    kappa = np.max(np.stack([np.roll(kappa, k) for k in range(-3, 4)]), axis=0)  # peak, not mean
     cap = np.minimum(limit, np.sqrt(a_lat / np.maximum(kappa, 1e-6)))
     for k in range(len(cap) - 2, -1, -1):  # brake before the turn, not in it
         cap[k] = min(cap[k], math.sqrt(cap[k + 1] ** 2 + 2 * b * (path.s[k + 1] - path.s[k])))
@@ -361,14 +362,14 @@ def _build_linear(b: _Builder, rng, curved: bool, limit: float) -> tuple[int, ..
         line = offset(c, sgn * (hw + r.sidewalk / 2))
         for d in (1, -1):
             p = line if d > 0 else line[::-1]
-            b.ped_routes.append(PedRoute(Path(offset(p, -0.6))))
+            b.ped_routes.append(PedRoute(Path(smooth_offset(p, -0.6))))
     return (r.n_fwd, r.n_bwd)
 
 
 def _add_ped_crossing_route(b, a, bb, ci, cw, curb_a, curb_b, centre, nrm):
     """Join a sidewalk approach ``a`` and departure ``bb`` over a crosswalk; record the crossing s."""
     pts = np.concatenate([a, bb], axis=0)
-    pts = offset(resample(pts, 0.5), -0.6)
+    pts = smooth_offset(pts, -0.6)
     path = Path(pts)
     # enter/exit where the path crosses the curbs: signed lateral coordinate along `nrm`
     lat = (path.points - centre) @ nrm
@@ -470,7 +471,7 @@ def _build_junction(b: _Builder, rng, arms: tuple[int, ...], limit: float) -> tu
             o = roads[(k + 2) % 4]
             corner = np.concatenate([side_l[::-1], offset(o.centre, -(o.half_r + sw / 2))[1:]])
         for p in (corner, corner[::-1]):
-            b.ped_routes.append(PedRoute(Path(offset(resample(p, 0.5), -0.6))))
+            b.ped_routes.append(PedRoute(Path(smooth_offset(p, -0.6))))
         # crossers over arm k's crosswalk
         tc = int(round(cw_gap + cw_w / 2))
         cw_centre = u[k] * (D[k] + cw_gap + cw_w / 2)
