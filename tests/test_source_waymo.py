@@ -431,3 +431,69 @@ def test_scene_names_splits_pickling_and_bad_roots(tmp_path):
         WaymoSource(str(tmp_path / "x.txt")).scenes()
     with pytest.raises(SourceError, match="lasers"):
         WaymoSource(str(tmp_path), lasers=("TOPP",))
+
+
+# ----- a simulated segment (ogmbench.sim writes Waymo TFRecords) ----------------------------
+
+def test_simulated_segment_matches_the_simulator_ground_truth(tmp_path):
+    """Read a tiny simulated segment; check points against the simulator's own labels and the
+    derived drivable area against the simulated world's drivable polygons."""
+    shapely = pytest.importorskip("shapely")
+    sim_scene = pytest.importorskip("ogmbench.sim.scene")
+    writer = pytest.importorskip("ogmbench.sim.waymo_writer")
+    from ogmbench.formats.tfrecord import iter_records
+    from ogmbench.grid import apply_transform
+
+    sc = sim_scene.make_scene(0, 0, 0.2)
+    writer.write_scene(sc, str(tmp_path), 0.2, cam_size=(64, 36))
+    src = WaymoSource(str(tmp_path))
+    (info,) = src.scenes()
+    assert info.name == sc.name
+    reader = src.open_scene(info)
+    sweeps = reader.sweeps()
+    assert len(sweeps) == 3
+    assert np.diff([s.timestamp_us for s in sweeps]).tolist() == [100_000, 100_000]
+    pts = sweeps[0].load_points()
+    veh = apply_transform(sweeps[0].ego_from_sensor, pts[:3]).astype(np.float64)
+    # the simulated ground is the plane z = 0 of the vehicle frame
+    assert veh[2].min() > -0.15 and np.mean(np.abs(veh[2]) < 0.1) > 0.3
+    # every labelled box holds (nearly) the number of returns the simulator counted in it
+    frame = pb.Frame.FromString(next(iter(iter_records(info.key))))
+    checked = 0
+    for lab in frame.laser_labels:
+        if lab.num_lidar_points_in_box < 20:
+            continue
+        b = lab.box
+        c, s = math.cos(b.heading), math.sin(b.heading)
+        dx, dy = veh[0] - b.center_x, veh[1] - b.center_y
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        inside = ((np.abs(u) <= b.length / 2 + 0.05) & (np.abs(v) <= b.width / 2 + 0.05)
+                  & (veh[2] > 0.05) & (veh[2] < b.height + 0.1))
+        assert inside.sum() >= 0.7 * lab.num_lidar_points_in_box, lab.id
+        checked += 1
+    assert checked >= 3
+    # derived drivable area against the world's drivable polygons (map frame = local + offset)
+    grid = GridSpec()
+    raster = reader.map_rasterizer(grid, ("drivable_area",))(sweeps[0].global_from_ego)[0]
+    off = np.asarray(sc.map_offset[:2], dtype=np.float64)
+    truth_poly = shapely.union_all([shapely.make_valid(shapely.Polygon(p + off))
+                                    for p in sc.world.drivable])
+    x, y = grid.cell_centres()
+    g = sweeps[0].global_from_ego
+    truth = shapely.contains_xy(truth_poly, g[0, 0] * x + g[0, 1] * y + g[0, 3],
+                                g[1, 0] * x + g[1, 1] * y + g[1, 3])
+    assert truth.mean() > 0.1
+    assert np.mean(truth == (raster > 0)) > 0.9
+    assert reader.camera_images("FRONT")[0].load().shape == (36, 64, 3)
+
+
+def test_close_gaps_fills_a_junction_between_lane_ends():
+    from shapely.geometry import Point
+
+    from ogmbench.sources.waymo import drivable_area_polygons
+    lanes = [np.array([[-20.0, 0.0], [-2.0, 0.0]]), np.array([[2.0, 0.0], [20.0, 0.0]])]
+    plain = drivable_area_polygons(lanes, [], [], 1.8)
+    closed = drivable_area_polygons(lanes, [], [], 1.8, close_gaps=3.0)
+    assert not plain.contains(Point(0, 0)) and closed.contains(Point(0, 0))
+    assert plain.contains(Point(-10, 1.7)) and not plain.contains(Point(-10, 1.9))
+    assert not closed.contains(Point(0, 2.5)) and not closed.contains(Point(-10, 1.9))

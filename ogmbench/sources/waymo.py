@@ -398,12 +398,14 @@ def _polyline(points) -> np.ndarray:
 
 def drivable_area_polygons(lanes: list[np.ndarray], road_edges: list[np.ndarray],
                            driveways: list[np.ndarray], lane_half_width: float,
-                           clip_to_road_edges: bool = True):
+                           clip_to_road_edges: bool = True, close_gaps: float = 0.0):
     """The derived drivable area (Waymo maps have no drivable polygon).
 
     1. every lane centre polyline is buffered by ``lane_half_width`` (flat caps at its ends, so
        consecutive lanes join without bulging into the crossing road);
-    2. the buffers are united;
+    2. the buffers are united; with ``close_gaps > 0`` (metres) the union is closed
+       morphologically (``buffer(+close_gaps).buffer(-close_gaps)``), which fills junctions whose
+       lanes stop at the junction and slivers between lanes narrower than the gap;
     3. with ``clip_to_road_edges``, the union is cut along the road-edge polylines and only the
        pieces that contain a stretch of lane centre line are kept: a buffer that spills over a
        curb loses the part beyond it;
@@ -423,6 +425,8 @@ def drivable_area_polygons(lanes: list[np.ndarray], road_edges: list[np.ndarray]
     else:
         area = unary_union([g.buffer(lane_half_width, cap_style="flat") if g.geom_type != "Point"
                             else g.buffer(lane_half_width) for g in lines])
+        if close_gaps > 0:
+            area = area.buffer(close_gaps).buffer(-close_gaps)
         edges = [LineString(p) for p in road_edges if len(p) > 1]
         if clip_to_road_edges and edges and not area.is_empty:
             edge_union = unary_union(edges).intersection(area.buffer(1e-6))
@@ -530,6 +534,8 @@ class WaymoSource:
     :param lane_half_width: metres each side of a lane centre line counted as drivable.
     :param clip_to_road_edges: cut the buffered lanes at road edges (see
         :func:`drivable_area_polygons`).
+    :param close_gaps: radius (metres) of a morphological closing of the lane buffers, 0 = off
+        (see :func:`drivable_area_polygons`).
     :param stop_line_depth: length along the lane of a derived stop line, metres.
     :param check_crc: verify TFRecord CRCs (default; off only to salvage data).
     """
@@ -539,6 +545,7 @@ class WaymoSource:
     returns: tuple[int, ...] = (1,)
     lane_half_width: float = 1.8
     clip_to_road_edges: bool = True
+    close_gaps: float = 0.0
     stop_line_depth: float = 1.0
     check_crc: bool = True
     name: ClassVar[str] = "waymo"
@@ -560,6 +567,9 @@ class WaymoSource:
         if not returns or any(r not in (1, 2) for r in returns) or len(set(returns)) != len(returns):
             raise SourceError(f"waymo: returns must be (1,), (2,) or (1, 2), got {self.returns!r}")
         object.__setattr__(self, "returns", returns)
+        if not (isinstance(self.close_gaps, (int, float)) and math.isfinite(self.close_gaps)
+                and self.close_gaps >= 0):
+            raise SourceError(f"waymo: close_gaps must be a number >= 0, got {self.close_gaps!r}")
         for name in ("lane_half_width", "stop_line_depth"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -789,7 +799,8 @@ class WaymoSceneReader:
         for li, layer in enumerate(layers):
             if layer == "drivable_area":
                 geom = drivable_area_polygons(lanes, edges, driveways, self.source.lane_half_width,
-                                              self.source.clip_to_road_edges)
+                                              self.source.clip_to_road_edges,
+                                              self.source.close_gaps)
                 _fill(world[li], geom, x0, y0, res)
             elif layer == "ped_crossing":
                 for ring in crosswalks:
