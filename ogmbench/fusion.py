@@ -33,6 +33,8 @@ class FusionParams:
     :param free_mass: evidence for "free" of a free measurement cell.
     :param decay: alpha per sweep applied to old evidence (masses, or log-odds in that mode).
     :param logodds_limit: clamp of |log-odds| in log-odds mode.
+    :param conflict_reset: Dempster-Shafer mode: conflict above which a cell forgets its old
+        evidence and takes the measurement; 1.0 disables it (pure Dempster's rule).
     """
 
     mode: str = "dempster_shafer"
@@ -40,6 +42,7 @@ class FusionParams:
     free_mass: float = 0.95
     decay: float = 0.9
     logodds_limit: float = 6.0
+    conflict_reset: float = 0.5
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -49,6 +52,8 @@ class FusionParams:
                 raise ValueError(f"{name} must be in (0, 1)")
         if not 0.0 <= self.decay <= 1.0:
             raise ValueError("decay must be in [0, 1]")
+        if not 0.0 < self.conflict_reset <= 1.0:
+            raise ValueError("conflict_reset must be in (0, 1]")
 
 
 # --------------------------------------------------------------------------------------------
@@ -128,15 +133,18 @@ def warp_bilinear(src, affine, fill):
 
 
 @nb.njit(cache=True)
-def dempster_shafer_update(masses, state, occupied_mass, free_mass, decay):
+def dempster_shafer_update(masses, state, occupied_mass, free_mass, decay, conflict_reset=1.0):
     """Decay the masses and combine them with one measurement by Dempster's rule, in place.
 
-    ``masses[0]`` = m_O, ``masses[1]`` = m_F (unknown = 1 - m_O - m_F). With the measurement
+    ``masses[0]`` = m_O, ``masses[1]`` = m_F (unknown = 1 - m_O - m_F), first decayed to
+    ``min(decay m_O, 1 - m_F)`` and ``min(decay m_F, 1 - m_O)``. With the measurement
     (z_O, z_F) = (occupied_mass, 0) at OCCUPIED cells, (0, free_mass) at FREE cells and (0, 0)
     elsewhere, and conflict K = m_O z_F + m_F z_O::
 
         m_O' = (m_O z_O + m_O z_U + m_U z_O) / (1 - K)
         m_F' = (m_F z_F + m_F z_U + m_U z_F) / (1 - K)
+
+    except where K > ``conflict_reset``: there (m_O', m_F') = (z_O, z_F).
     """
     h, w = state.shape
     for r in range(h):
@@ -154,8 +162,9 @@ def dempster_shafer_update(masses, state, occupied_mass, free_mass, decay):
             z_f = free_mass if s == 1 else 0.0
             z_u = 1.0 - z_o - z_f
             d_u = 1.0 - d_o - d_f
-            norm = 1.0 - (d_o * z_f + d_f * z_o)
-            if norm <= 1e-12:  # total conflict (only with certain evidence): trust the sweep
+            conflict = d_o * z_f + d_f * z_o
+            norm = 1.0 - conflict
+            if conflict > conflict_reset or norm <= 1e-12:  # motion (or total conflict)
                 masses[0, r, c] = z_o
                 masses[1, r, c] = z_f
                 continue
@@ -242,7 +251,8 @@ class OccupancyFilter:
         self.warp_to(global_from_ego)
         p = self.params
         if p.mode == "dempster_shafer":
-            dempster_shafer_update(self.evidence, state, p.occupied_mass, p.free_mass, p.decay)
+            dempster_shafer_update(self.evidence, state, p.occupied_mass, p.free_mass, p.decay,
+                                   p.conflict_reset)
         elif p.mode == "log_odds":
             log_odds_update(self.evidence, state, self._z_occ, self._z_free, p.decay,
                             p.logodds_limit)

@@ -98,3 +98,47 @@ def make_store(tmp_path):
         return write_synthetic_store(tmp_path / f"store{next(counter)}.zarr", scenes, **kwargs)
 
     return factory
+
+
+# --------------------------------------------------------------------------------------------
+# Simulated raw datasets (session-scoped: simulating costs seconds)
+# --------------------------------------------------------------------------------------------
+
+SIM_SEED = 11
+SIM_SCENES = 2
+SIM_SECONDS = 4.0
+
+
+@pytest.fixture(scope="session")
+def sim_nuscenes_root(tmp_path_factory) -> Path:
+    """A simulated nuScenes dataroot (version v1.0-mini): 2 scenes of 4 s."""
+    from ogmbench.sim.run import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("sim_nuscenes") / "dataroot"
+    simulate(SimConfig(out=str(out), format="nuscenes", scenes=SIM_SCENES, seconds=SIM_SECONDS,
+                       seed=SIM_SEED, workers=2), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def sim_waymo_root(tmp_path_factory) -> Path:
+    """The same simulated world as ``sim_nuscenes_root``, written as Waymo segments."""
+    from ogmbench.sim.run import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("sim_waymo") / "segments"
+    simulate(SimConfig(out=str(out), format="waymo", scenes=SIM_SCENES, seconds=SIM_SECONDS,
+                       seed=SIM_SEED, workers=2), progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def sim_nuscenes_store(sim_nuscenes_root, tmp_path_factory) -> Path:
+    """``sim_nuscenes_root`` built into a store with the default options."""
+    from ogmbench.build import BuildConfig, build_store
+    from ogmbench.sources.nuscenes import NuScenesSource
+
+    out = tmp_path_factory.mktemp("stores") / "nuscenes.zarr"
+    summary = build_store(NuScenesSource(str(sim_nuscenes_root), "v1.0-mini"), out,
+                          BuildConfig(), workers=1, progress=False)
+    assert not summary.failed
+    return out
