@@ -75,6 +75,11 @@ def build_grids(dataset, dataroot, version, poses_csv, out, workers, executor, a
                f"({summary.frames_per_second:.1f} frames/s, --workers {workers})")
     for reason, count in sorted(summary.skipped().items()):
         click.echo(f"skipped: {count} x {reason}")
+    faults = summary.faults()
+    for message in faults[:10]:
+        click.echo(f"  {message}")
+    if len(faults) > 10:
+        click.echo(f"  ... and {len(faults) - 10} more")
     for reason, count in sorted(summary.dropped_points().items()):
         if count:
             click.echo(f"dropped points: {count} x {reason}")

@@ -29,6 +29,7 @@ from ogmbench.sources.base import FrameError, SceneInfo, Source, SourceError
 from ogmbench.store import OgmStore, probability_to_uint8
 
 DEFAULT_MAP_LAYERS = ("drivable_area", "ped_crossing", "stop_line")
+MAX_FAULT_MESSAGES = 20
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,13 @@ class SceneReport:
     seconds: float = 0.0
     skipped: Counter = field(default_factory=Counter)   # reason -> count
     dropped_points: Counter = field(default_factory=Counter)
+    faults: list = field(default_factory=list)          # first messages, naming their files
     error: str = ""
+
+    def fault(self, reason: str, message: str) -> None:
+        self.skipped[reason] += 1
+        if len(self.faults) < MAX_FAULT_MESSAGES:
+            self.faults.append(message)
 
 
 def frame_schedule(timestamps_us: np.ndarray, interval_us: int) -> np.ndarray:
@@ -118,9 +125,10 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
             points = sweep.load_points()
             state, stats = sweep_measurement(points, sweep.ego_from_sensor, grid, config.occupancy)
         except (FrameError, ValueError) as exc:
+            message = str(exc) if sweep.path in str(exc) else f"{sweep.path}: {exc}"
             if config.strict:
-                raise BuildError(str(exc)) from None
-            report.skipped["unreadable sweep"] += 1
+                raise BuildError(message) from None
+            report.fault("unreadable sweep", message)
             if i in emit:
                 report.skipped["frame dropped (its sweep unreadable)"] += 1
             continue
@@ -150,7 +158,7 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
                 except FrameError as exc:
                     if config.strict:
                         raise BuildError(str(exc)) from None
-                    report.skipped[f"unreadable {channel} image (frame left black)"] += 1
+                    report.fault(f"unreadable {channel} image (frame left black)", str(exc))
     maps = None
     if config.map_layers:
         rasterize = reader.map_rasterizer(grid, config.map_layers)
@@ -196,6 +204,9 @@ class BuildSummary:
         for r in self.built:
             total.update(r.skipped)
         return total
+
+    def faults(self) -> list[str]:
+        return [m for r in self.built for m in r.faults]
 
     def dropped_points(self) -> Counter:
         total = Counter()

@@ -1,0 +1,168 @@
+"""build-grids under faults: bad files, bad arguments, kill -9, resuming, Ray."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cli.main import main
+from ogmbench.store import OgmStore
+
+
+def build_cli(dataroot, out, *extra):
+    return CliRunner().invoke(main, ["build-grids", "--dataset", "nuscenes", "--dataroot",
+                                     str(dataroot), "--version", "v1.0-mini", "--out", str(out),
+                                     "--workers", "1", "--no-progress", *extra])
+
+
+def store_arrays(path) -> dict:
+    store = OgmStore.open(path)
+    out = {}
+    for name in store.scene_names():
+        scene = store.scene(name)
+        for key in ("ogm", "camera", "map", "timestamp_us", "ego_pose"):
+            out[(name, key)] = np.asarray(getattr(scene, key)[...])
+    return out
+
+
+@pytest.fixture()
+def dataroot_copy(sim_nuscenes_root, tmp_path) -> Path:
+    """A private copy of the simulated dataroot that a test may damage."""
+    dst = tmp_path / "dataroot"
+    shutil.copytree(sim_nuscenes_root, dst)
+    return dst
+
+
+def lidar_files(root: Path, scene_index: int = 0) -> list[Path]:
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes("v1.0-mini", str(root), verbose=False)
+    scene = nusc.scene[scene_index]
+    sd = nusc.get("sample_data", nusc.get("sample", scene["first_sample_token"])["data"]["LIDAR_TOP"])
+    files = [root / sd["filename"]]
+    while sd["next"]:
+        sd = nusc.get("sample_data", sd["next"])
+        files.append(root / sd["filename"])
+    return files
+
+
+def test_faulty_sweeps_are_skipped_counted_and_named(dataroot_copy, tmp_path):
+    files = lidar_files(dataroot_copy)
+    truncated, missing, nan_sweep = files[5], files[9], files[12]
+    data = truncated.read_bytes()
+    truncated.write_bytes(data[: len(data) - 7])
+    missing.unlink()
+    points = np.fromfile(nan_sweep, dtype=np.float32).reshape(-1, 5)
+    points[:25, :3] = np.nan
+    points.tofile(nan_sweep)
+    out = build_cli(dataroot_copy, tmp_path / "s.zarr")
+    assert out.exit_code == 0, out.output
+    assert "skipped: 2 x unreadable sweep" in out.output
+    assert str(truncated) in out.output and "not a whole number" in out.output
+    assert str(missing) in out.output and "missing" in out.output
+    assert "dropped points: 25 x non-finite" in out.output
+    strict = build_cli(dataroot_copy, tmp_path / "strict.zarr", "--strict")
+    assert strict.exit_code == 3 and "failed scene" in strict.output
+    assert "Traceback" not in strict.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--version", "v9.9"], "no nuScenes version 'v9.9'"),
+    (["--workers", "0"], "--workers"),
+    (["--grid-size", "127"], "--grid-size"),
+])
+def test_bad_arguments_give_one_line_errors(sim_nuscenes_root, tmp_path, args, message):
+    runner = CliRunner()
+    base = ["build-grids", "--dataset", "nuscenes", "--dataroot", str(sim_nuscenes_root),
+            "--version", "v1.0-mini", "--out", str(tmp_path / "s.zarr"), "--no-progress"]
+    out = runner.invoke(main, base + args)
+    assert out.exit_code in (1, 2) and message in out.output
+    assert "Traceback" not in out.output
+
+
+def test_not_a_nuscenes_dataroot(tmp_path):
+    (tmp_path / "v1.0-mini").mkdir()
+    (tmp_path / "v1.0-mini" / "scene.json").write_text("[]")
+    out = build_cli(tmp_path, tmp_path / "s.zarr")
+    assert out.exit_code == 1 and "not a readable nuScenes dataroot" in out.output
+    out = build_cli(tmp_path / "nowhere", tmp_path / "s.zarr")
+    assert out.exit_code == 1 and "dataroot is not a directory" in out.output
+
+
+def test_rerun_skips_complete_scenes_and_never_touches_them(sim_nuscenes_root, dataroot_copy, tmp_path):
+    out = tmp_path / "s.zarr"
+    assert build_cli(sim_nuscenes_root, out).exit_code == 0
+    before = store_arrays(out)
+    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    # Damage the raw data; a rerun must not rebuild (or corrupt) complete scenes.
+    for f in lidar_files(dataroot_copy)[:10]:
+        f.write_bytes(b"junk")
+    again = build_cli(dataroot_copy, out)
+    assert again.exit_code == 0 and "already complete: 2" in again.output
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == mtimes
+    after = store_arrays(out)
+    assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
+    other = CliRunner().invoke(main, ["build-grids", "--dataset", "nuscenes", "--dataroot",
+                                      str(sim_nuscenes_root), "--version", "v1.0-mini", "--out",
+                                      str(out), "--decay", "0.8", "--no-progress"])
+    assert other.exit_code == 1 and "other options" in other.output
+
+
+def test_kill_9_mid_build_then_rerun_equals_an_uninterrupted_build(sim_nuscenes_root, tmp_path):
+    reference = tmp_path / "reference.zarr"
+    assert build_cli(sim_nuscenes_root, reference).exit_code == 0
+    killed = tmp_path / "killed.zarr"
+    cmd = [sys.executable, "-m", "cli.main", "build-grids", "--dataset", "nuscenes", "--dataroot",
+           str(sim_nuscenes_root), "--version", "v1.0-mini", "--out", str(killed), "--workers", "1",
+           "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            cwd=Path(__file__).resolve().parents[1])
+    # Kill as soon as the first scene's arrays are being written.
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if list((killed / "scenes").glob("*/ogm/zarr.json")):
+            break
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    store = OgmStore.open(killed)
+    n_complete = len(store.scene_names())
+    n_groups = len(store.scene_names(complete_only=False))
+    print(f"after kill -9: {n_complete} complete scene(s), {n_groups - n_complete} incomplete")
+    assert n_complete < 2, "the build finished before the kill; the test proves nothing"
+    out = build_cli(sim_nuscenes_root, killed)
+    assert out.exit_code == 0, out.output
+    ref, got = store_arrays(reference), store_arrays(killed)
+    assert ref.keys() == got.keys()
+    for key in ref:
+        assert np.array_equal(ref[key], got[key]), key
+
+
+def test_ray_executor_on_a_local_instance(sim_nuscenes_root, tmp_path):
+    pytest.importorskip("ray")
+    ray_out = tmp_path / "ray.zarr"
+    out = CliRunner().invoke(main, ["build-grids", "--dataset", "nuscenes", "--dataroot",
+                                    str(sim_nuscenes_root), "--version", "v1.0-mini", "--out",
+                                    str(ray_out), "--executor", "ray", "--workers", "2",
+                                    "--no-progress"])
+    assert out.exit_code == 0, out.output
+    serial = tmp_path / "serial.zarr"
+    assert build_cli(sim_nuscenes_root, serial).exit_code == 0
+    a, b = store_arrays(ray_out), store_arrays(serial)
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_info_prints_splits_and_size(sim_nuscenes_store):
+    out = CliRunner().invoke(main, ["info", str(sim_nuscenes_store)])
+    assert out.exit_code == 0
+    assert "frames" in out.output and "size on disk" in out.output
+    bad = CliRunner().invoke(main, ["info", "/nonexistent.zarr"])
+    assert bad.exit_code == 1 and "not an ogmbench store" in bad.output
