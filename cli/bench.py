@@ -36,3 +36,36 @@ def kernels(pairs: int, reference_pairs: int, cold: bool, as_json: bool) -> None
         click.echo(json.dumps(results, indent=2, default=float))
     else:
         click.echo(format_report("ogmbench bench kernels (measured in this run)", results))
+
+
+@bench.command("ground")
+@click.option("--dataroot", type=click.Path(file_okay=False), default=None,
+              help="nuScenes dataroot with lidarseg (default: simulate 2 scenes of 4 s now).")
+@click.option("--version", default="v1.0-mini", show_default=True)
+@click.option("--max-sweeps", default=400, show_default=True, type=click.IntRange(min=1))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
+def ground(dataroot: str | None, version: str, max_sweeps: int, as_json: bool) -> None:
+    """Ground segmentation precision/recall against nuScenes-lidarseg labels."""
+    import tempfile
+
+    from cli._user_errors import user_errors
+    from ogmbench.bench import format_report, machine_summary
+    from ogmbench.bench.ground import bench_ground
+
+    with tempfile.TemporaryDirectory() as tmp, user_errors():
+        if dataroot is None:
+            from ogmbench.sim.run import SimConfig, simulate
+
+            dataroot = f"{tmp}/sim"
+            click.echo("simulating 2 scenes of 4 s (seed 0) with lidarseg labels ...", err=True)
+            simulate(SimConfig(out=dataroot, format="nuscenes", scenes=2, seconds=4.0, seed=0,
+                               version=version), progress=False)
+        try:
+            results = {"machine": machine_summary(), "dataroot": dataroot,
+                       "ground": bench_ground(dataroot, version, max_sweeps)}
+        except ValueError as exc:
+            raise click.ClickException(str(exc)) from None
+    if as_json:
+        click.echo(json.dumps(results, indent=2))
+    else:
+        click.echo(format_report("ogmbench bench ground (measured in this run)", results))

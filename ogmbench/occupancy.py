@@ -60,12 +60,13 @@ def select_returns(points, ego_from_sensor, min_range, body, use_body):
         ego = ego_from_sensor[:3, :3] @ points[:3] + ego_from_sensor[:3, 3:]
         on_body = use_body & (body[0] <= ego[0] <= body[1]) & (body[2] <= ego[1] <= body[3])
         keep = finite & ~close & ~on_body
-        return points[:3, keep], ego[:, keep], (~finite).sum(), (finite & close).sum(),
-               (finite & ~close & on_body).sum()
+        return (points[:3, keep], ego[:, keep], flatnonzero(keep), (~finite).sum(),
+                (finite & close).sum(), (finite & ~close & on_body).sum())
     """
     n = points.shape[1]
     sensor = np.empty((3, n), dtype=np.float64)
     ego = np.empty((3, n), dtype=np.float64)
+    kept = np.empty(n, dtype=np.int64)
     m = ego_from_sensor
     r2 = min_range * min_range
     n_nonfinite = 0
@@ -93,8 +94,9 @@ def select_returns(points, ego_from_sensor, min_range, body, use_body):
         ego[0, k] = ex
         ego[1, k] = ey
         ego[2, k] = m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3]
+        kept[k] = i
         k += 1
-    return sensor[:, :k], ego[:, :k], n_nonfinite, n_close, n_body
+    return sensor[:, :k], ego[:, :k], kept[:k], n_nonfinite, n_close, n_body
 
 
 def sweep_measurement(points_sensor: np.ndarray, ego_from_sensor: np.ndarray,
@@ -118,7 +120,7 @@ def sweep_measurement(points_sensor: np.ndarray, ego_from_sensor: np.ndarray,
         raise ValueError(f"points_sensor must have shape (3+, n), got {points.shape}")
     body = np.asarray(params.ego_body if params.ego_body is not None else (0.0, 0.0, 0.0, 0.0),
                       dtype=np.float64)
-    sensor, ego, n_nonfinite, n_close, n_body = select_returns(
+    sensor, ego, _, n_nonfinite, n_close, n_body = select_returns(
         points, ego_from_sensor, float(params.min_range), body, params.ego_body is not None)
     stats = SweepStats(n_points=points.shape[1], n_nonfinite=n_nonfinite, n_close=n_close,
                        n_ego_body=n_body)

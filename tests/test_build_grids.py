@@ -201,3 +201,19 @@ def test_splits_follow_the_documented_rule(built):
     _, store = built
     for name in store.scene_names():
         assert store.scene(name).split == hash_split(name)
+
+
+def test_bench_ground_against_lidarseg(sim_nuscenes_root):
+    from click.testing import CliRunner
+
+    from cli.main import main
+
+    out = CliRunner().invoke(main, ["bench", "ground", "--dataroot", str(sim_nuscenes_root),
+                                    "--json"])
+    assert out.exit_code == 0, out.output
+    import json
+
+    g = json.loads(out.output)["ground"]
+    assert g["sweeps"] > 100 and g["points"] > 1_000_000
+    assert g["nonground_precision"] > 0.97 and g["nonground_recall"] > 0.85
+    assert g["ground_recall"] > 0.97
