@@ -263,7 +263,8 @@ class PointCloudSource:
 
     :param root: the scene directory, or a directory of scene directories.
     :param poses_csv: a bare file name looked up in every scene directory (default
-        ``poses.csv``), or a path (with a directory part) to one CSV for a single-scene root.
+        ``poses.csv``), or a path (with a directory part) to one CSV for a single-scene root (a
+        bare name absent from a single scene directory is also tried as a path).
     :param match: ``"auto"``, ``"timestamp"`` or ``"order"``.
     :param timestamp_unit: unit of the CSV timestamps and timestamp file names.
     :param match_tolerance_us: largest |scan time - row time| in timestamp matching.
@@ -331,6 +332,8 @@ class PointCloudSource:
                                   f"give poses_csv as a file name found in each of them, "
                                   f"not the path {self.poses_csv}")
             return p
+        if not (directory / p).exists() and p.is_file() and n_scenes == 1:
+            return p  # a bare name that is not in the scene directory but in the working directory
         return directory / p
 
     def scenes(self) -> list[SceneInfo]:
