@@ -18,11 +18,13 @@ def _register() -> None:
     from cli.bench import bench
     from cli.build_grids import build_grids, info
     from cli.selfcheck import selfcheck
+    from cli.train import train
 
     main.add_command(bench)
     main.add_command(build_grids)
     main.add_command(info)
     main.add_command(selfcheck)
+    main.add_command(train)
     from cli.evaluate import evaluate; main.add_command(evaluate)  # noqa: E702
     from cli.models import models; main.add_command(models)  # noqa: E702
     from cli.leaderboard import leaderboard; main.add_command(leaderboard)  # noqa: E702

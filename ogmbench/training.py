@@ -1,0 +1,130 @@
+"""What ``ogmbench train`` hands a model's trainer, and the PyTorch Lightning set-up they share.
+
+Trainers live with their models (``lopr.train``, ``baselines.train``) and are found by name
+through the ``ogmbench.trainers`` entry-point group, like forecasters. Each is a function
+``train(request: TrainRequest) -> Path`` returning the checkpoint it wrote (a forecaster
+checkpoint that ``ogmbench evaluate --checkpoint`` loads).
+
+:func:`lightning_trainer` is the one place that decides devices, DDP, logging, checkpointing and
+seeding, so every model trains the same way: on CPU here, and with the same command on one or
+more GPUs (``--devices 4`` picks DDP; ``--num-nodes`` spans machines, launched the way Lightning
+documents for the cluster at hand).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, fields
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any, Callable
+
+TRAINER_GROUP = "ogmbench.trainers"
+
+
+class TrainingError(ValueError):
+    """A training request that cannot be served (unknown model, bad config, missing store)."""
+
+
+@dataclass(frozen=True)
+class TrainRequest:
+    """One ``ogmbench train`` invocation.
+
+    :param config: a preset name of the model ("paper", "cpu", ...) or a path to a JSON file of
+        the model's config fields (unknown fields are an error).
+    :param stage: model-specific training stage (LOPR: "autoencoder" or "predictor").
+    :param max_steps: overrides the config's step budget (smoke tests, quick looks).
+    """
+
+    model: str
+    store: str
+    out: str
+    config: str = "cpu"
+    stage: str | None = None
+    resume: bool = False
+    seed: int = 0
+    max_steps: int | None = None
+    accelerator: str = "auto"
+    devices: str = "auto"
+    num_nodes: int = 1
+    progress: bool = True
+
+
+def available_trainers() -> list[str]:
+    return sorted(ep.name for ep in entry_points(group=TRAINER_GROUP))
+
+
+def trainer_for(model: str) -> Callable[[TrainRequest], Path]:
+    """The installed ``train`` function for ``model``."""
+    eps = {ep.name: ep for ep in entry_points(group=TRAINER_GROUP)}
+    if model not in eps:
+        raise TrainingError(f"no trainer for model {model!r}; trainable: "
+                            f"{', '.join(sorted(eps)) or '(none installed)'}")
+    return eps[model].load()
+
+
+def resolve_config(config_cls: type, presets: dict[str, Any], choice: str):
+    """A config dataclass instance from a preset name or a JSON file of its fields."""
+    if choice in presets:
+        return presets[choice]
+    path = Path(choice)
+    if not path.is_file():
+        raise TrainingError(f"--config: {choice!r} is neither a preset ({', '.join(presets)}) "
+                            "nor a file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise TrainingError(f"{path}: not JSON ({exc})") from None
+    known = {f.name for f in fields(config_cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise TrainingError(f"{path}: unknown config field(s) {', '.join(sorted(unknown))}")
+    return config_cls(**data)
+
+
+def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
+                      val_check_interval: int | None = None, checkpoint_every: int = 500,
+                      gradient_clip_val: float | None = None, log_every: int = 10):
+    """A ``pytorch_lightning.Trainer`` with the project's conventions.
+
+    CSV and TensorBoard logs under ``out_dir``; the last checkpoint and one every
+    ``checkpoint_every`` steps in ``out_dir/checkpoints`` (``last.ckpt`` is what ``--resume``
+    continues from); seeds set from the request; DDP when more than one device is asked for.
+    """
+    import pytorch_lightning as pl
+    from pytorch_lightning.callbacks import ModelCheckpoint
+    from pytorch_lightning.loggers import CSVLogger, TensorBoardLogger
+
+    pl.seed_everything(request.seed, workers=True, verbose=False)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    devices: Any = request.devices
+    if isinstance(devices, str) and devices.isdigit():
+        devices = int(devices)
+    many = (isinstance(devices, int) and devices > 1) or request.num_nodes > 1
+    return pl.Trainer(
+        default_root_dir=str(out_dir),
+        max_steps=max_steps,
+        accelerator=request.accelerator,
+        devices=devices,
+        num_nodes=request.num_nodes,
+        strategy="ddp" if many else "auto",
+        logger=[CSVLogger(str(out_dir), name="logs"), TensorBoardLogger(str(out_dir), name="tb")],
+        callbacks=[ModelCheckpoint(dirpath=str(out_dir / "checkpoints"), save_last=True,
+                                   every_n_train_steps=checkpoint_every, save_top_k=-1)],
+        val_check_interval=val_check_interval,
+        check_val_every_n_epoch=None if val_check_interval else 1,
+        gradient_clip_val=gradient_clip_val,
+        log_every_n_steps=log_every,
+        enable_progress_bar=request.progress,
+        enable_model_summary=False,
+        deterministic=False,
+    )
+
+
+def resume_path(request: TrainRequest, out_dir: Path) -> str | None:
+    """``out_dir/checkpoints/last.ckpt`` when resuming (an error if there is none)."""
+    if not request.resume:
+        return None
+    last = out_dir / "checkpoints" / "last.ckpt"
+    if not last.is_file():
+        raise TrainingError(f"--resume: no {last} to resume from")
+    return str(last)
