@@ -114,6 +114,9 @@ def make_frame(t_us: int, pose: np.ndarray = np.eye(4), *, top_image=None, pixel
         if second_return:
             las.ri_return2.range_image_compressed = matrix_float(front_image)
     if jpeg is not None:
+        cc = f.context.camera_calibrations.add()
+        cc.name = 1
+        cc.width, cc.height = 32, 24
         im = f.images.add()
         im.name = 1
         im.image = jpeg
@@ -311,6 +314,11 @@ def test_front_camera_is_decoded_as_rgb(tmp_path):
     assert out.shape == (24, 32, 3) and out.dtype == np.uint8
     assert out[12, 4, 0] > 200 and out[12, 4, 2] < 50
     assert out[12, 28, 2] > 200 and out[12, 28, 0] < 50
+    # decoded at reduced scale when the pipeline asks only for a smaller image
+    (half,) = reader.camera_images("FRONT", min_size=(12, 16))
+    small = half.load()
+    assert small.shape == (12, 16, 3) and small[6, 2, 0] > 200 and small[6, 14, 2] > 200
+    assert reader.camera_images("FRONT", min_size=(13, 16))[0].load().shape == (24, 32, 3)
     assert reader.camera_images("SIDE_LEFT") == []
     with pytest.raises(SourceError, match="unknown camera"):
         reader.camera_images("CAM_BACK_LEFTISH")

@@ -439,7 +439,8 @@ class PointCloudSceneReader:
     def sweeps(self) -> list[LidarSweep]:
         return list(self._sweeps)
 
-    def camera_images(self, channel: str) -> list[CameraImage]:
+    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
+                      ) -> list[CameraImage]:
         return []
 
     def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]

@@ -638,6 +638,7 @@ class WaymoSceneReader:
         self.info = info
         self.path = info.key
         self._entries: list[_FrameEntry] | None = None
+        self._camera_sizes: dict[int, tuple[int, int]] = {}   # camera -> (height, width)
 
     # ----- index -----------------------------------------------------------------------------
     def _index(self) -> list[_FrameEntry]:
@@ -669,6 +670,9 @@ class WaymoSceneReader:
                         e.has_map = len(frame.map_features) > 0
                         if frame.HasField("map_pose_offset"):
                             e.map_offset = (frame.map_pose_offset.x, frame.map_pose_offset.y)
+                        if not self._camera_sizes:
+                            self._camera_sizes = {int(c.name): (int(c.height), int(c.width))
+                                                  for c in frame.context.camera_calibrations}
                         for im in frame.images:
                             t = (int(round(im.pose_timestamp * 1e6)) if im.pose_timestamp > 0
                                  else e.timestamp_us)
@@ -703,19 +707,28 @@ class WaymoSceneReader:
         return out
 
     # ----- cameras ---------------------------------------------------------------------------
-    def camera_images(self, channel: str) -> list[CameraImage]:
+    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
+                      ) -> list[CameraImage]:
         """Images of one camera (``FRONT``, ``FRONT_LEFT``, ... or ``CAM_FRONT``, ...), JPEG
-        decoded to RGB on load; empty if the segment has no such camera."""
+        decoded to RGB on load; empty if the segment has no such camera.
+
+        :param min_size: (rows, cols) the decoded image must keep: with the camera's size from
+            ``context.camera_calibrations``, JPEGs are decoded at 1/2, 1/4 or 1/8 scale (DCT
+            scaling) when that stays at least this large.
+        """
         key = _CAMERA_ALIASES.get(channel.upper(), channel.upper())
         if key not in CAMERA_NAMES:
             raise SourceError(f"waymo: unknown camera {channel!r}; Waymo cameras are "
                               f"{', '.join(CAMERA_NAMES)} (or CAM_FRONT, ...)")
         cam = CAMERA_NAMES[key]
+        entries = self._index()
+        height, width = self._camera_sizes.get(cam, (0, 0))
+        reduce = jpeg_reduction(height, width, min_size)
         return [CameraImage(timestamp_us=e.cameras[cam], channel=key,
                             load=_ImageLoader(self.path, e.index, e.offset, cam,
-                                              self.source.check_crc),
+                                              self.source.check_crc, reduce),
                             path=f"{self.path}#record{e.index}")
-                for e in self._index() if cam in e.cameras]
+                for e in entries if cam in e.cameras]
 
     # ----- maps ------------------------------------------------------------------------------
     def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]
@@ -926,15 +939,27 @@ def frame_points(frame, lasers: tuple[str, ...] = ("TOP",), returns: tuple[int, 
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
 
+def jpeg_reduction(height: int, width: int, min_size: tuple[int, int] | None) -> int:
+    """Largest JPEG decode reduction in (1, 2, 4, 8) that keeps a height x width image at least
+    ``min_size`` (rows, cols); 1 when a size is unknown (0) or no minimum is asked."""
+    if not min_size or not height or not width:
+        return 1
+    for factor in (8, 4, 2):
+        if height // factor >= min_size[0] and width // factor >= min_size[1]:
+            return factor
+    return 1
+
+
 @dataclass
 class _ImageLoader:
-    """Picklable lazy JPEG loader: <np.uint8: h, w, 3> RGB."""
+    """Picklable lazy JPEG loader: <np.uint8: h, w, 3> RGB, decoded at 1/``reduce`` scale."""
 
     path: str
     index: int
     offset: int
     camera: int
     check_crc: bool = True
+    reduce: int = 1
 
     def __call__(self) -> np.ndarray:
         import cv2
@@ -947,7 +972,9 @@ class _ImageLoader:
             raise FrameError(f"{where}: not a Waymo Frame ({ex})") from None
         for im in frame.images:
             if int(im.name) == self.camera:
-                bgr = cv2.imdecode(np.frombuffer(im.image, np.uint8), cv2.IMREAD_COLOR)
+                flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+                        4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[self.reduce]
+                bgr = cv2.imdecode(np.frombuffer(im.image, np.uint8), flag)
                 if bgr is None:
                     raise FrameError(f"{where}: camera {im.name} image is not a decodable JPEG")
                 return np.ascontiguousarray(bgr[:, :, ::-1])
