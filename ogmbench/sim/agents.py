@@ -175,6 +175,7 @@ class TrafficSim:
         self.cross_share = 0.3  # pedestrians that cross are rarer than those walking along
         self.kind_p = dict(car=0.66, van=0.12, truck=0.08, bus=0.04, cyclist=0.10)
         self.guard_events = 0
+        self.guard_max_speed = 0.0  # fastest speed (m/s) an agent had when the guard stopped it
         self._seed_population()
 
     # -- population ---------------------------------------------------------------------------
@@ -375,12 +376,15 @@ class TrafficSim:
             cand = np.where(dist[a.idx] < look + 8.0)[0]
             if len(cand) == 0:
                 continue
-            ss = a.s + a.spec.length / 2 + np.arange(0.0, look, step)
+            # pedestrians sweep from their centre: on a turn, a neighbour beside the body counts
+            start = 0.0 if a.is_ped else a.spec.length / 2
+            ss = a.s + start + np.arange(0.0, look, step)
             ss = ss[ss <= a.route.path.length + 5]
             if len(ss) == 0:
                 continue
             pts = a.route.path.xy(ss)
-            margin = a.spec.width / 2 + (0.15 if a.is_ped else 0.35)
+            # pedestrians turn on the spot and pass at angles: sweep their whole footprint circle
+            margin = (math.hypot(a.spec.length, a.spec.width) / 2 + 0.1) if a.is_ped else a.spec.width / 2 + 0.35
             bx = boxes[cand]                               # <J, 5>
             c, s = np.cos(bx[:, 2])[:, None], np.sin(bx[:, 2])[:, None]
             dx = pts[None, :, 0] - bx[:, 0:1]
@@ -395,13 +399,17 @@ class TrafficSim:
                 j = int(cand[r])
                 b = self.agents[j]
                 vl = max(0.0, b.v * math.cos(b.pose[2] - a.pose[2]))
-                out[a.idx] = (float(first.min() * step), vl, j)
-        # mutual blocking (crossing paths): the one nearer the conflict goes first
-        for i, (g, _, j) in list(out.items()):
-            if j in out and out[j][2] == i and i in out:
-                gj = out[j][0]
-                loser = i if (g, i) > (gj, j) else j
-                out.pop(loser, None)
+                out[a.idx] = (max(float(first.min() * step) + start - a.spec.length / 2, 0.0), vl, j)
+        # mutual blocking (crossing paths): the one nearer the conflict goes first, unless a stop
+        # line or curb holds it anyway (then the other keeps waiting behind it)
+        for i in list(out):
+            if i not in out:
+                continue
+            g, _, j = out[i]
+            if j in out and out[j][2] == i:
+                first = i if (g, i) < (out[j][0], j) else j
+                if self._obstacle(self.agents[first])[0] > out[first][0] + 0.5:
+                    out.pop(first)
         return out
 
     def step(self) -> None:
@@ -458,6 +466,7 @@ class TrafficSim:
                         a = self.agents[k]
                         if (a.s, a.pose) != (old[k][0], old[k][2]):
                             self.guard_events += 1
+                            self.guard_max_speed = max(self.guard_max_speed, old[k][1])
                         a.s, a.pose = old[k][0], old[k][2]
                         a.v = 0.0
         # despawn at the end of the path
@@ -498,7 +507,8 @@ class TrafficSim:
                 pose[:idx[0], i] = pose[idx[0], i]
                 pose[idx[-1] + 1:, i] = pose[idx[-1], i]
         return Trajectories(np.arange(T) * DT, pose, speed, pres, list(self.specs),
-                            guard_events=self.guard_events, ego_stops=ego_stops)
+                            guard_events=self.guard_events, ego_stops=ego_stops,
+                            extra={"guard_max_speed": self.guard_max_speed})
 
 
 def simulate_traffic(world: World, rng: np.random.Generator, seconds: float) -> Trajectories:

@@ -39,14 +39,15 @@ def scene_stats(seed: int, seconds: float = 20.0, index: int = 0) -> dict:
             "visible_pedestrians": kinds.count("pedestrian"), "visible_cyclists": kinds.count("cyclist"),
             "ego_mean_speed": float(v.mean()), "ego_max_speed": float(v.max()),
             "ego_stopped_fraction": float(np.mean(v < 0.2)), "ego_stops": int(tr.ego_stops),
-            "ego_distance": float(np.sum(v) * (tr.time[1] - tr.time[0])), "guard_events": tr.guard_events}
+            "ego_distance": float(np.sum(v) * (tr.time[1] - tr.time[0])), "guard_events": tr.guard_events,
+            "guard_max_speed": float(tr.extra.get("guard_max_speed", 0.0))}
 
 
 def table(rows: list[dict]) -> str:
     """Markdown table of :func:`scene_stats` rows plus a summary line."""
     cols = ["seed", "layout", "lanes", "visible_moving", "visible_vehicles", "visible_pedestrians",
             "visible_cyclists", "ego_mean_speed", "ego_max_speed", "ego_stopped_fraction", "ego_stops",
-            "ego_distance"]
+            "ego_distance", "guard_events"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join(f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
@@ -58,7 +59,8 @@ def table(rows: list[dict]) -> str:
                f"max {max(vm)}; ego mean speed: min {min(ms):.2f}, median {statistics.median(ms):.2f}, "
                f"max {max(ms):.2f} m/s; scenes where the ego stops at least once: "
                f"{sum(r['ego_stops'] > 0 for r in rows)}/{len(rows)}; guard events: "
-               f"{sum(r['guard_events'] for r in rows)}")
+               f"{sum(r['guard_events'] for r in rows)} in {sum(r['guard_events'] > 0 for r in rows)} scenes, "
+               f"at speeds up to {max(r['guard_max_speed'] for r in rows):.2f} m/s")
     return "\n".join(out)
 
 
