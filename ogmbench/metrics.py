@@ -318,6 +318,8 @@ def _as_stack(a, name: str) -> tuple[np.ndarray, bool]:
     :return: (stack, whether the input was a single (H, W) grid).
     """
     a = np.asarray(a)
+    if a.dtype.kind in "uf" and not a.dtype.isnative:
+        a = a.astype(a.dtype.newbyteorder("="))  # e.g. big-endian data read from a file
     if a.dtype == np.float16:
         a = a.astype(np.float32)  # exact widening
     elif a.dtype not in (np.uint8, np.float32, np.float64):

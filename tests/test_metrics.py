@@ -221,6 +221,16 @@ def test_hand_computed_empty_classes():
     assert image_similarity(m1, m2, empty_class_rule="zero_if_both_empty") == 16 + 0 + 1 / 16
 
 
+def test_float16_and_non_native_byte_order():
+    rng = np.random.default_rng(10)
+    m1, m2 = make_grid(rng, (20, 30), "ogm").astype(np.float32), make_grid(rng, (20, 30), "uniform")
+    m2 = m2.astype(np.float32)
+    expected = image_similarity(m1, m2)
+    assert image_similarity(m1.astype(">f4"), m2.astype(">f4")) == expected
+    half1, half2 = m1.astype(np.float16), m2.astype(np.float16)
+    assert abs(image_similarity(half1, half2) - oracle_parts(half1, half2).sum()) <= 1e-9
+
+
 def test_empty_stack_and_noncontiguous_input():
     empty = np.zeros((0, 8, 8), np.float32)
     assert image_similarity(empty, empty).shape == (0,)

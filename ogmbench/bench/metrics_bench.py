@@ -195,8 +195,8 @@ def bench_image_similarity(n_batch: int = 10_000, n_repeat: int = 5, n_reference
         the repeats (mean over a loop of up to 200 distinct pairs); ``single_pair_us_median``;
         ``serial_batch_us_per_pair``: one (N, H, W) call with ``parallel=False``, per pair;
         ``parallel_batch_us_per_pair``: the same with ``parallel=True``;
-        ``parallel_speedup``: serial over parallel batch time (best of each), and
-        ``parallel_speedup_median`` from the medians;
+        ``parallel_speedup``: serial over parallel batch time (best of each; the two alternate
+        repeat by repeat), and ``parallel_speedup_median``, the median of the per-repeat ratios;
         ``reference_ms_per_pair``: the plain NumPy/Python implementation in this module on
         ``n_reference`` pairs; ``speedup_vs_reference_single`` = reference / single_pair_us and
         ``speedup_vs_reference_batched`` = reference / parallel_batch_us_per_pair;
@@ -223,14 +223,15 @@ def bench_image_similarity(n_batch: int = 10_000, n_repeat: int = 5, n_reference
     out["single_pair_us"] = min(single)
     out["single_pair_us_median"] = statistics.median(single)
 
-    serial = [t / n_batch * 1e6 for t in
-              _timings_s(lambda: image_similarity(pred, truth, parallel=False), n_repeat)]
-    parallel = [t / n_batch * 1e6 for t in
-                _timings_s(lambda: image_similarity(pred, truth, parallel=True), n_repeat)]
-    out["serial_batch_us_per_pair"] = min(serial)
-    out["parallel_batch_us_per_pair"] = min(parallel)
+    # Serial and parallel repeats alternate so that both meet the same outside load.
+    serial, parallel = [], []
+    for _ in range(n_repeat):
+        serial += _timings_s(lambda: image_similarity(pred, truth, parallel=False), 1)
+        parallel += _timings_s(lambda: image_similarity(pred, truth, parallel=True), 1)
+    out["serial_batch_us_per_pair"] = min(serial) / n_batch * 1e6
+    out["parallel_batch_us_per_pair"] = min(parallel) / n_batch * 1e6
     out["parallel_speedup"] = min(serial) / min(parallel)
-    out["parallel_speedup_median"] = statistics.median(serial) / statistics.median(parallel)
+    out["parallel_speedup_median"] = statistics.median(s / p for s, p in zip(serial, parallel))
 
     # The reference reads the same uint8 grids as the store's float32 read-back.
     ref_pred = pred[:n_reference].astype(np.float32) / np.float32(255)
