@@ -215,7 +215,8 @@ def test_pcd_written_with_open3d(tmp_path):
     pc.point.intensity = o3d.core.Tensor(inten)
     assert o3d.t.io.write_point_cloud(str(tmp_path / "000.pcd"), pc)
     assert o3d.t.io.write_point_cloud(str(tmp_path / "001.ply"), pc)
-    write_csv(tmp_path / "poses.csv", [(0, [0, 0, 0], [1, 0, 0, 0]), (100, [1, 0, 0], [1, 0, 0, 0])])
+    write_csv(tmp_path / "poses.csv",
+              [(0, [0, 0, 0], [1, 0, 0, 0]), (100, [1, 0, 0], [1, 0, 0, 0])])
     src = PointCloudSource(str(tmp_path), sensor_extrinsic=(0, 0, 1.8, 1, 0, 0, 0))
     sweeps = src.open_scene(src.scenes()[0]).sweeps()
     assert [s.timestamp_us for s in sweeps] == [0, 100]

@@ -18,7 +18,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ogmbench.formats.tfrecord import write_records
-from ogmbench.grid import GridSpec, transform_matrix
+from ogmbench.grid import GridSpec
 from ogmbench.sources.base import FrameError, SourceError, hash_split
 from ogmbench.sources.waymo import (WaymoSource, row_inclinations, scene_name_from_path)
 
@@ -413,7 +413,8 @@ def test_scene_names_splits_pickling_and_bad_roots(tmp_path):
                                                                                   "val")
     write_segment(tmp_path / "d" / "validation" / "segment-1001_2_with_camera_labels.tfrecord",
                   frames)
-    write_segment(tmp_path / "d" / "training" / "segment-1007_8_with_camera_labels.tfrecord", frames)
+    write_segment(tmp_path / "d" / "training" / "segment-1007_8_with_camera_labels.tfrecord",
+                  frames)
     write_segment(tmp_path / "d" / "testing" / "segment-1003_4_with_no_camera_labels.tfrecord",
                   frames)
     write_segment(tmp_path / "d" / "mine" / "my drive..1.tfrecord", frames)

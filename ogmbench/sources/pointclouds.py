@@ -66,7 +66,8 @@ _UNITS_TO_US = {"us": Decimal(1), "ns": Decimal("0.001"), "ms": Decimal(1000),
 _NUMBER = re.compile(r"^[0-9]+(\.[0-9]+)?$")
 _OPEN3D_HINT = 'reading .pcd/.ply scans needs open3d: pip install -e ".[open3d]"'
 _LIBUSB_HINT = ("open3d is installed but cannot load libusb-1.0: apt-get install -y libusb-1.0-0 "
-                "(or pip install libusb-package and LD_PRELOAD its libusb-1.0.so), see docs/sources.md")
+                "(or pip install libusb-package and LD_PRELOAD its libusb-1.0.so), "
+                "see docs/sources.md")
 
 
 def _open3d():

@@ -56,7 +56,7 @@ from typing import Callable, ClassVar, Sequence
 import numba as nb
 import numpy as np
 
-from ogmbench.formats.tfrecord import TFRecordError, masked_crc32c
+from ogmbench.formats.tfrecord import masked_crc32c
 from ogmbench.grid import GridSpec, invert_transform, se2_from_se3
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
                                    hash_split)
@@ -236,15 +236,13 @@ def _range_image_kernel(image, inclination, azimuth, out_from_laser, vehicle_fro
             if image[i, j, 0] > 0:
                 n += 1
     out = np.empty((6, n), np.float32)
-    cos_i = np.cos(inclination)
-    sin_i = np.sin(inclination)
-    cos_a = np.cos(azimuth)
-    sin_a = np.sin(azimuth)
+    cos_i, sin_i = np.cos(inclination), np.sin(inclination)
+    cos_a, sin_a = np.cos(azimuth), np.sin(azimuth)
     use_pose = pixel_pose.shape[0] == h and pixel_pose.shape[1] == w
+    e, o, f, m = vehicle_from_laser, out_from_vehicle, world_from_frame, out_from_laser
     # per-column cache of the last pixel pose's rotation (rolling shutter: poses vary by column)
     cache_rpy = np.full((w, 3), np.nan)
-    cache_rot = np.zeros((w, 3, 3))
-    rot = np.zeros((3, 3))
+    rot = np.zeros((w, 3, 3))
     k = 0
     for i in range(h):
         for j in range(w):
@@ -255,55 +253,44 @@ def _range_image_kernel(image, inclination, azimuth, out_from_laser, vehicle_fro
             sy = r * cos_i[i] * sin_a[j]
             sz = r * sin_i[i]
             if use_pose:
-                # laser -> vehicle at the pixel's time
-                qx = vehicle_from_laser[0, 0] * sx + vehicle_from_laser[0, 1] * sy + vehicle_from_laser[0, 2] * sz + vehicle_from_laser[0, 3]
-                qy = vehicle_from_laser[1, 0] * sx + vehicle_from_laser[1, 1] * sy + vehicle_from_laser[1, 2] * sz + vehicle_from_laser[1, 3]
-                qz = vehicle_from_laser[2, 0] * sx + vehicle_from_laser[2, 1] * sy + vehicle_from_laser[2, 2] * sz + vehicle_from_laser[2, 3]
-                roll = pixel_pose[i, j, 0]
-                pitch = pixel_pose[i, j, 1]
-                yaw = pixel_pose[i, j, 2]
-                if not (roll == cache_rpy[j, 0] and pitch == cache_rpy[j, 1] and yaw == cache_rpy[j, 2]):
-                    cr = math.cos(roll); sr = math.sin(roll)
-                    cp = math.cos(pitch); sp = math.sin(pitch)
-                    cy = math.cos(yaw); sy_ = math.sin(yaw)
-                    cache_rot[j, 0, 0] = cy * cp
-                    cache_rot[j, 0, 1] = cy * sp * sr - sy_ * cr
-                    cache_rot[j, 0, 2] = cy * sp * cr + sy_ * sr
-                    cache_rot[j, 1, 0] = sy_ * cp
-                    cache_rot[j, 1, 1] = sy_ * sp * sr + cy * cr
-                    cache_rot[j, 1, 2] = sy_ * sp * cr - cy * sr
-                    cache_rot[j, 2, 0] = -sp
-                    cache_rot[j, 2, 1] = cp * sr
-                    cache_rot[j, 2, 2] = cp * cr
-                    cache_rpy[j, 0] = roll
-                    cache_rpy[j, 1] = pitch
-                    cache_rpy[j, 2] = yaw
-                for a in range(3):
-                    for b in range(3):
-                        rot[a, b] = cache_rot[j, a, b]
-                # world, relative to the frame pose's origin (keeps float64 precision)
-                dx = float(pixel_pose[i, j, 3]) - world_from_frame[0, 3]
-                dy = float(pixel_pose[i, j, 4]) - world_from_frame[1, 3]
-                dz = float(pixel_pose[i, j, 5]) - world_from_frame[2, 3]
-                wx = rot[0, 0] * qx + rot[0, 1] * qy + rot[0, 2] * qz + dx
-                wy = rot[1, 0] * qx + rot[1, 1] * qy + rot[1, 2] * qz + dy
-                wz = rot[2, 0] * qx + rot[2, 1] * qy + rot[2, 2] * qz + dz
-                # back into the vehicle frame of the frame pose: R_F^T (w - t_F)
-                vx = world_from_frame[0, 0] * wx + world_from_frame[1, 0] * wy + world_from_frame[2, 0] * wz
-                vy = world_from_frame[0, 1] * wx + world_from_frame[1, 1] * wy + world_from_frame[2, 1] * wz
-                vz = world_from_frame[0, 2] * wx + world_from_frame[1, 2] * wy + world_from_frame[2, 2] * wz
-                m = out_from_vehicle
-                x = m[0, 0] * vx + m[0, 1] * vy + m[0, 2] * vz + m[0, 3]
-                y = m[1, 0] * vx + m[1, 1] * vy + m[1, 2] * vz + m[1, 3]
-                z = m[2, 0] * vx + m[2, 1] * vy + m[2, 2] * vz + m[2, 3]
+                roll, pitch, yaw = pixel_pose[i, j, 0], pixel_pose[i, j, 1], pixel_pose[i, j, 2]
+                if not (roll == cache_rpy[j, 0] and pitch == cache_rpy[j, 1]
+                        and yaw == cache_rpy[j, 2]):
+                    cr, sr = math.cos(roll), math.sin(roll)
+                    cp, sp = math.cos(pitch), math.sin(pitch)
+                    cy, sy_ = math.cos(yaw), math.sin(yaw)
+                    # Rz(yaw) @ Ry(pitch) @ Rx(roll)
+                    rot[j, 0, 0] = cy * cp
+                    rot[j, 0, 1] = cy * sp * sr - sy_ * cr
+                    rot[j, 0, 2] = cy * sp * cr + sy_ * sr
+                    rot[j, 1, 0] = sy_ * cp
+                    rot[j, 1, 1] = sy_ * sp * sr + cy * cr
+                    rot[j, 1, 2] = sy_ * sp * cr - cy * sr
+                    rot[j, 2, 0] = -sp
+                    rot[j, 2, 1] = cp * sr
+                    rot[j, 2, 2] = cp * cr
+                    cache_rpy[j, 0], cache_rpy[j, 1], cache_rpy[j, 2] = roll, pitch, yaw
+                # vehicle point at the pixel's time: E @ s
+                qx = e[0, 0] * sx + e[0, 1] * sy + e[0, 2] * sz + e[0, 3]
+                qy = e[1, 0] * sx + e[1, 1] * sy + e[1, 2] * sz + e[1, 3]
+                qz = e[2, 0] * sx + e[2, 1] * sy + e[2, 2] * sz + e[2, 3]
+                # world point relative to the frame pose's origin (keeps float64 precision):
+                # R_pixel @ q + (t_pixel - t_frame)
+                p = rot[j]
+                wx = p[0, 0] * qx + p[0, 1] * qy + p[0, 2] * qz + (pixel_pose[i, j, 3] - f[0, 3])
+                wy = p[1, 0] * qx + p[1, 1] * qy + p[1, 2] * qz + (pixel_pose[i, j, 4] - f[1, 3])
+                wz = p[2, 0] * qx + p[2, 1] * qy + p[2, 2] * qz + (pixel_pose[i, j, 5] - f[2, 3])
+                # into the vehicle frame of the frame pose: R_F^T @ w
+                vx = f[0, 0] * wx + f[1, 0] * wy + f[2, 0] * wz
+                vy = f[0, 1] * wx + f[1, 1] * wy + f[2, 1] * wz
+                vz = f[0, 2] * wx + f[1, 2] * wy + f[2, 2] * wz
+                out[0, k] = o[0, 0] * vx + o[0, 1] * vy + o[0, 2] * vz + o[0, 3]
+                out[1, k] = o[1, 0] * vx + o[1, 1] * vy + o[1, 2] * vz + o[1, 3]
+                out[2, k] = o[2, 0] * vx + o[2, 1] * vy + o[2, 2] * vz + o[2, 3]
             else:
-                m = out_from_laser
-                x = m[0, 0] * sx + m[0, 1] * sy + m[0, 2] * sz + m[0, 3]
-                y = m[1, 0] * sx + m[1, 1] * sy + m[1, 2] * sz + m[1, 3]
-                z = m[2, 0] * sx + m[2, 1] * sy + m[2, 2] * sz + m[2, 3]
-            out[0, k] = x
-            out[1, k] = y
-            out[2, k] = z
+                out[0, k] = m[0, 0] * sx + m[0, 1] * sy + m[0, 2] * sz + m[0, 3]
+                out[1, k] = m[1, 0] * sx + m[1, 1] * sy + m[1, 2] * sz + m[1, 3]
+                out[2, k] = m[2, 0] * sx + m[2, 1] * sy + m[2, 2] * sz + m[2, 3]
             out[3, k] = image[i, j, 1]
             out[4, k] = image[i, j, 2]
             out[5, k] = laser_id
@@ -446,7 +433,7 @@ def drivable_area_polygons(lanes: list[np.ndarray], road_edges: list[np.ndarray]
 
 def _stop_line_polygons(stop_signs, lanes_by_id: dict[int, np.ndarray], half_width: float,
                         depth: float):
-    """Stop lines derived from stop signs: across each controlled lane at its point nearest the sign.
+    """Stop lines derived from stop signs: across each controlled lane, nearest the sign.
 
     A rectangle ``2 * half_width`` wide across the lane and ``depth`` long along it, centred on
     the lane polyline point nearest the sign. Signs without known lanes give nothing.
@@ -499,7 +486,10 @@ def _fill(canvas: np.ndarray, geom, x0: float, y0: float, res: float) -> None:
 
 @dataclass
 class _WorldRaster:
-    """Map layers rasterized in the map frame: cell (i, j) has centre (x0 + (j+.5) res, y0 + (i+.5) res)."""
+    """Map layers rasterized in the map frame.
+
+    Cell (i, j) has its centre at (x0 + (j + 0.5) res, y0 + (i + 0.5) res).
+    """
 
     layers: np.ndarray        # <np.uint8: n_layers, rows, cols>
     x0: float
@@ -507,7 +497,7 @@ class _WorldRaster:
     resolution: float
 
 
-def _resample_kernel_py(world: np.ndarray, x: np.ndarray, y: np.ndarray, x0: float, y0: float,
+def _lookup_nearest(world: np.ndarray, x: np.ndarray, y: np.ndarray, x0: float, y0: float,
                         res: float) -> np.ndarray:
     """Nearest-neighbour lookup of map-frame points ``(x, y)`` <H, W> in ``world`` <L, R, C>."""
     j = np.floor((x - x0) / res).astype(np.int64)
@@ -564,7 +554,8 @@ class WaymoSource:
         object.__setattr__(self, "lasers", lasers)
         returns = tuple(int(r) for r in ((self.returns,) if isinstance(self.returns, int)
                                          else self.returns))
-        if not returns or any(r not in (1, 2) for r in returns) or len(set(returns)) != len(returns):
+        if (not returns or any(r not in (1, 2) for r in returns)
+                or len(set(returns)) != len(returns)):
             raise SourceError(f"waymo: returns must be (1,), (2,) or (1, 2), got {self.returns!r}")
         object.__setattr__(self, "returns", returns)
         if not (isinstance(self.close_gaps, (int, float)) and math.isfinite(self.close_gaps)
@@ -762,7 +753,7 @@ class WaymoSceneReader:
             k = int(np.argmin(np.hypot(positions[:, 0] - m[0, 3], positions[:, 1] - m[1, 3])))
             se2 = se2_from_se3(m)
             xy = se2[:2, :2] @ ego_xy + (se2[:2, 2] + offsets[k])[:, None]
-            out = _resample_kernel_py(world.layers, xy[0].reshape(grid.shape),
+            out = _lookup_nearest(world.layers, xy[0].reshape(grid.shape),
                                       xy[1].reshape(grid.shape), world.x0, world.y0,
                                       world.resolution)
             return out
@@ -797,7 +788,8 @@ class WaymoSceneReader:
                 stops.append(((mf.stop_sign.position.x, mf.stop_sign.position.y),
                               list(mf.stop_sign.lane)))
         res = float(grid.resolution)
-        centres = np.array([e.pose[:2, 3] for e in entries]) + np.array([e.map_offset for e in entries])
+        centres = (np.array([e.pose[:2, 3] for e in entries])
+                   + np.array([e.map_offset for e in entries]))
         margin = math.hypot(*grid.extent[1::2]) + 2 * res
         x0 = math.floor((centres[:, 0].min() - margin) / res) * res
         y0 = math.floor((centres[:, 1].min() - margin) / res) * res
@@ -871,7 +863,8 @@ class _PointLoader:
         try:
             frame = _dataset_pb2().Frame.FromString(data)
         except Exception as ex:  # noqa: BLE001
-            raise FrameError(f"{where} (byte offset {e.offset}): not a Waymo Frame ({ex})") from None
+            raise FrameError(f"{where} (byte offset {e.offset}): not a Waymo Frame ({ex})"
+                             ) from None
         return frame_points(frame, self.source.lasers, self.source.returns, where)
 
 
