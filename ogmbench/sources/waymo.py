@@ -795,10 +795,20 @@ class WaymoSceneReader:
         y0 = math.floor((centres[:, 1].min() - margin) / res) * res
         cols = int(math.ceil((centres[:, 0].max() + margin - x0) / res))
         rows = int(math.ceil((centres[:, 1].max() + margin - y0) / res))
-        if rows * cols * len(layers) > 400_000_000:
+        if rows * cols * len(layers) > 64_000_000:
             raise SourceError(f"waymo: {self.path}: trajectory spans {rows * res:.0f} x "
                               f"{cols * res:.0f} m, too large to rasterize the map")
         world = np.zeros((len(layers), rows, cols), np.uint8)
+        # only features near the raster matter (a segment's map reaches far beyond its drive)
+        pad = self.source.lane_half_width + self.source.close_gaps + 2.0
+        box = (x0 - pad, y0 - pad, x0 + cols * res + pad, y0 + rows * res + pad)
+
+        def near(p: np.ndarray) -> bool:
+            return bool(len(p)) and not (p[:, 0].max() < box[0] or p[:, 0].min() > box[2]
+                                         or p[:, 1].max() < box[1] or p[:, 1].min() > box[3])
+
+        lanes, edges = [p for p in lanes if near(p)], [p for p in edges if near(p)]
+        crosswalks, driveways = [p for p in crosswalks if near(p)], [p for p in driveways if near(p)]
         from shapely.geometry import Polygon
         import shapely
         for li, layer in enumerate(layers):
