@@ -638,8 +638,12 @@ class WaymoSceneReader:
         pb = _dataset_pb2()
         first_laser = LASER_NAMES[self.source.lasers[0]]
         entries: list[_FrameEntry] = []
-        size = os.path.getsize(self.path)
-        with open(self.path, "rb") as f:
+        try:
+            size = os.path.getsize(self.path)
+            f = open(self.path, "rb")
+        except OSError as e:
+            raise SourceError(f"waymo: cannot read {self.path}: {e.strerror or e}") from None
+        with f:
             offset, index = 0, 0
             while offset < size:
                 rec = _read_record_at(f, self.path, offset, self.source.check_crc)
