@@ -64,7 +64,7 @@ from ogmbench.store import validate_scene_name
 
 __all__ = ["WaymoSource", "WaymoSceneReader", "LASER_NAMES", "CAMERA_NAMES", "MAP_LAYERS",
            "range_image_to_points", "row_inclinations", "column_azimuths",
-           "rotation_from_rpy", "drivable_area_polygons", "scene_name_from_path"]
+           "drivable_area_polygons", "scene_name_from_path"]
 
 #: Waymo ``LaserName`` values.
 LASER_NAMES = {"TOP": 1, "FRONT": 2, "SIDE_LEFT": 3, "SIDE_RIGHT": 4, "REAR": 5}
@@ -206,15 +206,6 @@ def column_azimuths(width: int, vehicle_from_laser: np.ndarray) -> np.ndarray:
     yaw = math.atan2(e[1, 0], e[0, 0])
     j = np.arange(width, dtype=np.float64)
     return ((width - j - 0.5) / width * 2.0 - 1.0) * math.pi - yaw
-
-
-def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """<np.float64: 3, 3> ``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (Waymo's pose convention)."""
-    cr, sr, cp, sp, cy, sy = (math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch),
-                              math.cos(yaw), math.sin(yaw))
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
 
 
 @nb.njit(cache=True)
