@@ -17,11 +17,13 @@ def _register() -> None:
     # sub-command cannot take the whole CLI down with an import error.
     from cli.bench import bench
     from cli.build_grids import build_grids, info
+    from cli.demo import demo
     from cli.selfcheck import selfcheck
     from cli.train import train
 
     main.add_command(bench)
     main.add_command(build_grids)
+    main.add_command(demo)
     main.add_command(info)
     main.add_command(selfcheck)
     main.add_command(train)

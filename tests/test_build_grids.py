@@ -217,3 +217,28 @@ def test_bench_ground_against_lidarseg(sim_nuscenes_root):
     assert g["sweeps"] > 100 and g["points"] > 1_000_000
     assert g["nonground_precision"] > 0.97 and g["nonground_recall"] > 0.85
     assert g["ground_recall"] > 0.97
+
+
+def test_nuscenes_and_waymo_builds_of_one_world_agree(sim_nuscenes_store, sim_waymo_root, tmp_path):
+    """The same simulated world written in both formats gives the same grids: one geometry."""
+    from ogmbench.build import BuildConfig, build_store
+    from ogmbench.metrics import image_similarity
+    from ogmbench.sources.waymo import WaymoSource
+
+    waymo_store = tmp_path / "waymo.zarr"
+    build_store(WaymoSource(str(sim_waymo_root)), waymo_store, BuildConfig(cameras=("FRONT",)),
+                workers=1, progress=False)
+    a, b = OgmStore.open(sim_nuscenes_store), OgmStore.open(waymo_store)
+    assert a.scene_names() == b.scene_names()
+    for name in a.scene_names():
+        sa, sb = a.scene(name), b.scene(name)
+        ta, tb = sa.timestamp_us[:], sb.timestamp_us[:]
+        match = np.array([int(np.argmin(np.abs(tb - t))) for t in ta])
+        assert np.all(np.abs(tb[match] - ta) < 1000)
+        pa = uint8_to_probability(sa.ogm[:])
+        pb = uint8_to_probability(sb.ogm[:])[match]
+        # Skip the first second while the fused grids fill up.
+        same = image_similarity(pa[10:], pb[10:]).mean()
+        shifted = image_similarity(pa[10:-10], pb[20:]).mean()  # 1 s apart: what a mismatch costs
+        print(f"{name}: IS nuScenes vs Waymo build, same time {same:.2f}; 1 s apart {shifted:.2f}")
+        assert same < 3.0 and same < 0.25 * shifted
