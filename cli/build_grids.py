@@ -23,6 +23,14 @@ def _names(value: str) -> tuple[str, ...]:
               help="nuScenes version folder (nuscenes only).")
 @click.option("--poses", "poses_csv", type=click.Path(dir_okay=False), default=None,
               help="Poses CSV (pointclouds only; default: <dataroot>/poses.csv).")
+@click.option("--sensor-extrinsic", default=None,
+              help="pointclouds: ego_from_sensor as 'x,y,z,qw,qx,qy,qz' (default: scans are in "
+                   "the ego frame).")
+@click.option("--sensor-height", default=None, type=float,
+              help="pointclouds without --sensor-extrinsic: sensor height above the ego origin (m).")
+@click.option("--lasers", default="TOP", show_default=True,
+              help="waymo: comma-separated lasers of a sweep (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, "
+                   "REAR) or 'all'.")
 @click.option("--out", required=True, type=click.Path(), help="Store to create or resume (.zarr).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True)
@@ -40,9 +48,17 @@ def _names(value: str) -> tuple[str, ...]:
 @click.option("--fusion", type=click.Choice(["dempster_shafer", "log_odds", "single_scan"]),
               default="dempster_shafer", show_default=True)
 @click.option("--decay", default=0.9, show_default=True, type=click.FloatRange(0, 1))
+@click.option("--conflict-reset", default=0.5, show_default=True,
+              type=click.FloatRange(0, 1, min_open=True),
+              help="Dempster-Shafer conflict above which a cell takes the new measurement "
+                   "(motion); 1 = pure Dempster's rule.")
+@click.option("--ego-body", default="-0.85,3.6,-1.05,1.05", show_default=True,
+              help="x_min,x_max,y_min,y_max of the ego vehicle in its frame (returns inside "
+                   "are dropped), or 'none'.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def build_grids(dataset, dataroot, version, poses_csv, out, workers, executor, address, overwrite,
-                strict, scenes, cameras, map_layers, grid_size, resolution, fusion, decay, progress):
+def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_height, lasers,
+                out, workers, executor, address, overwrite, strict, scenes, cameras, map_layers,
+                grid_size, resolution, fusion, decay, conflict_reset, ego_body, progress):
     """Turn raw driving logs into a Zarr store of L-OGMs, camera frames and map rasters.
 
     Exit status: 0 built (per-frame faults are skipped and counted), 1 a fatal error (bad
@@ -51,19 +67,38 @@ def build_grids(dataset, dataroot, version, poses_csv, out, workers, executor, a
     from ogmbench.build import BuildConfig, build_store
     from ogmbench.fusion import FusionParams
     from ogmbench.grid import GridSpec
+    from ogmbench.occupancy import OccupancyParams
     from ogmbench.sources import open_source
 
     if grid_size % 2:
         raise click.BadParameter("must be even", param_hint="--grid-size")
+    body = None
+    if ego_body.strip().lower() != "none":
+        try:
+            body = tuple(float(v) for v in ego_body.split(","))
+        except ValueError:
+            body = ()
+        if len(body) != 4 or body[0] >= body[1] or body[2] >= body[3]:
+            raise click.BadParameter("expected x_min,x_max,y_min,y_max or 'none'",
+                                     param_hint="--ego-body")
     options = {}
     if dataset == "nuscenes":
         options["version"] = version
-    elif dataset == "pointclouds" and poses_csv:
-        options["poses_csv"] = poses_csv
+    elif dataset == "waymo":
+        options["lasers"] = "all" if lasers.strip().lower() == "all" else _names(lasers)
+    elif dataset == "pointclouds":
+        if poses_csv:
+            options["poses_csv"] = poses_csv
+        if sensor_extrinsic:
+            options["sensor_extrinsic"] = sensor_extrinsic
+        if sensor_height is not None:
+            options["sensor_height"] = sensor_height
     with user_errors():
         source = open_source(dataset, dataroot, **options)
         config = BuildConfig(grid=GridSpec(grid_size, grid_size, resolution),
-                             fusion=FusionParams(mode=fusion, decay=decay),
+                             occupancy=OccupancyParams(ego_body=body),
+                             fusion=FusionParams(mode=fusion, decay=decay,
+                                                 conflict_reset=conflict_reset),
                              cameras=_names(cameras), map_layers=_names(map_layers), strict=strict)
         summary = build_store(source, out, config, workers=workers, executor=executor,
                               address=address, overwrite=overwrite,

@@ -166,3 +166,32 @@ def test_info_prints_splits_and_size(sim_nuscenes_store):
     assert "frames" in out.output and "size on disk" in out.output
     bad = CliRunner().invoke(main, ["info", "/nonexistent.zarr"])
     assert bad.exit_code == 1 and "not an ogmbench store" in bad.output
+
+
+def test_pointclouds_dataset_through_the_cli(tmp_path):
+    """Any robot: .bin scans in the ego frame plus a poses CSV, built like the datasets."""
+    from ogmbench.bench.synthetic import synthetic_sweep
+    from ogmbench.grid import apply_transform
+
+    scans = tmp_path / "robot" / "run1"
+    scans.mkdir(parents=True)
+    rows = ["timestamp,x,y,z,qw,qx,qy,qz"]
+    for k in range(12):
+        sweep = synthetic_sweep(n_points=8_000, seed=k)
+        ego = apply_transform(sweep.ego_from_sensor, sweep.points[:3].astype(np.float64))
+        pts = np.vstack([ego, sweep.points[3:4]]).T.astype(np.float32)  # N x 4, ego frame
+        stamp = 1_000_000 + 100_000 * k
+        pts.tofile(scans / f"{stamp}.bin")
+        rows.append(f"{stamp},{0.5 * k},0,0,1,0,0,0")
+    (scans / "poses.csv").write_text("\n".join(rows) + "\n")
+    out = CliRunner().invoke(main, ["build-grids", "--dataset", "pointclouds", "--dataroot",
+                                    str(scans), "--sensor-height", "1.84", "--out",
+                                    str(tmp_path / "s.zarr"), "--cameras", "none",
+                                    "--map-layers", "none", "--workers", "1", "--no-progress"])
+    assert out.exit_code == 0, out.output
+    store = OgmStore.open(tmp_path / "s.zarr")
+    (name,) = store.scene_names()
+    scene = store.scene(name)
+    assert scene.num_frames == 12 and scene.camera is None and scene.map is None
+    p = scene.ogm[-1] / 255.0
+    assert (p < 0.2).mean() > 0.2 and (p >= 0.85).sum() > 50
