@@ -242,3 +242,26 @@ def test_nuscenes_and_waymo_builds_of_one_world_agree(sim_nuscenes_store, sim_wa
         shifted = image_similarity(pa[10:-10], pb[20:]).mean()  # 1 s apart: what a mismatch costs
         print(f"{name}: IS nuScenes vs Waymo build, same time {same:.2f}; 1 s apart {shifted:.2f}")
         assert same < 3.0 and same < 0.25 * shifted
+
+
+def test_map_raster_matches_a_direct_devkit_call_per_frame(sim_nuscenes_root):
+    """One get_map_mask per scene, sampled per frame == get_map_mask(patch_angle=yaw) per frame."""
+    from ogmbench.grid import yaw_of
+    from ogmbench.sources.nuscenes import load_map
+
+    source = NuScenesSource(str(sim_nuscenes_root), "v1.0-mini")
+    layers = ("drivable_area", "ped_crossing", "stop_line")
+    for info in source.scenes():
+        reader = source.open_scene(info)
+        raster = reader.map_rasterizer(GRID, layers)
+        nusc_map = load_map(str(sim_nuscenes_root), info.location)
+        sweeps = reader.sweeps()
+        for sweep in sweeps[:: max(len(sweeps) // 4, 1)]:
+            pose = sweep.global_from_ego
+            extent = GRID.height * GRID.resolution
+            direct = nusc_map.get_map_mask((pose[0, 3], pose[1, 3], extent, extent),
+                                           np.degrees(yaw_of(pose)), list(layers),
+                                           canvas_size=GRID.shape)[:, ::-1]  # rows: +y is up
+            ours = raster(pose)
+            assert direct[0].mean() > 0.1  # the ego drives on the drivable area
+            assert (ours == direct).mean() >= 0.98
