@@ -12,27 +12,28 @@ def main() -> None:
     """LiDAR occupancy-grid-map prediction: build grids, train and evaluate forecasters."""
 
 
-def _register() -> None:
-    # Imported here, not at module top, so `ogmbench --help` stays fast and a broken optional
-    # sub-command cannot take the whole CLI down with an import error.
-    from cli.bench import bench
-    from cli.build_grids import build_grids, info
-    from cli.demo import demo
-    from cli.selfcheck import selfcheck
-    from cli.train import train
+# Every sub-command: (module in cli/, click command object in it). One line each.
+COMMANDS = (
+    ("cli.simulate", "simulate"),
+    ("cli.build_grids", "build_grids"),
+    ("cli.build_grids", "info"),
+    ("cli.visualize", "visualize"),
+    ("cli.train", "train"),
+    ("cli.evaluate", "evaluate"),
+    ("cli.models", "models"),
+    ("cli.leaderboard", "leaderboard"),
+    ("cli.plot", "plot"),
+    ("cli.demo", "demo"),
+    ("cli.bench", "bench"),
+    ("cli.selfcheck", "selfcheck"),
+)
 
-    main.add_command(bench)
-    main.add_command(build_grids)
-    main.add_command(demo)
-    main.add_command(info)
-    main.add_command(selfcheck)
-    main.add_command(train)
-    from cli.evaluate import evaluate; main.add_command(evaluate)  # noqa: E702
-    from cli.models import models; main.add_command(models)  # noqa: E702
-    from cli.leaderboard import leaderboard; main.add_command(leaderboard)  # noqa: E702
-    from cli.plot import plot; main.add_command(plot)  # noqa: E702
-    from cli.visualize import visualize; main.add_command(visualize)  # noqa: E702
-    from cli.simulate import simulate; main.add_command(simulate)  # noqa: E702
+
+def _register() -> None:
+    import importlib
+
+    for module, attribute in COMMANDS:
+        main.add_command(getattr(importlib.import_module(module), attribute))
 
 
 _register()
