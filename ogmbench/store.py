@@ -48,6 +48,18 @@ def validate_scene_name(name: str) -> str:
     return name
 
 
+def safe_scene_name(raw: str) -> str:
+    """A valid scene name made from a file or folder name: characters other than letters,
+    digits, ``_ - .`` become ``_``, runs of dots ``_``, leading punctuation is cut, at most 128
+    characters. ``ValueError`` if nothing is left."""
+    name = re.sub(r"[^A-Za-z0-9_.\-]", "_", raw)
+    name = re.sub(r"\.{2,}", "_", name)
+    name = re.sub(r"^[^A-Za-z0-9]+", "", name)[:128]
+    if not name:
+        raise ValueError(f"cannot derive a scene name from {raw!r}")
+    return validate_scene_name(name)
+
+
 def probability_to_uint8(p: np.ndarray) -> np.ndarray:
     """Store encoding of occupancy probabilities: ``round(255 p)`` as uint8 (p clipped to [0, 1])."""
     return np.rint(np.clip(p, 0.0, 1.0) * 255.0).astype(np.uint8)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from torch.utils.data import Dataset
 
-from ogmbench.store import OgmStore, StoreError, uint8_to_probability
+from ogmbench.store import OgmStore, StoreError
 
 FRAME_PERIOD_US = 100_000  # 10 Hz
 

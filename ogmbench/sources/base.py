@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
-from typing import Callable, Iterator, Protocol
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -97,6 +97,17 @@ class Source(Protocol):
 
     def open_scene(self, info: SceneInfo) -> SceneReader:
         ...
+
+
+def jpeg_reduction(height: int, width: int, min_size: tuple[int, int] | None) -> int:
+    """Largest JPEG decode reduction in (1, 2, 4, 8) that keeps a height x width image at least
+    ``min_size`` (rows, cols); 1 when a size is unknown (0) or no minimum is asked."""
+    if not min_size or not height or not width:
+        return 1
+    for factor in (8, 4, 2):
+        if height // factor >= min_size[0] and width // factor >= min_size[1]:
+            return factor
+    return 1
 
 
 def hash_split(scene_name: str, fractions: tuple[float, float] = (0.7, 0.85)) -> str:

@@ -24,7 +24,7 @@ import numpy as np
 
 from ogmbench.grid import GridSpec, transform_matrix
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   hash_split)
+                                   hash_split, jpeg_reduction)
 
 NUSCENES_MAPS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
@@ -84,14 +84,6 @@ def read_lidar_points(path: str) -> np.ndarray:
         raise FrameError(f"{path}: cannot read lidar points ({exc})") from None
 
 
-def jpeg_reduction(height: int, width: int, min_size: tuple[int, int] | None) -> int:
-    """Largest JPEG decode reduction in (1, 2, 4, 8) that keeps the image >= ``min_size``."""
-    if not min_size or not height or not width:
-        return 1
-    for factor in (8, 4, 2):
-        if height // factor >= min_size[0] and width // factor >= min_size[1]:
-            return factor
-    return 1
 
 
 def read_rgb(path: str, reduce: int = 1) -> np.ndarray:

@@ -54,7 +54,7 @@ import numpy as np
 from ogmbench.grid import GridSpec, transform_matrix
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
                                    hash_split)
-from ogmbench.store import validate_scene_name
+from ogmbench.store import safe_scene_name
 
 __all__ = ["PointCloudSource", "PointCloudSceneReader", "parse_extrinsic", "read_poses_csv",
            "read_scan", "SCAN_SUFFIXES"]
@@ -122,12 +122,10 @@ def _scan_files(directory: Path) -> list[Path]:
 
 def _safe_name(name: str) -> str:
     """Path-safe scene name of a directory name (see ogmbench.store.validate_scene_name)."""
-    s = re.sub(r"[^A-Za-z0-9_.\-]", "_", name)
-    s = re.sub(r"\.{2,}", "_", s)
-    s = re.sub(r"^[^A-Za-z0-9]+", "", s)[:128]
-    if not s:
-        raise SourceError(f"pointclouds: cannot derive a scene name from directory {name!r}")
-    return validate_scene_name(s)
+    try:
+        return safe_scene_name(name)
+    except ValueError:
+        raise SourceError(f"pointclouds: cannot derive a scene name from directory {name!r}") from None
 
 
 def _to_us(text: str, unit: str) -> int:

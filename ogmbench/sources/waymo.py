@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -59,8 +58,8 @@ import numpy as np
 from ogmbench.formats.tfrecord import masked_crc32c
 from ogmbench.grid import GridSpec, invert_transform, se2_from_se3
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   hash_split)
-from ogmbench.store import validate_scene_name
+                                   hash_split, jpeg_reduction)
+from ogmbench.store import safe_scene_name
 
 __all__ = ["WaymoSource", "WaymoSceneReader", "LASER_NAMES", "CAMERA_NAMES", "MAP_LAYERS",
            "range_image_to_points", "row_inclinations", "column_azimuths",
@@ -112,12 +111,10 @@ def scene_name_from_path(path: str | os.PathLike) -> str:
     for suffix in ("_with_camera_labels", "_with_no_camera_labels"):
         if stem.endswith(suffix):
             stem = stem[: -len(suffix)]
-    name = re.sub(r"[^A-Za-z0-9_.\-]", "_", stem)
-    name = re.sub(r"\.{2,}", "_", name)
-    name = re.sub(r"^[^A-Za-z0-9]+", "", name)[:128]
-    if not name:
-        raise SourceError(f"waymo: cannot derive a scene name from file {os.fspath(path)}")
-    return validate_scene_name(name)
+    try:
+        return safe_scene_name(stem)
+    except ValueError:
+        raise SourceError(f"waymo: cannot derive a scene name from file {os.fspath(path)}") from None
 
 
 def _split_of(path: Path, name: str) -> str:
@@ -937,15 +934,6 @@ def frame_points(frame, lasers: tuple[str, ...] = ("TOP",), returns: tuple[int, 
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
 
 
-def jpeg_reduction(height: int, width: int, min_size: tuple[int, int] | None) -> int:
-    """Largest JPEG decode reduction in (1, 2, 4, 8) that keeps a height x width image at least
-    ``min_size`` (rows, cols); 1 when a size is unknown (0) or no minimum is asked."""
-    if not min_size or not height or not width:
-        return 1
-    for factor in (8, 4, 2):
-        if height // factor >= min_size[0] and width // factor >= min_size[1]:
-            return factor
-    return 1
 
 
 @dataclass
