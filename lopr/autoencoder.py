@@ -1,0 +1,152 @@
+"""Representation learning models: a ResNet-style VAE per modality and a multi-scale patch
+discriminator (paper section 3.1, appendix "Representation Learning Hyperparameters").
+
+Shapes for the OGM (1 x 128 x 128 -> 64 x 4 x 4); camera and map are the same with 3 input
+channels and a 16 x 4 x 4 latent. Losses live in ``lopr.losses`` and ``lopr.train``.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from lopr.config import AutoencoderConfig
+
+
+def _groups(c: int) -> int:
+    return next(g for g in (8, 4, 2, 1) if c % g == 0)
+
+
+class ResBlock(nn.Module):
+    """GroupNorm-SiLU-conv3 twice plus a (1x1 when channels change) skip."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.norm1 = nn.GroupNorm(_groups(c_in), c_in)
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, padding=1)
+        self.norm2 = nn.GroupNorm(_groups(c_out), c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, padding=1)
+        self.skip = nn.Conv2d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x):  # (B, c_in, h, w) -> (B, c_out, h, w)
+        h = self.conv1(F.silu(self.norm1(x)))
+        h = self.conv2(F.silu(self.norm2(h)))
+        return self.skip(x) + h
+
+
+def _widths(cfg: AutoencoderConfig) -> list[int]:
+    """Channels at each of the num_down + 1 resolutions (128, 64, ..., 4)."""
+    return [min(cfg.base_channels * cfg.channel_mult ** i, cfg.max_channels)
+            for i in range(cfg.num_down + 1)]
+
+
+class Encoder(nn.Module):
+    """x (B, C_in, 128, 128) -> mean, logvar (B, c, 4, 4)."""
+
+    def __init__(self, cfg: AutoencoderConfig):
+        super().__init__()
+        w = _widths(cfg)
+        self.conv_in = nn.Conv2d(cfg.in_channels, w[0], 3, padding=1)
+        layers = []
+        for i in range(cfg.num_down):  # no residual blocks at full resolution (CPU cost)
+            layers += [ResBlock(w[i], w[i]) for _ in range(cfg.blocks if i else 0)]
+            layers.append(nn.Conv2d(w[i], w[i + 1], 4, stride=2, padding=1))  # /2
+        layers += [ResBlock(w[-1], w[-1]) for _ in range(cfg.blocks)]
+        self.body = nn.Sequential(*layers)
+        self.norm_out = nn.GroupNorm(_groups(w[-1]), w[-1])
+        self.conv_out = nn.Conv2d(w[-1], 2 * cfg.latent_channels, 3, padding=1)
+
+    def forward(self, x):
+        h = self.body(self.conv_in(x))                      # (B, w[-1], 4, 4)
+        mean, logvar = self.conv_out(F.silu(self.norm_out(h))).chunk(2, dim=1)
+        return mean, logvar.clamp(-30.0, 20.0)              # (B, c, 4, 4) each
+
+
+class Decoder(nn.Module):
+    """z (B, c, 4, 4) -> logits (B, C_in, 128, 128); sigmoid gives probabilities / pixels."""
+
+    def __init__(self, cfg: AutoencoderConfig):
+        super().__init__()
+        w = _widths(cfg)[::-1]
+        self.conv_in = nn.Conv2d(cfg.latent_channels, w[0], 3, padding=1)
+        layers = [ResBlock(w[0], w[0]) for _ in range(cfg.blocks)]
+        for i in range(cfg.num_down):
+            layers += [nn.Upsample(scale_factor=2, mode="nearest"),
+                       nn.Conv2d(w[i], w[i + 1], 3, padding=1)]         # x2
+            last = i == cfg.num_down - 1
+            layers += [ResBlock(w[i + 1], w[i + 1]) for _ in range(0 if last else cfg.blocks)]
+        self.body = nn.Sequential(*layers)
+        self.norm_out = nn.GroupNorm(_groups(w[-1]), w[-1])
+        self.conv_out = nn.Conv2d(w[-1], cfg.in_channels, 3, padding=1)
+
+    def forward(self, z):
+        return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
+
+
+class VAE(nn.Module):
+    """Encoder + decoder of one modality. Inputs and outputs are in [0, 1] (probabilities or
+    pixels / 255); the networks see them mapped to [-1, 1]."""
+
+    def __init__(self, cfg: AutoencoderConfig = AutoencoderConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.decoder = Decoder(cfg)
+
+    def encode(self, x):
+        """x (B, C_in, H, W) in [0, 1] -> mean, logvar (B, c, 4, 4)."""
+        return self.encoder(2.0 * x - 1.0)
+
+    def decode_logits(self, z):
+        """z (B, c, 4, 4) -> logits (B, C_in, H, W)."""
+        return self.decoder(z)
+
+    def decode(self, z):
+        """z (B, c, 4, 4) -> (B, C_in, H, W) in [0, 1]."""
+        return torch.sigmoid(self.decoder(z))
+
+    def forward(self, x, sample: bool = True):
+        """x -> (logits of the reconstruction, mean, logvar); z drawn from q(z|x) if sample."""
+        mean, logvar = self.encode(x)
+        z = mean + torch.randn_like(mean) * torch.exp(0.5 * logvar) if sample else mean
+        return self.decode_logits(z), mean, logvar
+
+
+class PatchDiscriminator(nn.Module):
+    """PatchGAN: stride-2 conv layers, one logit per patch; returns every layer's features."""
+
+    def __init__(self, in_channels: int, channels: int, layers: int):
+        super().__init__()
+        blocks, c = [], in_channels
+        for i in range(layers):
+            c_out = channels * 2 ** i
+            blocks.append(nn.Sequential(nn.Conv2d(c, c_out, 4, stride=2, padding=1),
+                                        nn.LeakyReLU(0.2)))
+            c = c_out
+        self.blocks = nn.ModuleList(blocks)
+        self.head = nn.Conv2d(c, 1, 3, padding=1)
+
+    def forward(self, x):  # (B, C, h, w) -> (logits (B, 1, h/2^L, w/2^L), [features])
+        feats = []
+        for block in self.blocks:
+            x = block(x)
+            feats.append(x)
+        return self.head(x), feats
+
+
+class MultiScaleDiscriminator(nn.Module):
+    """Patch discriminators on the input at full, 1/2, 1/4 ... resolution (pix2pixHD-style)."""
+
+    def __init__(self, cfg: AutoencoderConfig = AutoencoderConfig()):
+        super().__init__()
+        self.discs = nn.ModuleList(PatchDiscriminator(cfg.in_channels, cfg.disc_channels,
+                                                      cfg.disc_layers)
+                                   for _ in range(cfg.disc_scales))
+
+    def forward(self, x):
+        """x (B, C, H, W) in [0, 1] -> list over scales of (logits, features)."""
+        x = 2.0 * x - 1.0
+        out = []
+        for i, disc in enumerate(self.discs):
+            out.append(disc(x if i == 0 else F.avg_pool2d(x, 2 ** i)))
+        return out

@@ -1,0 +1,86 @@
+"""LOPR losses, kept out of the models' ``forward``.
+
+Autoencoder (section 3.1): reconstruction L1, a weight-free perceptual term (discriminator
+feature matching, replacing LPIPS whose ImageNet weights cannot be downloaded here), KL to
+N(0, I), a non-saturating adversarial loss, R1 on the discriminator and StyleGAN2's path-length
+penalty on the decoder. Predictor (section 3.2): MSE in latent space plus beta * KL of the
+posterior over z_stoch to N(0, I).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+
+def kl_normal(mean, logvar, mean2=None, logvar2=None):
+    """KL( N(mean, exp(logvar)) || N(mean2, exp(logvar2)) ), elementwise; N(0, I) by default.
+
+    Zero exactly when the two distributions are the same.
+    """
+    if mean2 is None:
+        mean2 = torch.zeros_like(mean)
+    if logvar2 is None:
+        logvar2 = torch.zeros_like(logvar)
+    return 0.5 * (logvar2 - logvar + (torch.exp(logvar) + (mean - mean2) ** 2)
+                  * torch.exp(-logvar2) - 1.0)
+
+
+def vae_kl(mean, logvar, pixels: int):
+    """KL of q(z|x) to N(0, I) summed over latent elements, divided by the input's pixel count
+    (so its weight is comparable to a per-pixel reconstruction loss); mean over the batch."""
+    return kl_normal(mean, logvar).flatten(1).sum(1).mean() / pixels
+
+
+def generator_adversarial(fake_outputs):
+    """Non-saturating G loss: mean over scales of softplus(-D(G(z)))."""
+    return sum(F.softplus(-logits).mean() for logits, _ in fake_outputs) / len(fake_outputs)
+
+
+def discriminator_adversarial(real_outputs, fake_outputs):
+    """Non-saturating D loss: softplus(-D(x)) + softplus(D(G(z))), mean over scales."""
+    loss = sum(F.softplus(-r).mean() + F.softplus(f).mean()
+               for (r, _), (f, _) in zip(real_outputs, fake_outputs))
+    return loss / len(real_outputs)
+
+
+def feature_matching(real_outputs, fake_outputs):
+    """L1 between discriminator features of the input and its reconstruction (pix2pixHD),
+    averaged over layers and scales; the real features are constants."""
+    terms = [F.l1_loss(f, r.detach())
+             for (_, rf), (_, ff) in zip(real_outputs, fake_outputs) for r, f in zip(rf, ff)]
+    return sum(terms) / len(terms)
+
+
+def r1_penalty(real_logits_sum, real_input):
+    """||grad_x sum D(x)||^2, mean over the batch (the input must require grad)."""
+    (grad,) = torch.autograd.grad(real_logits_sum, real_input, create_graph=True)
+    return grad.pow(2).flatten(1).sum(1).mean()
+
+
+def path_length_penalty(decoder, z, mean_path: torch.Tensor, decay: float = 0.01):
+    """StyleGAN2 path-length regulariser on ``decoder`` at latents ``z``.
+
+    :param mean_path: running mean of the path lengths, a buffer updated in place.
+    :return: (penalty, path lengths).
+    """
+    z = z.detach().requires_grad_(True)
+    out = decoder(z)
+    noise = torch.randn_like(out) / math.sqrt(out[0].numel())
+    (grad,) = torch.autograd.grad((out * noise).sum(), z, create_graph=True)
+    lengths = grad.pow(2).flatten(1).sum(1).sqrt()
+    with torch.no_grad():
+        mean_path.lerp_(lengths.mean(), decay) if mean_path.item() > 0 else \
+            mean_path.copy_(lengths.mean())
+    return (lengths - mean_path).pow(2).mean(), lengths
+
+
+def latent_mse(pred, target):
+    """MSE in (normalised) latent space."""
+    return F.mse_loss(pred, target)
+
+
+def posterior_kl(mean, logvar):
+    """KL of q(z_stoch | z_0:T) to N(0, I), summed over z_stoch dims, mean over the batch."""
+    return kl_normal(mean, logvar).sum(-1).mean()

@@ -1,0 +1,161 @@
+"""The LOPR stochastic sequence predictor (paper section 3.2), in latent space.
+
+Notation: B batch, P past frames, T frames in a sequence, Q = k*k quadrant tokens per frame,
+D token length of a modality (OGM: 64 x 2 x 2 = 256), d = d_embed.
+
+- each latent (c, 4, 4) is cut into k x k spatial quadrants -> Q tokens of c * (4/k)**2;
+- scene encoder: a full-attention transformer over the past tokens of every input modality
+  -> scene_emb, (B, P*Q*M, d);
+- posterior q(z_stoch | z_0:T): a full-attention transformer over all OGM tokens (past and
+  future) with a summary token -> mean, logvar (B, z_stoch);
+- decoder: a causal transformer over OGM tokens with memory [scene_emb, z_stoch]; the outputs
+  at frame t predict frame t + 1 (a token sees its own and earlier frames only);
+- positions: sinusoidal encoding of the token index t*Q + q, computed for any length, so a
+  model trained on 15 future frames rolls out to 30.
+
+Latents are normalised per channel (buffers ``shift_*``/``scale_*``, set from the training
+latents) before tokenisation.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+
+from lopr.config import PredictorConfig
+
+
+def split_tokens(z: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, T, c, h, w) -> (B, T, k*k, c * h/k * w/k): quadrant q = row * k + col."""
+    b, t, c, h, w = z.shape
+    z = z.reshape(b, t, c, k, h // k, k, w // k).permute(0, 1, 3, 5, 2, 4, 6)
+    return z.reshape(b, t, k * k, c * (h // k) * (w // k))
+
+
+def merge_tokens(tokens: torch.Tensor, c: int, h: int, w: int, k: int) -> torch.Tensor:
+    """Exact inverse of :func:`split_tokens`: (B, T, k*k, D) -> (B, T, c, h, w)."""
+    b, t = tokens.shape[:2]
+    z = tokens.reshape(b, t, k, k, c, h // k, w // k).permute(0, 1, 4, 2, 5, 3, 6)
+    return z.reshape(b, t, c, h, w)
+
+
+def sinusoidal_encoding(length: int, d: int, device=None) -> torch.Tensor:
+    """Vaswani et al. positional encoding, (length, d), for any length."""
+    pos = torch.arange(length, dtype=torch.float32, device=device)[:, None]
+    freq = torch.exp(torch.arange(0, d, 2, dtype=torch.float32, device=device)
+                     * (-math.log(10000.0) / d))
+    pe = torch.zeros(length, d, device=device)
+    pe[:, 0::2] = torch.sin(pos * freq)
+    pe[:, 1::2] = torch.cos(pos * freq)
+    return pe
+
+
+def frame_causal_mask(frames: int, q: int, device=None) -> torch.Tensor:
+    """(frames*q, frames*q) bool, True = may NOT attend: token i hides every token of a later
+    frame than its own."""
+    frame = torch.arange(frames * q, device=device) // q
+    return frame[None, :] > frame[:, None]
+
+
+def _encoder(cfg: PredictorConfig, layers: int) -> nn.TransformerEncoder:
+    layer = nn.TransformerEncoderLayer(cfg.d_embed, cfg.n_heads, cfg.d_ff, cfg.dropout,
+                                       batch_first=True, norm_first=True)
+    return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+
+
+class LoprPredictor(nn.Module):
+    def __init__(self, cfg: PredictorConfig = PredictorConfig()):
+        super().__init__()
+        self.cfg = cfg
+        k, s = cfg.quadrants, cfg.latent_size // cfg.quadrants
+        self.q = k * k
+        self.channels = {"ogm": cfg.ogm_channels, "camera": cfg.camera_channels,
+                         "map": cfg.map_channels}
+        dims = {m: c * s * s for m, c in self.channels.items()}  # token length per modality
+        d = cfg.d_embed
+        # scene encoder: past tokens of each modality -> scene_emb
+        self.scene_embed = nn.ModuleDict({m: nn.Linear(dims[m], d) for m in cfg.inputs})
+        self.modality = nn.Parameter(torch.zeros(len(cfg.inputs), d))
+        self.scene_encoder = _encoder(cfg, cfg.n_enc)
+        # posterior network: all OGM tokens + a summary token -> (mean, logvar) of z_stoch
+        self.post_embed = nn.Linear(dims["ogm"], d)
+        self.post_token = nn.Parameter(torch.zeros(1, 1, d))
+        self.posterior = _encoder(cfg, cfg.n_enc)
+        self.post_head = nn.Linear(d, 2 * cfg.z_stoch)
+        # causal decoder over OGM tokens, memory [scene_emb, z_stoch]
+        self.z_embed = nn.Linear(cfg.z_stoch, d)
+        self.dec_embed = nn.Linear(dims["ogm"], d)
+        layer = nn.TransformerDecoderLayer(d, cfg.n_heads, cfg.d_ff, cfg.dropout,
+                                           batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(layer, cfg.n_dec)
+        self.norm_out = nn.LayerNorm(d)
+        self.head = nn.Linear(d, dims["ogm"])
+        for m, c in self.channels.items():  # per-channel latent normalisation
+            self.register_buffer(f"shift_{m}", torch.zeros(c))
+            self.register_buffer(f"scale_{m}", torch.ones(c))
+
+    # -- latents <-> tokens -------------------------------------------------------------------
+    def normalize(self, m: str, z):  # (B, T, c, h, w) raw -> normalised
+        return (z - getattr(self, f"shift_{m}")[:, None, None]) / getattr(self, f"scale_{m}")[:, None, None]
+
+    def denormalize(self, m: str, z):
+        return z * getattr(self, f"scale_{m}")[:, None, None] + getattr(self, f"shift_{m}")[:, None, None]
+
+    def tokens(self, z):  # (B, T, c, 4, 4) -> (B, T*Q, D)
+        t = split_tokens(z, self.cfg.quadrants)
+        return t.flatten(1, 2)
+
+    def latents(self, tokens, frames: int):  # (B, T*Q, D) -> (B, T, c, 4, 4)
+        b = tokens.shape[0]
+        s = self.cfg.latent_size
+        return merge_tokens(tokens.reshape(b, frames, self.q, -1), self.cfg.ogm_channels, s, s,
+                            self.cfg.quadrants)
+
+    def _pe(self, n: int, like):
+        return sinusoidal_encoding(n, self.cfg.d_embed, like.device).to(like.dtype)
+
+    # -- the three networks -------------------------------------------------------------------
+    def encode_scene(self, past: dict[str, torch.Tensor]) -> torch.Tensor:
+        """past[m] (B, P, c_m, 4, 4) normalised latents -> scene_emb (B, P*Q*M, d)."""
+        parts = []
+        for i, m in enumerate(self.cfg.inputs):
+            x = self.scene_embed[m](self.tokens(past[m]))            # (B, P*Q, d)
+            parts.append(x + self._pe(x.shape[1], x) + self.modality[i])
+        return self.scene_encoder(torch.cat(parts, dim=1))
+
+    def posterior_params(self, ogm: torch.Tensor):
+        """ogm (B, T, c, 4, 4), past and future -> mean, logvar (B, z_stoch)."""
+        x = self.post_embed(self.tokens(ogm))                        # (B, T*Q, d)
+        x = x + self._pe(x.shape[1], x)
+        x = torch.cat([self.post_token.expand(len(x), -1, -1), x], dim=1)
+        mean, logvar = self.post_head(self.posterior(x)[:, 0]).chunk(2, dim=-1)
+        return mean, logvar.clamp(-10.0, 10.0)
+
+    def decode(self, ogm: torch.Tensor, scene_emb: torch.Tensor, z: torch.Tensor):
+        """ogm (B, T, c, 4, 4) frames 0..T-1 -> predictions of frames 1..T, (B, T, c, 4, 4)."""
+        frames = ogm.shape[1]
+        x = self.dec_embed(self.tokens(ogm))                          # (B, T*Q, d)
+        x = x + self._pe(x.shape[1], x)
+        memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)  # (B, S+1, d)
+        mask = frame_causal_mask(frames, self.q, x.device)
+        h = self.decoder(x, memory, tgt_mask=mask)
+        return self.latents(self.head(self.norm_out(h)), frames)
+
+    # -- use ----------------------------------------------------------------------------------
+    def forward(self, past: dict[str, torch.Tensor], future: torch.Tensor, z: torch.Tensor):
+        """Teacher-forced: past[m] (B, P, c, 4, 4), future (B, F, c, 4, 4) normalised, z
+        (B, z_stoch) -> predicted future (B, F, c, 4, 4)."""
+        p, f = past["ogm"].shape[1], future.shape[1]
+        seq = torch.cat([past["ogm"], future[:, :-1]], dim=1)         # frames 0..P+F-2
+        return self.decode(seq, self.encode_scene(past), z)[:, p - 1:p - 1 + f]
+
+    def rollout(self, past: dict[str, torch.Tensor], horizon: int, z: torch.Tensor,
+                scene_emb: torch.Tensor | None = None):
+        """Autoregressive: past[m] (B, P, c, 4, 4), z (B, z_stoch) -> (B, horizon, c, 4, 4)."""
+        scene_emb = self.encode_scene(past) if scene_emb is None else scene_emb
+        seq = past["ogm"]
+        for _ in range(horizon):
+            nxt = self.decode(seq, scene_emb, z)[:, -1:]
+            seq = torch.cat([seq, nxt], dim=1)
+        return seq[:, past["ogm"].shape[1]:]

@@ -1,0 +1,78 @@
+"""LOPR end to end on a tiny store: `ogmbench train` (both stages), `ogmbench evaluate`,
+`ogmbench leaderboard`, all through the CLI."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from cli.main import main
+from ogmbench.grid import GridSpec
+from tests.conftest import SceneSpec, write_synthetic_store
+
+TINY_AE = {"base_channels": 4, "max_channels": 16, "num_down": 3, "disc_channels": 4,
+           "disc_layers": 2, "disc_scales": 1}
+TINY = {
+    "preset": "cpu",
+    "ogm": TINY_AE,
+    "camera": {**TINY_AE, "in_channels": 3, "latent_channels": 16},
+    "map": {**TINY_AE, "in_channels": 3, "latent_channels": 16},
+    "autoencoder": {"batch_size": 4, "adv_start": 1, "path_every": 2, "r1_every": 2,
+                    "val_frames": 16, "val_every": 2},
+    "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8},
+    "predictor_training": {"batch_size": 4, "det_steps": 2, "low_steps": 1, "high_steps": 1,
+                           "ramp_steps": 1, "val_every": 2},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lopr_e2e")
+    scenes = {"s_train_a": SceneSpec(frames=48, split="train"),
+              "s_train_b": SceneSpec(frames=48, split="train"),
+              "s_val": SceneSpec(frames=40, split="val"),
+              "s_test": SceneSpec(frames=40, split="test")}
+    write_synthetic_store(root / "tiny.zarr", scenes, grid=GridSpec(32, 32, 1.0), camera=True,
+                          map=True)
+    (root / "tiny.json").write_text(json.dumps(TINY))
+    return root
+
+
+def _run(args):
+    result = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    return result.output
+
+
+def test_train_evaluate_leaderboard(tiny_store):
+    store, config = str(tiny_store / "tiny.zarr"), str(tiny_store / "tiny.json")
+    runs = tiny_store / "runs"
+    _run(["train", "--model", "lopr", "--stage", "autoencoder", "--store", store, "--config",
+          config, "--out", str(runs / "lopr-autoencoder"), "--max-steps", "3", "--no-progress"])
+    rec = json.loads((runs / "lopr-autoencoder" / "reconstruction.json").read_text())
+    assert set(rec["held_out"]) == {"val", "test"}
+    assert rec["modalities"] == ["ogm", "camera", "map"]
+    assert rec["held_out"]["val"]["IS_mean"] > 0
+    _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
+          config, "--out", str(runs / "lopr-predictor"), "--no-progress"])
+    pred_dir = runs / "lopr-predictor"
+    for name in ("lopr-det", "lopr", "lopr-all"):
+        ckpt = pred_dir / f"{name}.safetensors"
+        assert ckpt.is_file()
+        out = tiny_store / "results" / f"{name}.json"
+        text = _run(["evaluate", "--model", name, "--store", store, "--checkpoint", str(ckpt),
+                     "--max-windows", "3", "--samples", "2", "--out", str(out),
+                     "--no-progress"])
+        assert "IS_5->30" in text
+        res = json.loads(out.read_text())
+        assert res["model"]["name"] == name
+        assert res["protocol"]["K"] == (1 if name == "lopr-det" else 2)
+    files = [str(tiny_store / "results" / f"{n}.json") for n in ("lopr-det", "lopr", "lopr-all")]
+    board_csv = tiny_store / "leaderboard.csv"
+    _run(["leaderboard", *files, "--out", str(board_csv)])
+    rows = board_csv.read_text().splitlines()
+    for name in ("lopr-det", "lopr", "lopr-all"):
+        assert any(row.startswith(name + ",") or f",{name}," in row for row in rows), rows
+    # latents were written beside the store, keyed by the autoencoder hash
+    assert any((tiny_store / "tiny.zarr.lopr-latents").iterdir())

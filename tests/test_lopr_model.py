@@ -1,0 +1,203 @@
+"""LOPR unit tests: tokens, causal mask, z_stoch, KL, long rollouts, configs, checkpoints."""
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lopr.autoencoder import VAE, MultiScaleDiscriminator
+from lopr.config import CPU, PAPER, PRESETS, AutoencoderConfig, LoprConfig, PredictorConfig
+from lopr.forecaster import Lopr, LoprAll, LoprDeterministic
+from lopr.losses import kl_normal, posterior_kl, vae_kl
+from lopr.predictor import LoprPredictor, frame_causal_mask, merge_tokens, split_tokens
+from lopr.train import beta_schedule, load_config
+from ogmbench.forecaster import create_forecaster, load_forecaster, save_checkpoint
+from ogmbench.grid import GridSpec
+
+SMALL = PredictorConfig(d_embed=32, d_ff=32, z_stoch=8, dropout=0.0)
+
+
+def _past(b=2, p=5, cfg=SMALL, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"ogm": torch.randn(b, p, cfg.ogm_channels, 4, 4, generator=g),
+            "camera": torch.randn(b, p, cfg.camera_channels, 4, 4, generator=g),
+            "map": torch.randn(b, p, cfg.map_channels, 4, 4, generator=g)}
+
+
+def test_token_split_merge_exact_inverse():
+    z = torch.randn(3, 7, 64, 4, 4)
+    tok = split_tokens(z, 2)
+    assert tok.shape == (3, 7, 4, 256)            # 4 quadrant tokens of 256 per frame
+    assert torch.equal(merge_tokens(tok, 64, 4, 4, 2), z)
+    # token q is quadrant (q // 2, q % 2) of the 4 x 4 latent, all channels
+    assert torch.equal(tok[0, 0, 1].reshape(64, 2, 2), z[0, 0, :, 0:2, 2:4])
+    assert torch.equal(tok[0, 0, 2].reshape(64, 2, 2), z[0, 0, :, 2:4, 0:2])
+    t = torch.randn(2, 5, 4, 64)
+    assert torch.equal(split_tokens(merge_tokens(t, 16, 4, 4, 2), 2), t)
+
+
+def test_causal_mask_hides_future_tokens():
+    mask = frame_causal_mask(3, 4)
+    assert mask.shape == (12, 12)
+    assert not mask[5, 4:8].any() and mask[5, 8:].all() and not mask[5, :4].any()
+    torch.manual_seed(0)
+    model = LoprPredictor(SMALL).eval()
+    past = _past()
+    seq = torch.randn(2, 8, 64, 4, 4)
+    z = torch.randn(2, 8)
+    scene = model.encode_scene(past)
+    out = model.decode(seq, scene, z)
+    changed = seq.clone()
+    changed[:, 5] += 3.0                          # change frame 5 only
+    out2 = model.decode(changed, scene, z)
+    assert torch.allclose(out[:, :5], out2[:, :5], atol=1e-6)   # earlier outputs unchanged
+    assert not torch.allclose(out[:, 5:], out2[:, 5:])          # later ones see it
+
+
+def test_z_stoch_changes_rollouts_and_seed_reproduces():
+    torch.manual_seed(0)
+    model = LoprPredictor(SMALL).eval()
+    past = _past()
+    future = torch.randn(2, 15, 64, 4, 4)
+    with torch.no_grad():
+        mean, logvar = model.posterior_params(torch.cat([past["ogm"], future], 1))
+
+        def draw(seed):
+            g = torch.Generator().manual_seed(seed)
+            z = mean + torch.randn(mean.shape, generator=g) * torch.exp(0.5 * logvar)
+            return model.rollout(past, 10, z)
+
+        a, b, a2 = draw(1), draw(2), draw(1)
+    assert not torch.allclose(a, b, atol=1e-4)
+    assert torch.equal(a, a2)
+
+
+def test_forecaster_samples_differ_and_seed_reproduces():
+    grid = GridSpec(32, 32, 1.0)
+    ae = dataclasses.asdict(AutoencoderConfig(base_channels=4, max_channels=8, num_down=3))
+    model = Lopr(grid=grid, ogm_autoencoder=ae, predictor=dataclasses.asdict(SMALL)).eval()
+    batch = {"ogm": torch.rand(2, 5, 32, 32)}
+    torch.manual_seed(3)
+    p1 = model.predict(batch, 6, 3)
+    torch.manual_seed(3)
+    p2 = model.predict(batch, 6, 3)
+    assert p1.shape == (2, 3, 6, 32, 32) and p1.dtype == torch.float32
+    assert torch.equal(p1, p2)
+    assert not torch.allclose(p1[:, 0], p1[:, 1])
+    det = LoprDeterministic(grid=grid, ogm_autoencoder=ae, predictor=dataclasses.asdict(SMALL))
+    assert det.eval().predict(batch, 4, 10).shape == (2, 1, 4, 32, 32)
+
+
+def test_kl_zero_for_identical_distributions():
+    mean, logvar = torch.randn(4, 64), torch.randn(4, 64)
+    assert torch.allclose(kl_normal(mean, logvar, mean, logvar), torch.zeros(4, 64), atol=1e-6)
+    assert float(posterior_kl(torch.zeros(3, 8), torch.zeros(3, 8))) == 0.0
+    assert float(vae_kl(torch.zeros(2, 4, 4, 4), torch.zeros(2, 4, 4, 4), 100)) == 0.0
+    assert float(posterior_kl(mean, logvar)) > 0.0
+
+
+def test_rollout_30_frames_from_model_trained_on_15():
+    torch.manual_seed(0)
+    model = LoprPredictor(SMALL)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    past, future = _past(), torch.randn(2, 15, 64, 4, 4)
+    z = torch.zeros(2, SMALL.z_stoch)
+    for _ in range(3):                              # trained on 15 future frames
+        loss = torch.nn.functional.mse_loss(model(past, future, z), future)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        roll = model.rollout(past, 30, z)
+    assert roll.shape == (2, 30, 64, 4, 4) and torch.isfinite(roll).all()
+    # the first frames of a 30-frame rollout are those of a 15-frame one (autoregressive)
+    with torch.no_grad():
+        short = model.rollout(past, 15, z)
+    assert torch.allclose(roll[:, :15], short, atol=1e-5)
+
+
+def test_teacher_forcing_matches_rollout_on_own_predictions():
+    torch.manual_seed(0)
+    model = LoprPredictor(SMALL).eval()
+    past, z = _past(), torch.randn(2, SMALL.z_stoch)
+    with torch.no_grad():
+        roll = model.rollout(past, 5, z)
+        tf = model(past, roll, z)                   # fed its own rollout, predicts it again
+    assert torch.allclose(tf, roll, atol=1e-5)
+
+
+def test_conditioned_scene_uses_camera_and_map():
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(SMALL, inputs=("ogm", "camera", "map"))
+    model = LoprPredictor(cfg).eval()
+    past = _past(cfg=cfg)
+    z = torch.zeros(2, cfg.z_stoch)
+    with torch.no_grad():
+        a = model.rollout(past, 3, z)
+        past["map"] = past["map"] + 1.0
+        b = model.rollout(past, 3, z)
+    assert not torch.allclose(a, b)
+
+
+def test_autoencoder_shapes_paper_and_cpu():
+    for cfg in (CPU.ogm, CPU.camera, CPU.map):
+        vae = VAE(cfg)
+        x = torch.rand(2, cfg.in_channels, 128, 128)
+        logits, mean, logvar = vae(x)
+        assert logits.shape == x.shape and mean.shape == (2, cfg.latent_channels, 4, 4)
+        out = MultiScaleDiscriminator(cfg)(x)
+        assert len(out) == cfg.disc_scales
+    assert PAPER.ogm.latent_channels == 64 and PAPER.camera.latent_channels == 16
+
+
+def test_parameter_counts_paper_predictor_under_4m():
+    for cls in (Lopr, LoprAll, LoprDeterministic):
+        groups = cls().parameter_groups()
+        assert groups["predictor"] < 4_000_000
+        assert set(groups) >= {"predictor", "ogm-autoencoder"}
+    assert "camera-autoencoder" in LoprAll().parameter_groups()
+
+
+def test_registered_and_default_buildable():
+    assert create_forecaster("lopr").stochastic
+    assert not create_forecaster("lopr-det").stochastic
+    assert create_forecaster("lopr-all").inputs == ("ogm", "camera", "map")
+
+
+def test_checkpoint_roundtrip(tmp_path):
+    grid = GridSpec(32, 32, 1.0)
+    ae = dataclasses.asdict(AutoencoderConfig(base_channels=4, max_channels=8, num_down=3))
+    config = {"ogm_autoencoder": ae, "predictor": dataclasses.asdict(SMALL)}
+    model = Lopr(grid=grid, **config)
+    save_checkpoint(tmp_path / "m.safetensors", model, grid, config=json.loads(json.dumps(config)))
+    loaded, _ = load_forecaster("lopr", grid=grid, checkpoint=tmp_path / "m.safetensors")
+    for (k, v), (k2, v2) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
+
+
+def test_config_presets_and_files(tmp_path):
+    assert set(PRESETS) == {"paper", "cpu"}
+    assert PAPER.predictor.d_embed == 256 and PAPER.predictor.n_enc == 2
+    assert PAPER.predictor_training.beta_low == 1e-4 and PAPER.predictor_training.beta_high == 1e-3
+    assert PAPER.autoencoder.kl_beta == 50.0 and PAPER.autoencoder.r1_weight == 10.0
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"preset": "cpu", "predictor": {"d_embed": 64}}))
+    cfg = load_config(str(path))
+    assert cfg.predictor.d_embed == 64 and cfg.autoencoder == CPU.autoencoder
+    assert LoprConfig.from_dict(CPU.to_dict()) == CPU
+    path.write_text(json.dumps({"predictor": {"nope": 1}}))
+    with pytest.raises(ValueError):
+        load_config(str(path))
+
+
+def test_beta_schedule_three_stages():
+    t = PAPER.predictor_training
+    assert beta_schedule(0, t) == ("deterministic", 0.0)
+    assert beta_schedule(t.det_steps, t) == ("low", 1e-4)
+    stage, beta = beta_schedule(t.det_steps + t.low_steps + t.ramp_steps // 2, t)
+    assert stage == "high" and 1e-4 < beta < 1e-3
+    assert beta_schedule(10**9, t) == ("high", 1e-3)
