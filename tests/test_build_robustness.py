@@ -195,3 +195,27 @@ def test_pointclouds_dataset_through_the_cli(tmp_path):
     assert scene.num_frames == 12 and scene.camera is None and scene.map is None
     p = scene.ogm[-1] / 255.0
     assert (p < 0.2).mean() > 0.2 and (p >= 0.85).sum() > 50
+
+
+def test_corrupt_tfrecord_record_is_skipped_counted_and_named(sim_waymo_root, tmp_path):
+    from ogmbench.formats.tfrecord import iter_records
+
+    root = tmp_path / "segments"
+    shutil.copytree(sim_waymo_root, root)
+    segment = sorted(root.glob("*.tfrecord"))[0]
+    data = bytearray(segment.read_bytes())
+    # Flip one byte inside the data of the 5th record: its data CRC no longer matches.
+    offset = 0
+    for _ in range(4):
+        length = int.from_bytes(data[offset:offset + 8], "little")
+        offset += 8 + 4 + length + 4
+    data[offset + 12 + 100] ^= 0xFF
+    segment.write_bytes(bytes(data))
+    with pytest.raises(Exception):
+        list(iter_records(str(segment)))
+    out = CliRunner().invoke(main, ["build-grids", "--dataset", "waymo", "--dataroot", str(root),
+                                    "--out", str(tmp_path / "w.zarr"), "--cameras", "FRONT",
+                                    "--workers", "1", "--no-progress"])
+    assert out.exit_code == 0, out.output
+    assert "skipped: 1 x unreadable sweep" in out.output
+    assert segment.name in out.output and "Traceback" not in out.output
