@@ -195,32 +195,33 @@ CONFIG_CLASSES: dict[str, type] = {
     "e3dlstm": E3DLSTMConfig,
 }
 
-# cpu presets: one thread, 128x128 grids, about 8-12 minutes of wall time per run each
-# (measured step times in docs/results.md). E3D-LSTM's is the smallest that still trains.
-_CPU_TRAIN = dict(batch_size=4, lr=2e-3, val_windows=16, checkpoint_every=200, num_threads=1,
+# cpu presets: one thread, 128x128 grids, batch 2, sized for 6-10 minutes of wall time per run on
+# this shared 2-core machine (measured step times and wall times in docs/results.md). They are
+# far smaller than the published models; E3D-LSTM's is the smallest that still trains.
+_CPU_TRAIN = dict(batch_size=2, lr=2e-3, val_windows=8, checkpoint_every=100, num_threads=1,
                   train_stride=2)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "prednet": {
         "paper": PredNetConfig(),
-        "cpu": PredNetConfig(stack_sizes=(1, 16, 32, 64), r_stack_sizes=(1, 16, 32, 64),
-                             **{**_CPU_TRAIN, "max_steps": 700, "val_every": 350}),
+        "cpu": PredNetConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
+                             **{**_CPU_TRAIN, "max_steps": 400, "val_every": 200}),
     },
     "taaconvlstm": {
         "paper": TAAConvLSTMConfig(),
-        "cpu": TAAConvLSTMConfig(stack_sizes=(1, 16, 32, 64), r_stack_sizes=(1, 16, 32, 64),
-                                 heads=2, **{**_CPU_TRAIN, "max_steps": 600, "val_every": 300}),
+        "cpu": TAAConvLSTMConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
+                                 heads=2, **{**_CPU_TRAIN, "max_steps": 250, "val_every": 125}),
     },
     "simvp": {
         "paper": SimVPConfig(lr=1e-3),
-        "cpu": SimVPConfig(hid_s=16, hid_t=64, n_t=4, mlp_ratio=4.0,
-                           **{**_CPU_TRAIN, "max_steps": 700, "val_every": 350}),
+        "cpu": SimVPConfig(hid_s=8, hid_t=64, n_t=4, mlp_ratio=4.0,
+                           **{**_CPU_TRAIN, "max_steps": 500, "val_every": 250}),
     },
     "predrnn-v2": {
         "paper": PredRNNv2Config(lr=1e-4),
-        "cpu": PredRNNv2Config(num_hidden=(32, 32), filter_size=3, rss_step_1=150,
-                               rss_step_2=400, rss_alpha=60.0,
-                               **{**_CPU_TRAIN, "max_steps": 500, "val_every": 250}),
+        "cpu": PredRNNv2Config(num_hidden=(16, 16), filter_size=3, rss_step_1=150,
+                               rss_step_2=600, rss_alpha=80.0,
+                               **{**_CPU_TRAIN, "max_steps": 800, "val_every": 400}),
     },
     "e3dlstm": {
         "paper": E3DLSTMConfig(lr=1e-4),
