@@ -172,22 +172,23 @@ def replace(config, **changes):
 PAPER = LoprConfig()
 
 # Sized for 2 shared CPU cores: narrow convolutions at 128 x 128 (8 channels), batch 8,
-# ~1 s a step -> ~900 autoencoder steps in ~15 min; the predictor keeps the paper's shape
+# ~2 s a step on a loaded machine -> 500 autoencoder steps in ~15-20 min; the predictor keeps the paper's shape
 # (d_embed 256, 2+1 layers) with short stages.
 CPU = LoprConfig(
     ogm=AutoencoderConfig(base_channels=8, max_channels=128, disc_channels=8, disc_layers=3,
                           disc_scales=2),
-    camera=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=4, max_channels=64,
-                             disc_channels=4, disc_scales=1),
-    map=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=4, max_channels=64,
-                          disc_channels=4, disc_scales=1),
-    autoencoder=AutoencoderTraining(lr=4e-4, batch_size=8, max_steps=900, kl_beta=0.01,
-                                    adv_weight=0.1, adv_start=300, fm_weight=1.0, path_reg=2.0,
-                                    path_every=8, r1_weight=10.0, r1_every=16, val_frames=256,
-                                    val_every=300),
-    predictor_training=PredictorTraining(lr=4e-4, batch_size=32, det_steps=700, low_steps=250,
-                                         high_steps=250, ramp_steps=150,
-                                         scheduled_sampling=0.3, val_every=200),
+    # camera and map (conditioning only, never decoded at test) are encoded at 64 x 64
+    camera=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=8, max_channels=64,
+                             num_down=4, disc_channels=8, disc_scales=1),
+    map=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=8, max_channels=64,
+                          num_down=4, disc_channels=8, disc_scales=1),
+    autoencoder=AutoencoderTraining(lr=4e-4, batch_size=8, max_steps=500, kl_beta=0.01,
+                                    adv_weight=0.1, adv_start=150, fm_weight=1.0, path_reg=2.0,
+                                    path_every=16, r1_weight=10.0, r1_every=16, val_frames=256,
+                                    val_every=250),
+    predictor_training=PredictorTraining(lr=4e-4, batch_size=16, det_steps=200, low_steps=60,
+                                         high_steps=60, ramp_steps=30,
+                                         scheduled_sampling=0.25, val_every=100),
 )
 
 PRESETS = {"paper": PAPER, "cpu": CPU}

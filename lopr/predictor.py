@@ -9,7 +9,8 @@ D token length of a modality (OGM: 64 x 2 x 2 = 256), d = d_embed.
 - posterior q(z_stoch | z_0:T): a full-attention transformer over all OGM tokens (past and
   future) with a summary token -> mean, logvar (B, z_stoch);
 - decoder: a causal transformer over OGM tokens with memory [scene_emb, z_stoch]; the outputs
-  at frame t predict frame t + 1 (a token sees its own and earlier frames only);
+  at frame t predict frame t + 1 (a token sees its own and earlier frames only), as a residual
+  on frame t's latent (ours: starts as the last-frame predictor);
 - positions: sinusoidal encoding of the token index t*Q + q, computed for any length, so a
   model trained on 15 future frames rolls out to 30.
 
@@ -91,6 +92,8 @@ class LoprPredictor(nn.Module):
         self.decoder = nn.TransformerDecoder(layer, cfg.n_dec)
         self.norm_out = nn.LayerNorm(d)
         self.head = nn.Linear(d, dims["ogm"])
+        nn.init.zeros_(self.head.weight)
+        nn.init.zeros_(self.head.bias)
         for m, c in self.channels.items():  # per-channel latent normalisation
             self.register_buffer(f"shift_{m}", torch.zeros(c))
             self.register_buffer(f"scale_{m}", torch.ones(c))
@@ -140,7 +143,9 @@ class LoprPredictor(nn.Module):
         memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)  # (B, S+1, d)
         mask = frame_causal_mask(frames, self.q, x.device)
         h = self.decoder(x, memory, tgt_mask=mask)
-        return self.latents(self.head(self.norm_out(h)), frames)
+        # residual: each token predicts its change from the same quadrant one frame earlier
+        # (the head starts at zero, so an untrained model repeats the last frame)
+        return ogm + self.latents(self.head(self.norm_out(h)), frames)
 
     # -- use ----------------------------------------------------------------------------------
     def forward(self, past: dict[str, torch.Tensor], future: torch.Tensor, z: torch.Tensor):

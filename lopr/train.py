@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytorch_lightning as pl
 import torch
+import torch.nn.functional as F
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
 from lopr import losses
@@ -151,6 +152,13 @@ class AutoencoderModule(pl.LightningModule):
         self.automatic_optimization = False
         self.heldout: FrameData | None = None
 
+    def fit_size(self, m: str, x):
+        """Inputs resized (area) to the autoencoder's size, 4 * 2**num_down (the cpu preset
+        encodes camera and map at 64 x 64)."""
+        size = 4 * 2 ** getattr(self.cfg, m).num_down
+        return x if x.shape[-2:] == (size, size) else F.interpolate(x, size=(size, size),
+                                                                     mode="area")
+
     def configure_optimizers(self):
         lr = self.tcfg.lr
         return (torch.optim.Adam(self.vaes.parameters(), lr=lr, betas=(0.5, 0.9)),
@@ -161,6 +169,7 @@ class AutoencoderModule(pl.LightningModule):
         it = self.global_step // 2  # two optimizer steps per iteration
         opt_g, opt_d = self.optimizers()
         g_total, recs = 0.0, {}
+        batch = {m: self.fit_size(m, x) for m, x in batch.items()}
         for m in self.modalities:
             x = batch[m]
             logits, mean, logvar = self.vaes[m](x)

@@ -20,6 +20,14 @@ from ogmbench.grid import GridSpec
 SMALL = PredictorConfig(d_embed=32, d_ff=32, z_stoch=8, dropout=0.0)
 
 
+def _model(cfg=SMALL):
+    """A predictor whose zero-initialised output head is randomised (else every output is the
+    residual copy of the input and nothing downstream of the transformer can be seen)."""
+    model = LoprPredictor(cfg)
+    torch.nn.init.normal_(model.head.weight, std=0.1)
+    return model.eval()
+
+
 def _past(b=2, p=5, cfg=SMALL, seed=0):
     g = torch.Generator().manual_seed(seed)
     return {"ogm": torch.randn(b, p, cfg.ogm_channels, 4, 4, generator=g),
@@ -44,7 +52,7 @@ def test_causal_mask_hides_future_tokens():
     assert mask.shape == (12, 12)
     assert not mask[5, 4:8].any() and mask[5, 8:].all() and not mask[5, :4].any()
     torch.manual_seed(0)
-    model = LoprPredictor(SMALL).eval()
+    model = _model()
     past = _past()
     seq = torch.randn(2, 8, 64, 4, 4)
     z = torch.randn(2, 8)
@@ -59,7 +67,7 @@ def test_causal_mask_hides_future_tokens():
 
 def test_z_stoch_changes_rollouts_and_seed_reproduces():
     torch.manual_seed(0)
-    model = LoprPredictor(SMALL).eval()
+    model = _model()
     past = _past()
     future = torch.randn(2, 15, 64, 4, 4)
     with torch.no_grad():
@@ -79,6 +87,7 @@ def test_forecaster_samples_differ_and_seed_reproduces():
     grid = GridSpec(32, 32, 1.0)
     ae = dataclasses.asdict(AutoencoderConfig(base_channels=4, max_channels=8, num_down=3))
     model = Lopr(grid=grid, ogm_autoencoder=ae, predictor=dataclasses.asdict(SMALL)).eval()
+    torch.nn.init.normal_(model.predictor.head.weight, std=0.1)
     batch = {"ogm": torch.rand(2, 5, 32, 32)}
     torch.manual_seed(3)
     p1 = model.predict(batch, 6, 3)
@@ -101,7 +110,7 @@ def test_kl_zero_for_identical_distributions():
 
 def test_rollout_30_frames_from_model_trained_on_15():
     torch.manual_seed(0)
-    model = LoprPredictor(SMALL)
+    model = _model().train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     past, future = _past(), torch.randn(2, 15, 64, 4, 4)
     z = torch.zeros(2, SMALL.z_stoch)
@@ -120,9 +129,17 @@ def test_rollout_30_frames_from_model_trained_on_15():
     assert torch.allclose(roll[:, :15], short, atol=1e-5)
 
 
+def test_untrained_predictor_repeats_last_frame():
+    model = LoprPredictor(SMALL).eval()
+    past = _past()
+    with torch.no_grad():
+        roll = model.rollout(past, 4, torch.randn(2, SMALL.z_stoch))
+    assert torch.equal(roll, past["ogm"][:, -1:].expand(-1, 4, -1, -1, -1))
+
+
 def test_teacher_forcing_matches_rollout_on_own_predictions():
     torch.manual_seed(0)
-    model = LoprPredictor(SMALL).eval()
+    model = _model()
     past, z = _past(), torch.randn(2, SMALL.z_stoch)
     with torch.no_grad():
         roll = model.rollout(past, 5, z)
@@ -133,7 +150,7 @@ def test_teacher_forcing_matches_rollout_on_own_predictions():
 def test_conditioned_scene_uses_camera_and_map():
     torch.manual_seed(0)
     cfg = dataclasses.replace(SMALL, inputs=("ogm", "camera", "map"))
-    model = LoprPredictor(cfg).eval()
+    model = _model(cfg)
     past = _past(cfg=cfg)
     z = torch.zeros(2, cfg.z_stoch)
     with torch.no_grad():
@@ -146,7 +163,8 @@ def test_conditioned_scene_uses_camera_and_map():
 def test_autoencoder_shapes_paper_and_cpu():
     for cfg in (CPU.ogm, CPU.camera, CPU.map):
         vae = VAE(cfg)
-        x = torch.rand(2, cfg.in_channels, 128, 128)
+        size = 4 * 2 ** cfg.num_down              # OGM 128; cpu camera/map 64
+        x = torch.rand(2, cfg.in_channels, size, size)
         logits, mean, logvar = vae(x)
         assert logits.shape == x.shape and mean.shape == (2, cfg.latent_channels, 4, 4)
         out = MultiScaleDiscriminator(cfg)(x)
