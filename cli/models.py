@@ -20,4 +20,6 @@ def models():
             continue
         kind = "stochastic" if i.stochastic else "deterministic"
         params = "params unknown" if i.parameters is None else f"{i.parameters:,} params"
+        if i.parameter_groups:
+            params += " (" + ", ".join(f"{k} {v:,}" for k, v in i.parameter_groups.items()) + ")"
         click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(i.inputs):<14}  {params}")

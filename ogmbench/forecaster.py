@@ -158,6 +158,7 @@ class ForecasterInfo:
     inputs: tuple[str, ...] = ()
     parameters: int | None = None
     error: str | None = None
+    parameter_groups: dict[str, int] | None = None  # from an optional model.parameter_groups()
 
 
 def describe_forecasters() -> list[ForecasterInfo]:
@@ -170,8 +171,11 @@ def describe_forecasters() -> list[ForecasterInfo]:
     for name, ep in sorted(_entry_points().items()):
         try:
             model = create_forecaster(name)
+            groups = getattr(model, "parameter_groups", None)
             infos.append(ForecasterInfo(name, ep.value, bool(model.stochastic),
-                                        tuple(model.inputs), count_parameters(model)))
+                                        tuple(model.inputs), count_parameters(model),
+                                        parameter_groups=dict(groups()) if callable(groups)
+                                        else None))
         except Exception as exc:  # listing must survive one broken plug-in
             infos.append(ForecasterInfo(name, ep.value, error=f"{type(exc).__name__}: {exc}"))
     return infos
