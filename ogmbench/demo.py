@@ -25,16 +25,16 @@ DEMO_VERSION = "v1.0-mini"
 class DemoConfig:
     """Size of the demo. The defaults finish in a few minutes on 2 cores.
 
-    :param seed: simulator seed; the default puts 2 of the 6 scenes in the test split
+    :param seed: simulator seed; the default puts 2 of the 8 scenes in the test split
         (splits of simulated scenes follow ``hash_split`` of their names).
     :param checkpoints: folder searched for ``<model>.safetensors`` forecaster checkpoints
         (e.g. from ``ogmbench train``); each one found is evaluated too.
     """
 
     out: str = "ogmbench-demo"
-    scenes: int = 6
-    seconds: float = 12.0
-    seed: int = 5
+    scenes: int = 8
+    seconds: float = 20.0
+    seed: int = 10
     workers: int = 2
     samples: int = 10
     max_windows: int | None = None
