@@ -303,3 +303,16 @@ def test_train_checkpoint_evaluates(name, tiny_store, tmp_path):
     res = json.loads(out.read_text())["model"]
     assert res["name"] == name and res["checkpoint"] == str(ckpt)
     assert res["parameters"] == count_parameters(create_forecaster(name, grid=GRID, **TINY[name]))
+
+
+def test_resume_continues_from_last_checkpoint(tiny_store, tmp_path):
+    cfg = {**TINY["predrnn-v2"], "max_steps": 2, "batch_size": 2, "val_windows": 0,
+           "checkpoint_every": 2, "num_threads": 1}
+    cfg_path = tmp_path / "cfg.json"
+    cfg_path.write_text(json.dumps(cfg))
+    common = dict(model="predrnn-v2", store=str(tiny_store.path), out=str(tmp_path / "run"),
+                  config=str(cfg_path), progress=False)
+    train(TrainRequest(**common))
+    train(TrainRequest(**common, resume=True, max_steps=3))
+    summary = json.loads((tmp_path / "run" / "train_summary.json").read_text())
+    assert summary["steps"] == 3
