@@ -157,8 +157,54 @@ class LoprPredictor(nn.Module):
 
     def rollout(self, past: dict[str, torch.Tensor], horizon: int, z: torch.Tensor,
                 scene_emb: torch.Tensor | None = None):
-        """Autoregressive: past[m] (B, P, c, 4, 4), z (B, z_stoch) -> (B, horizon, c, 4, 4)."""
+        """Autoregressive: past[m] (B, P, c, 4, 4), z (B, z_stoch) -> (B, horizon, c, 4, 4).
+
+        Incremental: each new frame's Q tokens attend to the cached layer inputs of the earlier
+        frames (equal to re-running :meth:`decode` on the whole sequence, since earlier tokens
+        never see later ones; see ``rollout_reference``), so a step costs O(T), not O(T^2).
+        """
         scene_emb = self.encode_scene(past) if scene_emb is None else scene_emb
+        memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)
+        seq = past["ogm"]
+        p, q = seq.shape[1], self.q
+        x = self.dec_embed(self.tokens(seq))
+        x = x + self._pe(x.shape[1], x)
+        cache = [None] * len(self.decoder.layers)
+        h = self._decode_cached(x, memory, cache, frames=p)       # (B, P*Q, d)
+        last = seq[:, -1:]
+        outs = []
+        for step in range(horizon):
+            nxt = last + self.latents(self.head(self.norm_out(h[:, -q:])), 1)  # (B, 1, c, 4, 4)
+            outs.append(nxt)
+            if step == horizon - 1:
+                break
+            x = self.dec_embed(self.tokens(nxt))
+            x = x + self._pe((p + step + 1) * q, x)[-q:]
+            h = self._decode_cached(x, memory, cache, frames=1)
+            last = nxt
+        return torch.cat(outs, dim=1)
+
+    def _decode_cached(self, x, memory, cache: list, frames: int):
+        """Decoder layers (norm_first) on new tokens x (B, n, d) of ``frames`` frames, keys and
+        values from ``cache`` (per layer, the inputs of all earlier tokens) plus x itself."""
+        new_mask = frame_causal_mask(frames, self.q, x.device)
+        for i, layer in enumerate(self.decoder.layers):
+            prev = cache[i]
+            full = x if prev is None else torch.cat([prev, x], dim=1)
+            cache[i] = full
+            n_prev = 0 if prev is None else prev.shape[1]
+            mask = torch.cat([torch.zeros(x.shape[1], n_prev, dtype=torch.bool,
+                                          device=x.device), new_mask], dim=1)
+            kv = layer.norm1(full)
+            x = x + layer.dropout1(layer.self_attn(layer.norm1(x), kv, kv, attn_mask=mask,
+                                                   need_weights=False)[0])
+            x = x + layer._mha_block(layer.norm2(x), memory, None, None)
+            x = x + layer._ff_block(layer.norm3(x))
+        return x
+
+    def rollout_reference(self, past: dict[str, torch.Tensor], horizon: int, z: torch.Tensor):
+        """Rollout by re-running the full causal decoder each step (slow; for tests)."""
+        scene_emb = self.encode_scene(past)
         seq = past["ogm"]
         for _ in range(horizon):
             nxt = self.decode(seq, scene_emb, z)[:, -1:]

@@ -129,6 +129,16 @@ def test_rollout_30_frames_from_model_trained_on_15():
     assert torch.allclose(roll[:, :15], short, atol=1e-5)
 
 
+def test_incremental_rollout_equals_full_recompute():
+    torch.manual_seed(0)
+    for cfg in (SMALL, dataclasses.replace(SMALL, n_dec=2, inputs=("ogm", "camera", "map"))):
+        model = _model(cfg)
+        past, z = _past(cfg=cfg), torch.randn(2, cfg.z_stoch)
+        with torch.no_grad():
+            fast, slow = model.rollout(past, 12, z), model.rollout_reference(past, 12, z)
+        assert torch.allclose(fast, slow, atol=1e-4), (fast - slow).abs().max()
+
+
 def test_untrained_predictor_repeats_last_frame():
     model = LoprPredictor(SMALL).eval()
     past = _past()
