@@ -171,8 +171,9 @@ def replace(config, **changes):
 
 PAPER = LoprConfig()
 
-# Sized for 2 shared CPU cores: narrow convolutions at 128 x 128 (8 channels), batch 8,
-# ~2 s a step on a loaded machine -> 500 autoencoder steps in ~15-20 min; the predictor keeps the paper's shape
+# Sized for 2 CPU cores shared with other training jobs (measured ~8-12 s per autoencoder
+# iteration of all three modalities at batch 8): narrow convolutions at 128 x 128 (8 channels),
+# 120 autoencoder iterations in ~20 min; the predictor keeps the paper's shape
 # (d_embed 256, 2+1 layers) with short stages.
 CPU = LoprConfig(
     ogm=AutoencoderConfig(base_channels=8, max_channels=128, disc_channels=8, disc_layers=3,
@@ -182,13 +183,13 @@ CPU = LoprConfig(
                              num_down=4, disc_channels=8, disc_scales=1),
     map=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=8, max_channels=64,
                           num_down=4, disc_channels=8, disc_scales=1),
-    autoencoder=AutoencoderTraining(lr=4e-4, batch_size=8, max_steps=500, kl_beta=0.01,
-                                    adv_weight=0.1, adv_start=150, fm_weight=1.0, path_reg=2.0,
+    autoencoder=AutoencoderTraining(lr=5e-4, batch_size=8, max_steps=120, kl_beta=0.01,
+                                    adv_weight=0.1, adv_start=60, fm_weight=1.0, path_reg=2.0,
                                     path_every=16, r1_weight=10.0, r1_every=16, val_frames=256,
-                                    val_every=250),
-    predictor_training=PredictorTraining(lr=4e-4, batch_size=16, det_steps=200, low_steps=60,
-                                         high_steps=60, ramp_steps=30,
-                                         scheduled_sampling=0.25, val_every=100),
+                                    val_every=60),
+    predictor_training=PredictorTraining(lr=4e-4, batch_size=16, det_steps=80, low_steps=25,
+                                         high_steps=25, ramp_steps=15,
+                                         scheduled_sampling=0.0, val_every=65),
 )
 
 PRESETS = {"paper": PAPER, "cpu": CPU}

@@ -22,7 +22,7 @@ TINY = {
                     "val_frames": 16, "val_every": 2},
     "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8},
     "predictor_training": {"batch_size": 4, "det_steps": 2, "low_steps": 1, "high_steps": 1,
-                           "ramp_steps": 1, "val_every": 2},
+                           "ramp_steps": 1, "val_every": 2, "scheduled_sampling": 0.5},
 }
 
 
