@@ -116,7 +116,7 @@ class SimVP(GridForecaster):
         self.readout = nn.Conv2d(hs, 1, 1)
         c_in = self.t * hs
         dims = [c_in] + [ht] * (cfg.n_t - 1) + [c_in]
-        rates = torch.linspace(1e-2, cfg.drop_path, cfg.n_t).tolist()
+        rates = torch.linspace(0.0, cfg.drop_path, cfg.n_t).tolist()   # stochastic depth
         self.translator = nn.Sequential(*(GSTABlock(dims[i], dims[i + 1], cfg.lka_kernel,
                                                     cfg.mlp_ratio, rates[i])
                                           for i in range(cfg.n_t)))
