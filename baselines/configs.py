@@ -195,9 +195,10 @@ CONFIG_CLASSES: dict[str, type] = {
     "e3dlstm": E3DLSTMConfig,
 }
 
-# cpu presets: one thread, 128x128 grids, batch 2, sized for 6-10 minutes of wall time per run on
-# this shared 2-core machine (measured step times and wall times in docs/results.md). They are
-# far smaller than the published models; E3D-LSTM's is the smallest that still trains.
+# cpu presets: one thread, 128x128 grids, batch 2, sized for about 8-15 minutes of wall time per
+# run on this 2-core machine while another training shares it (measured wall times in
+# docs/results.md). They are far smaller than the published models and train for a few hundred
+# steps: a pipeline check, not a reproduction.
 _CPU_TRAIN = dict(batch_size=2, lr=2e-3, val_windows=8, checkpoint_every=100, num_threads=1,
                   train_stride=2)
 
@@ -205,17 +206,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     "prednet": {
         "paper": PredNetConfig(),
         "cpu": PredNetConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
-                             **{**_CPU_TRAIN, "max_steps": 400, "val_every": 200}),
+                             **{**_CPU_TRAIN, "max_steps": 200, "val_every": 100}),
     },
     "taaconvlstm": {
         "paper": TAAConvLSTMConfig(),
         "cpu": TAAConvLSTMConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
-                                 heads=2, **{**_CPU_TRAIN, "max_steps": 250, "val_every": 125}),
+                                 heads=2, **{**_CPU_TRAIN, "max_steps": 100, "val_every": 50}),
     },
     "simvp": {
         "paper": SimVPConfig(lr=1e-3),
         "cpu": SimVPConfig(hid_s=8, hid_t=64, n_t=4, mlp_ratio=4.0,
-                           **{**_CPU_TRAIN, "max_steps": 500, "val_every": 250}),
+                           **{**_CPU_TRAIN, "max_steps": 250, "val_every": 125}),
     },
     "predrnn-v2": {
         "paper": PredRNNv2Config(lr=1e-4),
@@ -226,8 +227,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "e3dlstm": {
         "paper": E3DLSTMConfig(lr=1e-4),
         "cpu": E3DLSTMConfig(num_hidden=(16, 16), filter_size=(2, 3, 3), patch_size=8,
-                             recall_length=3, ss_stop=300,
-                             **{**_CPU_TRAIN, "max_steps": 400, "val_every": 200}),
+                             recall_length=3, ss_stop=150,
+                             **{**_CPU_TRAIN, "max_steps": 200, "val_every": 100}),
     },
 }
 
