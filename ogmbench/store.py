@@ -38,12 +38,13 @@ class StoreError(ValueError):
 
 
 def validate_scene_name(name: str) -> str:
-    """Return ``name`` if it is safe as a single path component, else raise ``ValueError``.
+    """Return ``name`` if it is safe as a single path component, else raise ``StoreError``
+    (a ``ValueError``).
 
     Allowed: letters, digits, ``_``, ``-``, ``.``; starting with a letter or digit; no ``..``.
     """
     if not isinstance(name, str) or not _SCENE_NAME.match(name) or ".." in name:
-        raise ValueError(f"invalid scene name {name!r}: use letters, digits, '_', '-', '.' "
+        raise StoreError(f"invalid scene name {name!r}: use letters, digits, '_', '-', '.' "
                          "(no path separators, no '..')")
     return name
 

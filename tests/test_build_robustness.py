@@ -219,3 +219,21 @@ def test_corrupt_tfrecord_record_is_skipped_counted_and_named(sim_waymo_root, tm
     assert out.exit_code == 0, out.output
     assert "skipped: 1 x unreadable sweep" in out.output
     assert segment.name in out.output and "Traceback" not in out.output
+
+
+@pytest.mark.parametrize("bad", ["../etc", "a/b", "", ".hidden", "x..y", "a\\b", "a" * 200])
+def test_scene_names_are_validated_before_they_become_paths(bad, sim_nuscenes_store):
+    from ogmbench.store import StoreError, validate_scene_name
+
+    with pytest.raises(StoreError):
+        validate_scene_name(bad)
+    out = CliRunner().invoke(main, ["visualize", str(sim_nuscenes_store), "--scene", bad or "''",
+                                    "--out", "/tmp/never.png"])
+    assert out.exit_code != 0 and "Traceback" not in out.output
+
+
+def test_valid_scene_names_pass():
+    from ogmbench.store import safe_scene_name, validate_scene_name
+
+    assert validate_scene_name("scene-0103") == "scene-0103"
+    assert safe_scene_name("segment 12/../x") == "segment_12___x"
