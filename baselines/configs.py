@@ -206,7 +206,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "prednet": {
         "paper": PredNetConfig(),
         "cpu": PredNetConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
-                             **{**_CPU_TRAIN, "max_steps": 200, "val_every": 100}),
+                             **{**_CPU_TRAIN, "max_steps": 500, "val_every": 250}),
     },
     "taaconvlstm": {
         "paper": TAAConvLSTMConfig(),
@@ -216,7 +216,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "simvp": {
         "paper": SimVPConfig(lr=1e-3),
         "cpu": SimVPConfig(hid_s=8, hid_t=64, n_t=4, mlp_ratio=4.0,
-                           **{**_CPU_TRAIN, "max_steps": 250, "val_every": 125}),
+                           **{**_CPU_TRAIN, "max_steps": 700, "val_every": 350}),
     },
     "predrnn-v2": {
         "paper": PredRNNv2Config(lr=1e-4),
