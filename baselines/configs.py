@@ -227,8 +227,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "e3dlstm": {
         "paper": E3DLSTMConfig(lr=1e-4),
         "cpu": E3DLSTMConfig(num_hidden=(16, 16), filter_size=(2, 3, 3), patch_size=8,
-                             recall_length=3, ss_stop=150,
-                             **{**_CPU_TRAIN, "max_steps": 200, "val_every": 100}),
+                             recall_length=3, ss_stop=450,
+                             **{**_CPU_TRAIN, "max_steps": 600, "val_every": 300}),
     },
 }
 
