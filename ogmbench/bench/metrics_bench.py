@@ -153,11 +153,16 @@ def reference_image_similarity(m1: np.ndarray, m2: np.ndarray, occupied_threshol
 
 def _timings_s(fn: Callable[[], object], n_repeat: int) -> list[float]:
     """Wall times of ``n_repeat`` calls of ``fn``."""
+    return [wall for wall, _ in _wall_and_cpu_s(fn, n_repeat)]
+
+
+def _wall_and_cpu_s(fn: Callable[[], object], n_repeat: int) -> list[tuple[float, float]]:
+    """(wall time, CPU time of this process over all its threads) of ``n_repeat`` calls."""
     times = []
     for _ in range(n_repeat):
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - start)
+        times.append((time.perf_counter() - wall, time.process_time() - cpu))
     return times
 
 
@@ -197,6 +202,10 @@ def bench_image_similarity(n_batch: int = 10_000, n_repeat: int = 5, n_reference
         ``parallel_batch_us_per_pair``: the same with ``parallel=True``;
         ``parallel_speedup``: serial over parallel batch time (best of each; the two alternate
         repeat by repeat), and ``parallel_speedup_median``, the median of the per-repeat ratios;
+        ``parallel_cores_used``: CPU time over wall time of the best parallel run (how many
+        cores it actually got: below ``threads`` when other processes compete), and
+        ``parallel_cpu_over_serial_cpu``: CPU time of the best parallel over the best serial
+        run (the threads' extra work; 1.0 means none);
         ``reference_ms_per_pair``: the plain NumPy/Python implementation in this module on
         ``n_reference`` pairs; ``speedup_vs_reference_single`` = reference / single_pair_us and
         ``speedup_vs_reference_batched`` = reference / parallel_batch_us_per_pair;
@@ -226,12 +235,17 @@ def bench_image_similarity(n_batch: int = 10_000, n_repeat: int = 5, n_reference
     # Serial and parallel repeats alternate so that both meet the same outside load.
     serial, parallel = [], []
     for _ in range(n_repeat):
-        serial += _timings_s(lambda: image_similarity(pred, truth, parallel=False), 1)
-        parallel += _timings_s(lambda: image_similarity(pred, truth, parallel=True), 1)
-    out["serial_batch_us_per_pair"] = min(serial) / n_batch * 1e6
-    out["parallel_batch_us_per_pair"] = min(parallel) / n_batch * 1e6
-    out["parallel_speedup"] = min(serial) / min(parallel)
-    out["parallel_speedup_median"] = statistics.median(s / p for s, p in zip(serial, parallel))
+        serial += _wall_and_cpu_s(lambda: image_similarity(pred, truth, parallel=False), 1)
+        parallel += _wall_and_cpu_s(lambda: image_similarity(pred, truth, parallel=True), 1)
+    best_serial, best_parallel = min(serial), min(parallel)
+    out["serial_batch_us_per_pair"] = best_serial[0] / n_batch * 1e6
+    out["parallel_batch_us_per_pair"] = best_parallel[0] / n_batch * 1e6
+    out["parallel_speedup"] = best_serial[0] / best_parallel[0]
+    out["parallel_speedup_median"] = statistics.median(s[0] / p[0] for s, p in zip(serial, parallel))
+    # How much of the cores the parallel run got, and what the threads cost in extra work:
+    # under outside load the first falls below the thread count and caps the speed-up.
+    out["parallel_cores_used"] = best_parallel[1] / best_parallel[0]
+    out["parallel_cpu_over_serial_cpu"] = best_parallel[1] / best_serial[1]
 
     # The reference reads the same uint8 grids as the store's float32 read-back.
     ref_pred = pred[:n_reference].astype(np.float32) / np.float32(255)
