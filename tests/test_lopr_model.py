@@ -10,7 +10,7 @@ import torch
 
 from lopr.autoencoder import VAE, MultiScaleDiscriminator
 from lopr.config import CPU, PAPER, PRESETS, AutoencoderConfig, LoprConfig, PredictorConfig
-from lopr.forecaster import Lopr, LoprAll, LoprDeterministic
+from lopr.forecaster import Lopr, LoprDeterministic
 from lopr.losses import kl_normal, posterior_kl, vae_kl
 from lopr.predictor import LoprPredictor, frame_causal_mask, merge_tokens, split_tokens
 from lopr.train import beta_schedule, load_config
@@ -182,18 +182,16 @@ def test_autoencoder_shapes_paper_and_cpu():
     assert PAPER.ogm.latent_channels == 64 and PAPER.camera.latent_channels == 16
 
 
-def test_parameter_counts_paper_predictor_under_4m():
-    for cls in (Lopr, LoprAll, LoprDeterministic):
-        groups = cls().parameter_groups()
+def test_registered_default_buildable_predictor_under_4m():
+    """Default (paper) architecture through the registry; predictor under the paper's 4 M."""
+    for name, stochastic in (("lopr", True), ("lopr-det", False), ("lopr-all", True)):
+        model = create_forecaster(name)
+        assert model.stochastic is stochastic
+        groups = model.parameter_groups()
         assert groups["predictor"] < 4_000_000
-        assert set(groups) >= {"predictor", "ogm-autoencoder"}
-    assert "camera-autoencoder" in LoprAll().parameter_groups()
-
-
-def test_registered_and_default_buildable():
-    assert create_forecaster("lopr").stochastic
-    assert not create_forecaster("lopr-det").stochastic
-    assert create_forecaster("lopr-all").inputs == ("ogm", "camera", "map")
+        assert "ogm-autoencoder" in groups
+    assert model.inputs == ("ogm", "camera", "map")
+    assert {"camera-autoencoder", "map-autoencoder"} <= set(groups)
 
 
 def test_checkpoint_roundtrip(tmp_path):
