@@ -12,7 +12,7 @@ a 15-20 min autoencoder run and a 10-15 min predictor run (see docs/lopr.md).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 
 @dataclass(frozen=True)
