@@ -31,11 +31,11 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
 from baselines.configs import CONFIG_CLASSES, PRESETS
 from ogmbench.forecaster import create_forecaster, save_checkpoint
-from ogmbench.training import TrainingError, TrainRequest, lightning_trainer, resolve_config
+from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, resolve_config,
+                               window_batch_loader)
 from ogmbench.windows import WindowConfig, WindowDataset
 
 import pytorch_lightning as pl
@@ -138,14 +138,9 @@ class BaselineModule(pl.LightningModule):
 
 
 def _loader(dataset, batch_size: int, *, shuffle: bool, num_samples: int | None = None,
-            seed: int = 0) -> DataLoader:
-    if shuffle:
-        sampler = RandomSampler(dataset, replacement=True, num_samples=num_samples,
-                                generator=torch.Generator().manual_seed(seed))
-    else:
-        sampler = SequentialSampler(dataset)
-    return DataLoader(dataset, batch_size=None,
-                      sampler=BatchSampler(sampler, batch_size, drop_last=shuffle))
+            seed: int = 0):
+    return window_batch_loader(dataset, batch_size, shuffle=shuffle, seed=seed,
+                               num_samples=num_samples)
 
 
 def train(request: TrainRequest) -> Path:

@@ -25,7 +25,6 @@ import numpy as np
 import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
-from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
 from lopr import losses
 from lopr.autoencoder import VAE, MultiScaleDiscriminator
@@ -36,7 +35,8 @@ from lopr.predictor import LoprPredictor
 from ogmbench import metrics
 from ogmbench.forecaster import file_sha256, save_checkpoint
 from ogmbench.store import OgmStore
-from ogmbench.training import TrainingError, TrainRequest, lightning_trainer, resume_path
+from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, resume_path,
+                               window_batch_loader)
 from ogmbench.windows import WindowConfig, window_starts
 
 AE_FILE = "autoencoder.safetensors"
@@ -87,14 +87,9 @@ def train(request: TrainRequest) -> Path:
 
 
 def _loader(dataset, batch_size: int, shuffle: bool, seed: int = 0, num_samples: int = 10**8):
-    """Whole batches built by the dataset (no torch collate; see WindowDataset.__getitem__)."""
-    if shuffle:
-        sampler = RandomSampler(dataset, replacement=True, num_samples=num_samples,
-                                generator=torch.Generator().manual_seed(seed))
-    else:
-        sampler = SequentialSampler(dataset)
-    return DataLoader(dataset, batch_size=None,
-                      sampler=BatchSampler(sampler, batch_size, drop_last=shuffle))
+    """Whole batches built by the dataset (see ogmbench.training.window_batch_loader)."""
+    return window_batch_loader(dataset, batch_size, shuffle=shuffle, seed=seed,
+                               num_samples=num_samples)
 
 
 # ============================================================================================

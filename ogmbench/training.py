@@ -120,6 +120,23 @@ def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
     )
 
 
+def window_batch_loader(dataset, batch_size: int, *, shuffle: bool, seed: int = 0,
+                        num_samples: int | None = None):
+    """DataLoader over whole batches that the window dataset builds itself in NumPy
+    (``dataset[[i, j, ...]]``): torch's default collate contends with numba's threads on small
+    machines. Shuffled loaders draw ``num_samples`` windows with replacement, seeded."""
+    import torch
+    from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
+
+    if shuffle:
+        sampler = RandomSampler(dataset, replacement=True, num_samples=num_samples,
+                                generator=torch.Generator().manual_seed(seed))
+    else:
+        sampler = SequentialSampler(dataset)
+    return DataLoader(dataset, batch_size=None,
+                      sampler=BatchSampler(sampler, batch_size, drop_last=shuffle))
+
+
 def resume_path(request: TrainRequest, out_dir: Path) -> str | None:
     """``out_dir/checkpoints/last.ckpt`` when resuming (an error if there is none)."""
     if not request.resume:
