@@ -35,8 +35,8 @@ from lopr.predictor import LoprPredictor
 from ogmbench import metrics
 from ogmbench.forecaster import file_sha256, save_checkpoint
 from ogmbench.store import OgmStore
-from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, resume_path,
-                               window_batch_loader)
+from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer,
+                               read_config_file, resume_path, window_batch_loader)
 from ogmbench.windows import WindowConfig, window_starts
 
 AE_FILE = "autoencoder.safetensors"
@@ -48,14 +48,7 @@ def load_config(choice: str) -> LoprConfig:
     ``"preset"`` key names the preset the file's fields override."""
     if choice in PRESETS:
         return PRESETS[choice]
-    path = Path(choice)
-    if not path.is_file():
-        raise TrainingError(f"--config: {choice!r} is neither a preset ({', '.join(PRESETS)}) "
-                            "nor a file")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise TrainingError(f"{path}: not JSON ({exc})") from None
+    path, data = read_config_file(choice, PRESETS)
     base = PRESETS.get(data.pop("preset", "paper"))
     if base is None:
         raise TrainingError(f"{path}: unknown preset; known: {', '.join(PRESETS)}")

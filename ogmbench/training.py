@@ -62,10 +62,8 @@ def trainer_for(model: str) -> Callable[[TrainRequest], Path]:
     return eps[model].load()
 
 
-def resolve_config(config_cls: type, presets: dict[str, Any], choice: str):
-    """A config dataclass instance from a preset name or a JSON file of its fields."""
-    if choice in presets:
-        return presets[choice]
+def read_config_file(choice: str, presets: dict[str, Any]) -> tuple[Path, dict]:
+    """(path, fields) of a ``--config`` that is not a preset name: a JSON object in a file."""
     path = Path(choice)
     if not path.is_file():
         raise TrainingError(f"--config: {choice!r} is neither a preset ({', '.join(presets)}) "
@@ -74,6 +72,16 @@ def resolve_config(config_cls: type, presets: dict[str, Any], choice: str):
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise TrainingError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise TrainingError(f"{path}: expected a JSON object of config fields")
+    return path, data
+
+
+def resolve_config(config_cls: type, presets: dict[str, Any], choice: str):
+    """A config dataclass instance from a preset name or a JSON file of its fields."""
+    if choice in presets:
+        return presets[choice]
+    path, data = read_config_file(choice, presets)
     known = {f.name for f in fields(config_cls)}
     unknown = set(data) - known
     if unknown:
