@@ -504,11 +504,15 @@ def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_thre
                            parts, bad, n_chunks)
     elif n_pairs:
         _is_parts_serial(p1, p2, thresholds, cell_codes, rule, _work_for(n_rows, n_cols), parts, bad)
+    if single:  # the short path: a single call is dominated by fixed costs
+        if bad[0, 0] or bad[0, 1]:
+            _raise_non_finite(bad, single)
+        occupied, occluded, free = parts[0].tolist()
+        total = occupied + occluded + free
+        return (total, parts[0]) if per_class else total
     if bad.any():
         _raise_non_finite(bad, single)
-    total = parts.sum(axis=1)
-    if single:
-        return (float(total[0]), parts[0]) if per_class else float(total[0])
+    total = parts[:, 0] + parts[:, 1] + parts[:, 2]  # the same order of additions as above
     return (total, parts) if per_class else total
 
 
