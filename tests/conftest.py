@@ -109,26 +109,25 @@ SIM_SCENES = 2
 SIM_SECONDS = 4.0
 
 
+def _simulate(tmp_path_factory, fmt: str, folder: str) -> Path:
+    from ogmbench.sim.run import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp(f"sim_{fmt}") / folder
+    simulate(SimConfig(out=str(out), format=fmt, scenes=SIM_SCENES, seconds=SIM_SECONDS,
+                       seed=SIM_SEED, workers=2), progress=False)
+    return out
+
+
 @pytest.fixture(scope="session")
 def sim_nuscenes_root(tmp_path_factory) -> Path:
     """A simulated nuScenes dataroot (version v1.0-mini): 2 scenes of 4 s."""
-    from ogmbench.sim.run import SimConfig, simulate
-
-    out = tmp_path_factory.mktemp("sim_nuscenes") / "dataroot"
-    simulate(SimConfig(out=str(out), format="nuscenes", scenes=SIM_SCENES, seconds=SIM_SECONDS,
-                       seed=SIM_SEED, workers=2), progress=False)
-    return out
+    return _simulate(tmp_path_factory, "nuscenes", "dataroot")
 
 
 @pytest.fixture(scope="session")
 def sim_waymo_root(tmp_path_factory) -> Path:
     """The same simulated world as ``sim_nuscenes_root``, written as Waymo segments."""
-    from ogmbench.sim.run import SimConfig, simulate
-
-    out = tmp_path_factory.mktemp("sim_waymo") / "segments"
-    simulate(SimConfig(out=str(out), format="waymo", scenes=SIM_SCENES, seconds=SIM_SECONDS,
-                       seed=SIM_SEED, workers=2), progress=False)
-    return out
+    return _simulate(tmp_path_factory, "waymo", "segments")
 
 
 @pytest.fixture(scope="session")
