@@ -27,6 +27,15 @@ from ogmbench.sim.world import PedRoute, VehicleRoute, World
 DT = 0.05  # s: the LIDAR_TOP rate; cameras and the 10 Hz Waymo frames interpolate/subsample
 
 
+# pedestrians passing each other (see TrafficSim._sidestep)
+PED_SIDESTEP_GAP = 2.5     # m: a pedestrian this close ahead on one's path makes one step aside
+PED_SIDESTEP_MAX = 0.7     # m off the path: stays on a 3.5-5 m sidewalk / crosswalk
+PED_SIDESTEP_SPEED = 0.5   # m/s sideways
+PED_SIDESTEP_HOLD = 2.0    # s the side is kept after the other one stops blocking
+# what held an agent back in a step (Trajectories.extra["blocker"]; >= 0: that agent)
+BLOCK_NONE, BLOCK_FIXED, BLOCK_GUARD = -1, -2, -3
+
+
 @dataclass
 class AgentSpec:
     """Body and driver of one agent. Sizes in metres; IDM parameters (v0 m/s, a, b m/s^2, T s, s0 m)."""
@@ -86,6 +95,10 @@ class _Agent:
     wait_since: float = -1.0
     done: bool = False       # pedestrians: crossing behind them
     active: bool = True
+    lat: float = 0.0         # pedestrians: sidestep, metres left of the path (+) or right (-)
+    lat_goal: float = 0.0
+    lat_for: int = -1        # the pedestrian it steps aside for
+    lat_hold_until: float = -1.0  # keep the sidestep until then (s), so it lasts while passing
 
     @property
     def is_ped(self) -> bool:
@@ -99,6 +112,8 @@ class Trajectories:
     :param time: <np.float64: T> seconds. :param pose: <np.float64: T, N, 3> (x, y, yaw) of box
         centres in the local world frame. :param speed: <np.float64: T, N> m/s along the heading.
     :param present: <bool: T, N> whether agent n exists at step t. Agent 0 is the ego.
+    ``extra["blocker"]`` <np.int64: T, N>: what held agent n back in the step from t to t + 1
+    (another agent's index, or BLOCK_NONE / BLOCK_FIXED: stop line, curb, route end / BLOCK_GUARD).
     :param specs: N agent specs (``kind`` "ego", "car", "van", "truck", "bus", "cyclist",
         "pedestrian", "parked").
     """
@@ -176,6 +191,7 @@ class TrafficSim:
         self.kind_p = dict(car=0.66, van=0.12, truck=0.08, bus=0.04, cyclist=0.10)
         self.guard_events = 0
         self.guard_max_speed = 0.0  # fastest speed (m/s) an agent had when the guard stopped it
+        self.sidesteps = 0  # lateral steps pedestrians took away from their paths
         self._seed_population()
 
     # -- population ---------------------------------------------------------------------------
@@ -191,6 +207,15 @@ class TrafficSim:
         self.agents.append(a)
         self.specs.append(spec)
         return a
+
+    @staticmethod
+    def _place(a: _Agent, s: float) -> tuple[float, float, float]:
+        """Box centre (x, y, yaw) of ``a`` at arc length ``s``, shifted by its sidestep."""
+        x, y, h = a.route.path.pose(s)
+        x, y, h = float(x), float(y), float(h)
+        if a.lat != 0.0:
+            x, y = x - a.lat * math.sin(h), y + a.lat * math.cos(h)
+        return x, y, h
 
     def _fits(self, spec: AgentSpec, pose, clearance: float = 1.0) -> bool:
         box = np.array([pose[0], pose[1], pose[2], spec.length + 2 * clearance, spec.width + 2 * clearance])
@@ -382,7 +407,11 @@ class TrafficSim:
             ss = ss[ss <= a.route.path.length + 5]
             if len(ss) == 0:
                 continue
-            pts = a.route.path.xy(ss)
+            if a.lat != 0.0:
+                px, py, ph = a.route.path.pose(ss)
+                pts = np.stack([px - a.lat * np.sin(ph), py + a.lat * np.cos(ph)], axis=1)
+            else:
+                pts = a.route.path.xy(ss)
             # pedestrians turn on the spot and pass at angles: sweep their whole footprint circle
             margin = (math.hypot(a.spec.length, a.spec.width) / 2 + 0.1) if a.is_ped else a.spec.width / 2 + 0.35
             bx = boxes[cand]                               # <J, 5>
@@ -408,9 +437,80 @@ class TrafficSim:
             g, _, j = out[i]
             if j in out and out[j][2] == i:
                 first = i if (g, i) < (out[j][0], j) else j
+                if self.agents[i].is_ped and self.agents[j].is_ped:
+                    # close together, going first must not walk into the other: the nearer one
+                    # goes if its next steps are clear, else the other one, else both sidestep
+                    second = j if first == i else i
+                    for k, o in ((first, second), (second, first)):
+                        if k == second and self.agents[first].v > 0.1:
+                            break  # the first one is braking: the other waits until it stands
+                        if self._clear_ahead(self.agents[k], self.agents[o]):
+                            out.pop(k)
+                            break
+                    continue
                 if self._obstacle(self.agents[first])[0] > out[first][0] + 0.5:
                     out.pop(first)
         return out
+
+    def _sidestep(self, a: _Agent, leader, gap: float, boxes: np.ndarray, active: np.ndarray) -> None:
+        """Pedestrians pass each other: blocked by a pedestrian close ahead, step aside (away
+        from it; head-on, to the right), hold the side while passing, then return to the path.
+
+        The lateral step is taken only where the moved box stays clear of every other agent, so
+        a sidestep never needs the guard.
+        """
+        if leader is not None and gap <= leader[0] and leader[0] < PED_SIDESTEP_GAP and self.agents[leader[2]].is_ped:
+            b = self.agents[leader[2]]
+            h = a.pose[2]
+            side_b = -(b.pose[0] - a.pose[0]) * math.sin(h) + (b.pose[1] - a.pose[1]) * math.cos(h)
+            if self.t > a.lat_hold_until or a.lat_for != b.idx:  # pick a side once per encounter
+                a.lat_goal = -PED_SIDESTEP_MAX if side_b > -0.15 else PED_SIDESTEP_MAX
+                a.lat_for = b.idx
+            a.lat_hold_until = self.t + PED_SIDESTEP_HOLD
+        elif self.t > a.lat_hold_until:
+            a.lat_goal = 0.0
+        if a.lat == a.lat_goal:
+            return
+        step = PED_SIDESTEP_SPEED * DT
+        lat = a.lat + min(max(a.lat_goal - a.lat, -step), step)
+        old_lat, a.lat = a.lat, lat
+        cand = self._place(a, a.s)
+        near = [j for j in np.where(active)[0]
+                if j != a.idx and abs(boxes[j, 0] - cand[0]) < 4 and abs(boxes[j, 1] - cand[1]) < 4]
+        if near:
+            # refuse a step into a box it is not already in contact with (margin 2 cm)
+            now = {q for p, q in obb_overlaps_many(np.concatenate([boxes[a.idx:a.idx + 1], boxes[near]]), 0.02) if p == 0}
+            test = np.concatenate([[[cand[0], cand[1], cand[2], a.spec.length, a.spec.width]], boxes[near]])
+            after = {q for p, q in obb_overlaps_many(test, margin=0.02) if p == 0}
+            if after - now or (after and not self._separates(cand, a, [near[q - 1] for q in after], boxes)):
+                a.lat = old_lat  # no room on that side now
+                return
+        a.pose = cand
+        boxes[a.idx, :3] = cand
+        if a.lat_goal != 0.0:
+            self.sidesteps += 1
+
+    def _separates(self, cand, a: _Agent, others: list[int], boxes: np.ndarray) -> bool:
+        """Whether moving ``a``'s centre to ``cand`` takes it no nearer to any of ``others``."""
+        for j in others:
+            d0 = math.hypot(boxes[j, 0] - a.pose[0], boxes[j, 1] - a.pose[1])
+            d1 = math.hypot(boxes[j, 0] - cand[0], boxes[j, 1] - cand[1])
+            if d1 < d0:
+                return False
+        return True
+
+    def _clear_ahead(self, a: _Agent, other: _Agent) -> bool:
+        """Whether pedestrian ``a`` walking on stays clear of ``other`` up to where it could stop
+        after the next step (braking 3 m/s^2)."""
+        v = a.v + a.spec.a * DT
+        ds = v * DT + v * v / (2 * 3.0) + 0.05
+        for s in a.s + np.linspace(ds / 4, ds, 4):
+            x, y, h = self._place(a, s)
+            test = np.array([[x, y, h, a.spec.length, a.spec.width],
+                             [other.pose[0], other.pose[1], other.pose[2], other.spec.length, other.spec.width]])
+            if obb_overlaps_many(test, margin=0.02):
+                return False
+        return True
 
     def step(self) -> None:
         self._spawn()
@@ -426,6 +526,8 @@ class TrafficSim:
         boxes = self._boxes()
         active = np.array([a.active for a in self.agents])
         leaders = self._leaders(boxes, active)
+        self.blocker = np.full(len(self.agents), BLOCK_NONE, np.int64)
+        lat_before = {a.idx: a.lat for a in self.agents}
         new_state = {}
         for a in self.agents:
             if not a.active or a.route is None:
@@ -438,8 +540,12 @@ class TrafficSim:
                 v0 = min(v0, float(np.interp(a.s, a.route.path.s, a.route.allowed_speed)))
             v0 = max(v0, 0.5)
             gap, vl = self._obstacle(a)
+            self.blocker[a.idx] = BLOCK_FIXED if math.isfinite(gap) else BLOCK_NONE
             if a.idx in leaders and leaders[a.idx][0] < gap:
                 gap, vl = leaders[a.idx][0], leaders[a.idx][1]
+                self.blocker[a.idx] = leaders[a.idx][2]
+            if a.is_ped:
+                self._sidestep(a, leaders.get(a.idx), gap, boxes, active)
             v = a.v
             acc = sp.a * (1 - (v / v0) ** 4)
             if math.isfinite(gap):
@@ -447,14 +553,16 @@ class TrafficSim:
                 acc -= sp.a * (s_star / max(gap, 0.05)) ** 2
             acc = min(max(acc, -(3.0 if a.is_ped else 7.0)), sp.a)
             v_new = max(0.0, v + acc * DT)
-            new_state[a.idx] = (a.s + 0.5 * (v + v_new) * DT, v_new)
+            ds = 0.5 * (v + v_new) * DT
+            if a.lat != 0.0:  # walk at v along the shifted line: inside a turn it is shorter
+                ds /= max(0.5, 1.0 - a.lat * a.route.path.curvature(a.s))
+            new_state[a.idx] = (a.s + ds, v_new)
         # apply, then undo moves that would overlap (the guard)
-        old = {i: (self.agents[i].s, self.agents[i].v, self.agents[i].pose) for i in new_state}
+        old = {i: (self.agents[i].s, self.agents[i].v, self.agents[i].pose, lat_before[i]) for i in new_state}
         for i, (s, v) in new_state.items():
             a = self.agents[i]
             a.s, a.v = s, v
-            x, y, h = a.route.path.pose(s)
-            a.pose = (float(x), float(y), float(h))
+            a.pose = self._place(a, s)
         for _ in range(10):
             act = [a.idx for a in self.agents if a.active]
             pairs = obb_overlaps_many(self._boxes()[act])
@@ -468,7 +576,9 @@ class TrafficSim:
                             self.guard_events += 1
                             self.guard_max_speed = max(self.guard_max_speed, old[k][1])
                         a.s, a.pose = old[k][0], old[k][2]
+                        a.lat = old[k][3]
                         a.v = 0.0
+                        self.blocker[k] = BLOCK_GUARD
         # despawn at the end of the path
         for a in self.agents:
             if a.active and a.route is not None and a.idx != 0 and a.s > a.route.path.length - a.spec.length / 2 - 0.5:
@@ -478,7 +588,7 @@ class TrafficSim:
     def run(self) -> Trajectories:
         """Simulate ``seconds`` and return every agent's trajectory."""
         n_steps = int(round(self.seconds / DT)) + 1
-        poses, speeds, present = [], [], []
+        poses, speeds, present, blockers = [], [], [], []
         ego_stops, was_moving = 0, self.agents[0].v >= 0.1  # a standing start is not a stop
         for k in range(n_steps):
             poses.append([a.pose for a in self.agents])
@@ -490,11 +600,15 @@ class TrafficSim:
             was_moving = ego_v > 0.5 if not was_moving else ego_v >= 0.1
             if k < n_steps - 1:
                 self.step()
+                blockers.append(self.blocker)
         n = len(self.agents)
         T = n_steps
         pose = np.zeros((T, n, 3))
         speed = np.zeros((T, n))
         pres = np.zeros((T, n), bool)
+        blocker = np.full((T, n), BLOCK_NONE, np.int64)
+        for k, b in enumerate(blockers):
+            blocker[k, :len(b)] = b
         for k in range(T):
             m = len(poses[k])
             pose[k, :m] = poses[k]
@@ -508,9 +622,46 @@ class TrafficSim:
                 pose[idx[-1] + 1:, i] = pose[idx[-1], i]
         return Trajectories(np.arange(T) * DT, pose, speed, pres, list(self.specs),
                             guard_events=self.guard_events, ego_stops=ego_stops,
-                            extra={"guard_max_speed": self.guard_max_speed})
+                            extra={"guard_max_speed": self.guard_max_speed, "blocker": blocker,
+                                   "sidesteps": self.sidesteps})
 
 
 def simulate_traffic(world: World, rng: np.random.Generator, seconds: float) -> Trajectories:
     """Run the agents of ``world`` for ``seconds`` (t = 0 is the scene's first sample)."""
     return TrafficSim(world, rng, seconds).run()
+
+
+
+def pedestrian_freezes(traj: Trajectories, min_seconds: float = 3.0) -> list[tuple[int, float, float]]:
+    """Pedestrians stuck in a deadlock: standing still (box moved < 5 mm in a step) for at least
+    ``min_seconds`` in a row while what holds them back is no stop: following
+    ``extra["blocker"]`` from agent to agent ends in a cycle or at a guard stop, not at a curb or
+    stop line (BLOCK_FIXED) nor at an agent free to go (BLOCK_NONE). Waiting at the curb, or
+    queueing behind someone who waits there, is not a freeze.
+
+    :return: (agent index, start time s, duration s) per freeze.
+    """
+    blocker = traj.extra["blocker"]
+    T = blocker.shape[0]
+    disp = np.hypot(*np.diff(traj.pose[:, :, :2], axis=0).transpose(2, 0, 1))
+    still = traj.present[:-1] & traj.present[1:] & (disp < 0.005)      # <T-1, N>
+    out = []
+    for i, spec in enumerate(traj.specs):
+        if spec.kind != "pedestrian":
+            continue
+        run = 0
+        for k in range(T):
+            stuck = False
+            if k < T - 1 and still[k, i]:
+                j, seen = i, set()
+                while j >= 0 and j not in seen:
+                    seen.add(j)
+                    j = int(blocker[k, j])
+                stuck = j >= 0 or j == BLOCK_GUARD   # j >= 0: back at an agent already seen
+            if stuck:
+                run += 1
+                continue
+            if run * DT >= min_seconds:
+                out.append((i, (k - run) * DT, run * DT))
+            run = 0
+    return out

@@ -101,6 +101,12 @@ class Path:
         h = self._heading[i] * (1 - w) + self._heading[i + 1] * w
         return p[..., 0], p[..., 1], (h + np.pi) % (2 * np.pi) - np.pi
 
+    def curvature(self, s: float) -> float:
+        """Signed curvature (1/m, left turns positive) at arc length ``s``."""
+        f = min(max(s / self.ds, 0.0), len(self.points) - 1.0)
+        i = min(int(f), len(self.points) - 2)
+        return float(self._heading[i + 1] - self._heading[i]) / self.ds
+
     def xy(self, s) -> np.ndarray:
         """<np.float64: k, 2> positions at arc lengths ``s``."""
         f = np.clip(np.atleast_1d(np.asarray(s, dtype=np.float64)) / self.ds, 0.0, len(self.points) - 1.0)

@@ -1,7 +1,8 @@
 """How much scenes differ: per-seed statistics of layout, traffic and the ego's speed profile.
 
 ``python -m ogmbench.sim.stats --seeds 20 --seconds 20`` prints the table that
-docs/simulator.md reports. "Visible moving agents" counts agents that move (peak speed > 0.5
+docs/simulator.md reports. ``ped_freezes`` counts pedestrians deadlocked for 3 s or more
+(:func:`ogmbench.sim.agents.pedestrian_freezes`). "Visible moving agents" counts agents that move (peak speed > 0.5
 m/s) and put at least 5 LIDAR_TOP points on their box in at least one key frame (2 Hz), i.e.
 what the sweeps themselves show, not what exists in the world.
 """
@@ -13,6 +14,7 @@ import statistics
 import numpy as np
 
 from ogmbench.sim import sensors as S
+from ogmbench.sim.agents import pedestrian_freezes
 from ogmbench.sim.scene import make_scene
 
 
@@ -40,6 +42,7 @@ def scene_stats(seed: int, seconds: float = 20.0, index: int = 0) -> dict:
             "ego_mean_speed": float(v.mean()), "ego_max_speed": float(v.max()),
             "ego_stopped_fraction": float(np.mean(v < 0.2)), "ego_stops": int(tr.ego_stops),
             "ego_distance": float(np.sum(v) * (tr.time[1] - tr.time[0])), "guard_events": tr.guard_events,
+            "ped_freezes": len(pedestrian_freezes(tr)),
             "guard_max_speed": float(tr.extra.get("guard_max_speed", 0.0))}
 
 
@@ -47,7 +50,7 @@ def table(rows: list[dict]) -> str:
     """Markdown table of :func:`scene_stats` rows plus a summary line."""
     cols = ["seed", "layout", "lanes", "visible_moving", "visible_vehicles", "visible_pedestrians",
             "visible_cyclists", "ego_mean_speed", "ego_max_speed", "ego_stopped_fraction", "ego_stops",
-            "ego_distance", "guard_events"]
+            "ego_distance", "guard_events", "ped_freezes"]
     out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         out.append("| " + " | ".join(f"{r[c]:.2f}" if isinstance(r[c], float) else str(r[c]) for c in cols) + " |")
@@ -60,7 +63,8 @@ def table(rows: list[dict]) -> str:
                f"max {max(ms):.2f} m/s; scenes where the ego stops at least once: "
                f"{sum(r['ego_stops'] > 0 for r in rows)}/{len(rows)}; guard events: "
                f"{sum(r['guard_events'] for r in rows)} in {sum(r['guard_events'] > 0 for r in rows)} scenes, "
-               f"at speeds up to {max(r['guard_max_speed'] for r in rows):.2f} m/s")
+               f"at speeds up to {max(r['guard_max_speed'] for r in rows):.2f} m/s; frozen pedestrians: "
+               f"{sum(r['ped_freezes'] for r in rows)} in {sum(r['ped_freezes'] > 0 for r in rows)} scenes")
     return "\n".join(out)
 
 
