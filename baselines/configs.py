@@ -1,50 +1,79 @@
-"""Configs of the five learned baselines: one typed dataclass per model, ``paper`` and ``cpu`` presets.
+"""Configs of the five learned baselines: architecture, shared training, per-model training.
 
-This is the one place where sizes live. Each config holds the model's architecture fields and
-the shared training fields of :class:`TrainFields` (``ogmbench train --config paper|cpu|file.json``
-picks a preset or a JSON file of these fields). A model's constructor takes the architecture
-fields as keywords; anything left out comes from the ``paper`` preset, so
-``create_forecaster("prednet")`` builds the published size.
+Three kinds of typed frozen dataclass, kept apart (none inherits from another kind):
+
+- an **architecture config** per model (``PredNetConfig``, ...): the constructor keywords, what
+  a checkpoint records to rebuild the model;
+- :class:`TrainConfig`: the training fields every baseline shares (steps, batch, optimizer,
+  loss, validation);
+- a **model training config** per model (``PredRNNv2Training``, ...): the training quirks the
+  model's own hooks read (sampling schedules, extra loss weights). Schedules are fractions of
+  ``max_steps``, so every preset reaches the evaluation condition (no true future frame fed)
+  before its run ends, whatever its length.
+
+A preset is data: one :class:`Preset` (the three configs) per model and name in ``PRESETS``.
+``ogmbench train --config paper|cpu|file.json`` picks a preset or a JSON object of fields from
+the three configs (flat; ``"preset"`` names the preset it starts from, default ``paper``).
+A model's constructor takes architecture keywords; anything left out comes from the ``paper``
+preset, so ``create_forecaster("prednet")`` builds the published size.
 
 Sizes (see ``docs/baselines.md`` for the parameter counts and where the reference figures come
 from):
 
-- PredNet: stacks (1, 48, 96, 192), 3x3 filters (Lotter et al. 2016's KITTI model with one
-  input channel, as Itkina et al. 2019 use on OGMs).
-- TAAConvLSTM: the same PredNet, top cell temporal-attention augmented: attention horizon 4,
-  4 heads, key/query and value channels 250/1000 of the cell's channels (the published
-  ``PredNet_with_TAAConvLSTM_Kitti`` config).
+- PredNet: stacks (1, 48, 96, 192), 3x3 filters, hard-sigmoid gates (Lotter et al. 2016's KITTI
+  model with one input channel, as Itkina et al. 2019 use on OGMs).
+- TAAConvLSTM: the same PredNet (sigmoid gates, as the authors' code), top cell temporal-
+  attention augmented: attention horizon 4 states sampled from the last 10, 4 heads of 48
+  key/query and 48 value channels each (250/1000 of the cell's 192), output projection,
+  relative-position embeddings, forget bias 1 (the published ``PredNet_with_TAAConvLSTM_Kitti``).
 - SimVP v2: hid_S 64, hid_T 512, N_S 4, N_T 8, gSTA with 21-wide large-kernel attention, MLP
   ratio 8 (OpenSTL's Moving-MNIST SimVP+gSTA config).
 - PredRNN v2: 4 ST-LSTM layers of 128, 5x5 filters, patch 4, decoupling beta 0.1, reverse
-  scheduled sampling 25k/50k/5k (OpenSTL's and the authors' Moving-MNIST config).
-- E3D-LSTM: 4 E3D-LSTM layers of 128, 2x5x5 filters (temporal window 2), patch 4 (OpenSTL's
-  Moving-MNIST config).
+  scheduled sampling at 25k/50k of 80k steps, alpha 2.5k (the authors' Moving-MNIST script).
+- E3D-LSTM: 4 E3D-LSTM layers of 128, 2x5x5 filters (temporal window 2), patch 4, scheduled
+  sampling reaching 0 at 50k of 80k steps (OpenSTL's and the authors' Moving-MNIST config).
 
-``cpu`` presets are sized so one training run takes about 10 minutes on one thread of this
-project's 2-core machine at 128x128; they are not the published models and results from them
-are labelled as such.
+``cpu`` presets are sized so one training run takes minutes on one thread of this project's
+2-core machine at 128x128; they are not the published models and results from them are
+labelled as such.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 
+def _jsonable(cfg) -> dict[str, Any]:
+    """A config's fields, JSON-ready (tuples as lists)."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
+
+
+def _tuples(data: dict[str, Any]) -> dict[str, Any]:
+    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# shared training fields
+# ---------------------------------------------------------------------------------------------
+
 @dataclass(frozen=True)
-class TrainFields:
+class TrainConfig:
     """Training fields shared by every baseline.
 
     :param max_steps: Optimizer steps.
     :param batch_size: Windows per step.
-    :param lr: Adam learning rate (cosine-decayed to 1 % over ``max_steps``).
+    :param lr: AdamW learning rate (cosine-decayed to 1 % over ``max_steps``).
     :param weight_decay: AdamW weight decay.
     :param past: P, observed frames (5).
     :param future: F, frames trained on (15; evaluation rolls out to 30).
     :param train_stride: Frames between training window starts.
     :param loss: "bce" (binary cross-entropy on occupancy probabilities) or "mse".
+    :param pos_weight: BCE weight of the occupied part of each target (``y log p``); > 1 counters
+        the rarity of occupied cells, which plain BCE (1.0) answers with a blur.
     :param gradient_clip: Clip the gradient norm at this value (None: no clipping).
-    :param val_windows: Windows of the val split scored every ``val_every`` steps (0: none).
+    :param val_windows: Fixed val-split windows (evenly spaced) scored every ``val_every`` steps
+        and at the end (0: no validation).
+    :param val_frames: Future frames of each val window that the val IS averages (15: IS_5->15).
     :param val_every: Steps between validations.
     :param checkpoint_every: Steps between Lightning checkpoints.
     :param num_threads: ``torch.set_num_threads`` for the run (None: leave torch's default).
@@ -58,25 +87,31 @@ class TrainFields:
     future: int = 15
     train_stride: int = 1
     loss: str = "bce"
+    pos_weight: float = 1.0
     gradient_clip: float | None = 1.0
-    val_windows: int = 64
+    val_windows: int = 16
+    val_frames: int = 15
     val_every: int = 1000
     checkpoint_every: int = 1000
     num_threads: int | None = None
 
-    @classmethod
-    def train_field_names(cls) -> set[str]:
-        return {f.name for f in fields(TrainFields)}
+    def __post_init__(self) -> None:
+        if self.max_steps < 1 or self.batch_size < 1 or self.val_every < 1:
+            raise ValueError("max_steps, batch_size and val_every must be positive")
+        if self.loss not in ("bce", "mse"):
+            raise ValueError(f"loss must be 'bce' or 'mse', got {self.loss!r}")
+        if not self.pos_weight > 0:
+            raise ValueError(f"pos_weight must be > 0, got {self.pos_weight}")
+        if not 1 <= self.val_frames <= self.future:
+            raise ValueError(f"val_frames must lie in 1..future={self.future}")
 
-    def model_kwargs(self) -> dict[str, Any]:
-        """The architecture fields (constructor keywords), JSON-ready (tuples as lists)."""
-        train = self.train_field_names()
-        return {k: (list(v) if isinstance(v, tuple) else v)
-                for k, v in asdict(self).items() if k not in train}
 
+# ---------------------------------------------------------------------------------------------
+# architecture configs
+# ---------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
-class PredNetConfig(TrainFields):
+class PredNetConfig:
     """PredNet (Lotter et al. 2016).
 
     :param stack_sizes: Channels of A/Ahat per layer; the first is the input's (1: occupancy).
@@ -84,6 +119,8 @@ class PredNetConfig(TrainFields):
     :param a_filt_sizes: Kernel of the A (target) convolutions, one per layer above the first.
     :param ahat_filt_sizes: Kernel of the Ahat (prediction) convolutions.
     :param r_filt_sizes: Kernel of the ConvLSTM convolutions.
+    :param gate_activation: "hard_sigmoid" (Keras's clip(0.2 x + 0.5, 0, 1), Lotter et al.'s
+        gates) or "sigmoid".
     """
 
     stack_sizes: tuple[int, ...] = (1, 48, 96, 192)
@@ -91,30 +128,41 @@ class PredNetConfig(TrainFields):
     a_filt_sizes: tuple[int, ...] = (3, 3, 3)
     ahat_filt_sizes: tuple[int, ...] = (3, 3, 3, 3)
     r_filt_sizes: tuple[int, ...] = (3, 3, 3, 3)
+    gate_activation: str = "hard_sigmoid"
 
 
 @dataclass(frozen=True)
 class TAAConvLSTMConfig(PredNetConfig):
     """PredNet whose top representation cell is a TAAConvLSTM (Lange et al. 2020).
 
+    :param gate_activation: "sigmoid" (the authors' cells use ``torch.sigmoid``).
     :param attention_horizon: Past hidden states of the top cell attended to.
-    :param heads: Attention heads.
-    :param key_ratio: Key/query channels as a fraction of the cell's channels (published 0.25).
-    :param value_ratio: Attention (value) channels as a fraction of the cell's channels; the
-        rest of each gate's hidden transform is an ordinary convolution.
-    :param max_relative_distance: Relative spatial offsets are clipped to this many cells, so
-        the learned relative-position table does not depend on the grid size.
+    :param history_window: The states are spread over the last this many steps.
+    :param heads: Attention heads; each has ``key_ratio * C`` key/query and ``value_ratio * C``
+        value channels, and a 1x1 projection maps the heads' concatenation to ``value_ratio * C``.
+    :param key_ratio: Key/query channels per head as a fraction of the cell's channels.
+    :param value_ratio: Value (attention output) channels as a fraction of the cell's channels;
+        the rest of each gate's hidden transform is an ordinary convolution.
+    :param max_relative_distance: Relative-position embeddings cover offsets up to this many
+        cells (15: the published 2 * 16 - 1 table of the 16x16 top layer at 128x128); longer
+        offsets share the last entry, so the model runs at any grid size.
+    :param forget_bias: Added to the top cell's forget gate.
+    :param peephole: Per-cell peephole weights on the top cell's gates (as published).
     """
 
+    gate_activation: str = "sigmoid"
     attention_horizon: int = 4
+    history_window: int = 10
     heads: int = 4
     key_ratio: float = 0.25
     value_ratio: float = 0.25
-    max_relative_distance: int = 16
+    max_relative_distance: int = 15
+    forget_bias: float = 1.0
+    peephole: bool = True
 
 
 @dataclass(frozen=True)
-class SimVPConfig(TrainFields):
+class SimVPConfig:
     """SimVP v2 (Tan et al. 2022): encoder, gSTA translator, decoder.
 
     :param hid_s: Channels of the spatial encoder/decoder.
@@ -141,32 +189,23 @@ class SimVPConfig(TrainFields):
 
 
 @dataclass(frozen=True)
-class PredRNNv2Config(TrainFields):
+class PredRNNv2Config:
     """PredRNN v2 (Wang et al. 2022).
 
     :param num_hidden: Channels of each ST-LSTM layer.
     :param filter_size: Convolution kernel.
     :param patch_size: Space-to-depth factor (frames enter as p*p channels at H/p x W/p).
     :param forget_bias: Added to the forget gates.
-    :param decouple_beta: Weight of the memory decoupling loss.
-    :param rss_step_1: Reverse scheduled sampling: steps before the encoder's true-frame
-        probability starts rising from 0.5 (and the forecaster's falls from 0.5).
-    :param rss_step_2: Steps at which both reach 1 (encoder) and 0 (forecaster).
-    :param rss_alpha: Time constant of the encoder probability's exponential rise.
     """
 
     num_hidden: tuple[int, ...] = (128, 128, 128, 128)
     filter_size: int = 5
     patch_size: int = 4
     forget_bias: float = 1.0
-    decouple_beta: float = 0.1
-    rss_step_1: int = 25000
-    rss_step_2: int = 50000
-    rss_alpha: float = 5000.0
 
 
 @dataclass(frozen=True)
-class E3DLSTMConfig(TrainFields):
+class E3DLSTMConfig:
     """E3D-LSTM (Wang et al. 2019).
 
     :param num_hidden: Channels of each E3D-LSTM layer.
@@ -175,8 +214,9 @@ class E3DLSTMConfig(TrainFields):
     :param patch_size: Space-to-depth factor.
     :param recall_length: Past memory states the recall gate attends to (None: all).
     :param forget_bias: Added to the global memory's forget gate.
-    :param ss_stop: Scheduled sampling: steps over which the true-frame probability of the
-        forecast inputs falls linearly from 1 to 0.
+    :param recall_chunk: Queries per chunk of the recall attention; each chunk is recomputed in
+        the backward pass instead of kept (gradient checkpointing), so the attention maps never
+        all live at once (None: one chunk, not checkpointed). No effect on the result.
     """
 
     num_hidden: tuple[int, ...] = (128, 128, 128, 128)
@@ -184,66 +224,155 @@ class E3DLSTMConfig(TrainFields):
     patch_size: int = 4
     recall_length: int | None = None
     forget_bias: float = 1.0
-    ss_stop: int = 50000
+    recall_chunk: int | None = 512
 
 
-CONFIG_CLASSES: dict[str, type] = {
-    "prednet": PredNetConfig,
-    "taaconvlstm": TAAConvLSTMConfig,
-    "simvp": SimVPConfig,
-    "predrnn-v2": PredRNNv2Config,
-    "e3dlstm": E3DLSTMConfig,
-}
+# ---------------------------------------------------------------------------------------------
+# model training configs (read by the models' training hooks)
+# ---------------------------------------------------------------------------------------------
 
-# cpu presets: one thread, 128x128 grids, batch 2, sized for about 8-15 minutes of wall time per
-# run on this 2-core machine while another training shares it (measured wall times in
-# docs/results.md). They are far smaller than the published models and train for a few hundred
-# steps: a pipeline check, not a reproduction.
-_CPU_TRAIN = dict(batch_size=2, lr=2e-3, val_windows=8, checkpoint_every=100, num_threads=1,
-                  train_stride=2)
+def _check_fraction(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} is a fraction of the run and must lie in [0, 1], got {value}")
 
-PRESETS: dict[str, dict[str, Any]] = {
+
+@dataclass(frozen=True)
+class NoTraining:
+    """A model without training quirks of its own."""
+
+
+@dataclass(frozen=True)
+class PredRNNv2Training:
+    """PredRNN v2's reverse scheduled sampling and decoupling loss.
+
+    Fractions of ``max_steps`` (the authors' Moving-MNIST script: 25k, 50k and alpha 2.5k of
+    80k iterations).
+
+    :param decouple_beta: Weight of the memory decoupling loss.
+    :param rss_start: Until here both true-frame probabilities are 0.5.
+    :param rss_end: Here the encoder's reaches 1 and the forecaster's 0 (and stay so).
+    :param rss_alpha: Time constant of the encoder probability's exponential rise.
+    """
+
+    decouple_beta: float = 0.1
+    rss_start: float = 25000 / 80000
+    rss_end: float = 50000 / 80000
+    rss_alpha: float = 2500 / 80000
+
+    def __post_init__(self) -> None:
+        for name in ("rss_start", "rss_end", "rss_alpha"):
+            _check_fraction(name, getattr(self, name))
+        if not self.rss_start < self.rss_end < 1.0 or self.rss_alpha <= 0:
+            raise ValueError("need 0 <= rss_start < rss_end < 1 and rss_alpha > 0, so the run "
+                             "ends with no true future frame fed")
+
+
+@dataclass(frozen=True)
+class E3DLSTMTraining:
+    """E3D-LSTM's scheduled sampling of the forecast inputs.
+
+    :param ss_end: Fraction of ``max_steps`` over which the true-frame probability falls
+        linearly from 1 to 0 (the authors: 1 - 0.00002 per step, 0 at 50k of 80k steps).
+    """
+
+    ss_end: float = 50000 / 80000
+
+    def __post_init__(self) -> None:
+        _check_fraction("ss_end", self.ss_end)
+        if not 0 < self.ss_end < 1.0:
+            raise ValueError("need 0 < ss_end < 1, so the run ends with no true frame fed")
+
+
+# ---------------------------------------------------------------------------------------------
+# presets
+# ---------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Preset:
+    """One named configuration of one model: architecture, shared training, model training."""
+
+    arch: Any
+    train: TrainConfig
+    model_training: Any = field(default_factory=NoTraining)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {"arch": _jsonable(self.arch), "train": _jsonable(self.train),
+                "model_training": _jsonable(self.model_training)}
+
+
+# cpu presets: one thread, 128x128 grids, batch 2. Far smaller than the published models and a
+# few hundred steps: a pipeline check, not a reproduction.
+_CPU = dict(batch_size=2, lr=2e-3, val_windows=8, checkpoint_every=100, num_threads=1,
+            train_stride=2)
+_CPU_PREDNET = dict(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32))
+
+PRESETS: dict[str, dict[str, Preset]] = {
     "prednet": {
-        "paper": PredNetConfig(),
-        "cpu": PredNetConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
-                             **{**_CPU_TRAIN, "max_steps": 500, "val_every": 250}),
+        "paper": Preset(PredNetConfig(), TrainConfig()),
+        "cpu": Preset(PredNetConfig(**_CPU_PREDNET),
+                      TrainConfig(max_steps=500, val_every=250, **_CPU)),
     },
     "taaconvlstm": {
-        "paper": TAAConvLSTMConfig(),
-        "cpu": TAAConvLSTMConfig(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32),
-                                 heads=2, **{**_CPU_TRAIN, "max_steps": 100, "val_every": 50}),
+        "paper": Preset(TAAConvLSTMConfig(), TrainConfig()),
+        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2),
+                      TrainConfig(max_steps=100, val_every=50, **_CPU)),
     },
     "simvp": {
-        "paper": SimVPConfig(lr=1e-3),
-        "cpu": SimVPConfig(hid_s=8, hid_t=64, n_t=4, mlp_ratio=4.0,
-                           **{**_CPU_TRAIN, "max_steps": 700, "val_every": 350}),
+        "paper": Preset(SimVPConfig(), TrainConfig(lr=1e-3)),
+        "cpu": Preset(SimVPConfig(hid_s=8, hid_t=64, n_t=4, mlp_ratio=4.0),
+                      TrainConfig(max_steps=700, val_every=350, **_CPU)),
     },
     "predrnn-v2": {
-        "paper": PredRNNv2Config(lr=1e-4),
-        "cpu": PredRNNv2Config(num_hidden=(16, 16), filter_size=3, rss_step_1=150,
-                               rss_step_2=600, rss_alpha=80.0,
-                               **{**_CPU_TRAIN, "max_steps": 800, "val_every": 400}),
+        "paper": Preset(PredRNNv2Config(), TrainConfig(lr=1e-4), PredRNNv2Training()),
+        "cpu": Preset(PredRNNv2Config(num_hidden=(16, 16), filter_size=3),
+                      TrainConfig(max_steps=800, val_every=400, **_CPU), PredRNNv2Training()),
     },
     "e3dlstm": {
-        "paper": E3DLSTMConfig(lr=1e-4),
-        "cpu": E3DLSTMConfig(num_hidden=(16, 16), filter_size=(2, 3, 3), patch_size=8,
-                             recall_length=3, ss_stop=450,
-                             **{**_CPU_TRAIN, "max_steps": 600, "val_every": 300}),
+        "paper": Preset(E3DLSTMConfig(), TrainConfig(lr=1e-4), E3DLSTMTraining()),
+        "cpu": Preset(E3DLSTMConfig(num_hidden=(16, 16), filter_size=(2, 3, 3), patch_size=8,
+                                    recall_length=3),
+                      TrainConfig(max_steps=600, val_every=300, **_CPU), E3DLSTMTraining()),
     },
 }
 
 
 def model_config(name: str, overrides: dict[str, Any]):
-    """The ``paper`` config of ``name`` with architecture ``overrides`` (constructor keywords).
+    """The ``paper`` architecture config of ``name`` with ``overrides`` (constructor keywords).
 
-    Lists become tuples; unknown or training-only keys raise ``TypeError`` (what
-    ``create_forecaster`` reports as a bad config).
+    Lists become tuples; unknown keys raise ``TypeError`` (what ``create_forecaster`` reports
+    as a bad config).
     """
-    base = PRESETS[name]["paper"]
-    allowed = set(base.model_kwargs())
+    base = PRESETS[name]["paper"].arch
+    allowed = {f.name for f in fields(base)}
     unknown = set(overrides) - allowed
     if unknown:
         raise TypeError(f"{name}: unknown config field(s) {', '.join(sorted(unknown))}; "
                         f"architecture fields: {', '.join(sorted(allowed))}")
-    clean = {k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()}
-    return replace(base, **clean)
+    return replace(base, **_tuples(overrides))
+
+
+def preset_from_fields(name: str, data: dict[str, Any], source: str) -> Preset:
+    """A :class:`Preset` from a flat JSON object of config fields (``source`` names it in errors).
+
+    ``data["preset"]`` (default ``"paper"``) is the starting point; every other key must be a
+    field of exactly one of the three configs.
+
+    :raises ValueError: unknown preset or field, or a value a config rejects.
+    """
+    data = dict(data)
+    base_name = data.pop("preset", "paper")
+    if base_name not in PRESETS[name]:
+        raise ValueError(f"{source}: preset {base_name!r} unknown; presets of {name}: "
+                         f"{', '.join(PRESETS[name])}")
+    base = PRESETS[name][base_name]
+    parts = {"arch": base.arch, "train": base.train, "model_training": base.model_training}
+    owned = {part: {f.name for f in fields(cfg)} for part, cfg in parts.items()}
+    unknown = set(data) - set().union(*owned.values())
+    if unknown:
+        raise ValueError(f"{source}: unknown config field(s) {', '.join(sorted(unknown))}")
+    try:
+        new = {part: replace(cfg, **_tuples({k: v for k, v in data.items() if k in owned[part]}))
+               for part, cfg in parts.items()}
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    return Preset(**new)

@@ -28,8 +28,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
-from baselines.configs import model_config
+from baselines.configs import E3DLSTMTraining
 from baselines.layers import GridForecaster, from_patches, mix_inputs, to_patches
 from ogmbench.grid import GridSpec
 
@@ -46,13 +47,18 @@ class Conv3dSame(nn.Module):
         return F.interpolate(self.conv(x), size=x.shape[-3:], mode="nearest")
 
 
+def _attend(q: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+    """softmax(q kv^T) kv. :param q: <B, n, C>. :param kv: <B, m, C>. :return: <B, n, C>."""
+    return torch.softmax(q @ kv.transpose(1, 2), dim=-1) @ kv
+
+
 class E3DLSTMCell(nn.Module):
     """Eidetic 3-D LSTM cell (see the module docstring)."""
 
     def __init__(self, in_channels: int, hidden: int, kernel: tuple[int, int, int],
-                 forget_bias: float):
+                 forget_bias: float, recall_chunk: int | None = None):
         super().__init__()
-        self.hidden, self.forget_bias = hidden, forget_bias
+        self.hidden, self.forget_bias, self.recall_chunk = hidden, forget_bias, recall_chunk
         self.conv_x = Conv3dSame(in_channels, 7 * hidden, kernel)   # i g r o i' g' f'
         self.conv_h = Conv3dSame(hidden, 4 * hidden, kernel)         # i g r o
         self.conv_m = Conv3dSame(hidden, 3 * hidden, kernel)         # i' g' f'
@@ -61,14 +67,25 @@ class E3DLSTMCell(nn.Module):
         self.conv_last = nn.Conv3d(2 * hidden, hidden, 1, bias=False)
         self.norm_c = nn.GroupNorm(1, hidden)
 
-    @staticmethod
-    def recall(r: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
-        """:param r: <B, C, T, H, W> recall gate. :param history: <B, C, tau*T, H, W> past cells.
+    def recall(self, r: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+        """softmax(r . C_hist^T) . C_hist over positions x window.
+
+        With ``recall_chunk`` the queries go in chunks, each under gradient checkpointing: the
+        backward pass recomputes a chunk's <B, chunk, tau*N> attention map instead of keeping
+        all of them (at the paper size, batch 16, 19 steps: ~184 GB kept otherwise).
+
+        :param r: <B, C, T, H, W> recall gate. :param history: <B, C, tau*T, H, W> past cells.
         :return: <B, C, T, H, W>."""
-        b, c = r.shape[:2]
         q = r.flatten(2).transpose(1, 2)                 # <B, N, C>
         kv = history.flatten(2).transpose(1, 2)          # <B, tau*N, C>
-        att = torch.softmax(q @ kv.transpose(1, 2), dim=-1) @ kv
+        chunk = self.recall_chunk
+        if chunk is None:
+            att = _attend(q, kv)
+        else:
+            grad = torch.is_grad_enabled() and (q.requires_grad or kv.requires_grad)
+            parts = [checkpoint(_attend, q[:, s:s + chunk], kv, use_reentrant=False) if grad
+                     else _attend(q[:, s:s + chunk], kv) for s in range(0, q.shape[1], chunk)]
+            att = torch.cat(parts, 1)
         return att.transpose(1, 2).reshape(r.shape)
 
     def forward(self, x, h, c, m, history):
@@ -93,24 +110,33 @@ class E3DLSTM(GridForecaster):
     """E3D-LSTM forecaster (keywords: ``baselines.configs.E3DLSTMConfig``)."""
 
     name = "e3dlstm"
+    training_config = E3DLSTMTraining
 
     def __init__(self, grid: GridSpec | None = None, **config):
-        super().__init__()
-        self.config = model_config(self.name, config)
-        self.grid = grid
+        super().__init__(grid, **config)
         cfg = self.config
         nh, p, kernel = list(cfg.num_hidden), cfg.patch_size, tuple(cfg.filter_size)
         if len(set(nh)) != 1:
             raise TypeError("e3dlstm: all layers must have the same width (M zigzags)")
+        if cfg.recall_chunk is not None and cfg.recall_chunk < 1:
+            raise TypeError("e3dlstm: recall_chunk must be positive or None")
         self.window = kernel[0]
-        self.size_multiple = p
         self.cells = nn.ModuleList(E3DLSTMCell(p * p if l == 0 else nh[l - 1], nh[l], kernel,
-                                               cfg.forget_bias) for l in range(len(nh)))
+                                               cfg.forget_bias, cfg.recall_chunk)
+                                   for l in range(len(nh)))
         # <B, C, window, h, w> -> <B, p*p, 1, h, w>
         self.conv_last = nn.Conv3d(nh[-1], p * p, (self.window, 1, 1), stride=(self.window, 1, 1),
                                    bias=False)
-        if grid is not None:
-            self.check_grid(grid.height, grid.width)
+
+    @property
+    def size_multiple(self) -> int:
+        return self.config.patch_size
+
+    def true_frame_probabilities(self, training: E3DLSTMTraining, progress: float, past: int,
+                                 future: int) -> torch.Tensor:
+        """Scheduled sampling over the F-1 forecast inputs: true-frame probability falling
+        linearly from 1 to 0 over the first ``ss_end`` of the run."""
+        return torch.full((future - 1,), max(0.0, 1.0 - progress / training.ss_end))
 
     def forward(self, past: torch.Tensor, horizon: int, future: torch.Tensor | None = None,
                 true_mask: torch.Tensor | None = None) -> dict:

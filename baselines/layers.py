@@ -1,26 +1,83 @@
-"""Layers and the forecaster plumbing the learned baselines share.
+"""Layers and the forecaster base class the learned baselines share.
 
 Every baseline's ``forward(past, horizon, future=None, true_mask=None)`` returns a dict with
 ``logits`` <float32: B, horizon, H, W> (occupancy logits of the future frames; probabilities
-are their sigmoid) and, for PredRNN v2, the tensors its decoupling loss needs. Losses are
-computed by ``baselines.train``, never inside ``forward``. ``future`` and ``true_mask`` are
-training-only (teacher forcing / scheduled sampling); ``predict`` never passes them, so a
+are their sigmoid) and whatever the model's own training hooks need (PredRNN v2: the memory
+increments of its decoupling loss). Losses are computed outside ``forward`` (the shared one in
+``baselines.train``, a model's own in its ``extra_losses`` hook). ``future`` and ``true_mask``
+are training-only (teacher forcing / scheduled sampling); ``predict`` never passes them, so a
 prediction sees past frames only.
 """
 from __future__ import annotations
+
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from baselines.configs import NoTraining, model_config
+from ogmbench.grid import GridSpec
+
 
 class GridForecaster(nn.Module):
-    """Forecaster-protocol side of a grid-space baseline: deterministic, OGM input only."""
+    """Base of the grid-space baselines: forecaster protocol, config, and training hooks.
 
+    Deterministic, OGM input only. The constructor reads the architecture keywords into
+    ``self.config`` (the ``paper`` preset of ``name`` with them applied) and checks ``grid``
+    against ``size_multiple``; a subclass calls it first and builds its layers from
+    ``self.config``.
+
+    Training hooks (the shared trainer calls them and knows no model):
+
+    - :meth:`true_frame_probabilities` (and :meth:`teacher_mask`, which samples it): scheduled
+      sampling of the inputs ``forward`` takes as ``true_mask``;
+    - :meth:`extra_losses`: loss terms besides the frame loss.
+
+    ``training_config`` is the dataclass of the model's own training fields (its hooks'
+    ``training`` argument).
+    """
+
+    name: str = ""
     stochastic = False
     inputs = ("ogm",)
-    # Grid sides must be multiples of this (pooling / patching); set by each model.
-    size_multiple = 1
+    training_config: type = NoTraining
+
+    def __init__(self, grid: GridSpec | None = None, **config: Any):
+        super().__init__()
+        self.config = model_config(self.name, config)
+        self.grid = grid
+        if grid is not None:
+            self.check_grid(grid.height, grid.width)
+
+    @property
+    def size_multiple(self) -> int:
+        """Grid sides must be multiples of this (pooling / patching factor)."""
+        return 1
+
+    # --- training hooks ---------------------------------------------------------------------
+
+    def true_frame_probabilities(self, training: Any, progress: float, past: int, future: int
+                                 ) -> torch.Tensor | None:
+        """Per input step of ``true_mask``, the probability of feeding the true frame at
+        ``progress`` = step / max_steps in [0, 1) for windows of ``past`` + ``future`` frames,
+        or None (the model takes no mask)."""
+        return None
+
+    def teacher_mask(self, training: Any, progress: float, batch: int, past: int, future: int,
+                     generator: torch.Generator) -> torch.Tensor | None:
+        """<B, steps> of 0/1 (1 = feed the true frame), drawn from
+        :meth:`true_frame_probabilities`, or None."""
+        probs = self.true_frame_probabilities(training, progress, past, future)
+        if probs is None:
+            return None
+        return (torch.rand(batch, len(probs), generator=generator) < probs).float()
+
+    def extra_losses(self, training: Any, outputs: dict) -> dict[str, torch.Tensor]:
+        """Weighted loss terms added to the frame loss, by name (logged as ``train/<name>``)."""
+        return {}
+
+    # --- forecaster protocol ----------------------------------------------------------------
 
     def check_grid(self, h: int, w: int) -> None:
         m = self.size_multiple
@@ -38,20 +95,35 @@ class GridForecaster(nn.Module):
         return torch.sigmoid(logits)[:, None].contiguous()
 
 
+def hard_sigmoid(x: torch.Tensor) -> torch.Tensor:
+    """Keras's ``hard_sigmoid`` (the one Lotter et al.'s PredNet gates use): clip(0.2 x + 0.5, 0, 1)."""
+    return (0.2 * x + 0.5).clamp(0.0, 1.0)
+
+
+GATE_ACTIVATIONS = {"sigmoid": torch.sigmoid, "hard_sigmoid": hard_sigmoid}
+
+
+def gate_activation(name: str):
+    if name not in GATE_ACTIVATIONS:
+        raise TypeError(f"gate_activation must be one of {sorted(GATE_ACTIVATIONS)}, got {name!r}")
+    return GATE_ACTIVATIONS[name]
+
+
 class ConvLSTMCell(nn.Module):
     """ConvLSTM cell (Shi et al. 2015) without peepholes; one convolution gives all four gates.
 
-    The output is ``o * tanh(c_new)`` with the UPDATED cell state (a popular toolkit uses the
-    previous one, which delays every input by a step).
+    The output is ``o * tanh(c_new)`` with the UPDATED cell state.
 
     :param in_channels: Input channels.
     :param hidden: Hidden (and cell) channels.
     :param kernel: Convolution kernel (odd).
+    :param gate: Activation of the i, f, o gates ("sigmoid" or "hard_sigmoid").
     """
 
-    def __init__(self, in_channels: int, hidden: int, kernel: int = 3):
+    def __init__(self, in_channels: int, hidden: int, kernel: int = 3, gate: str = "sigmoid"):
         super().__init__()
         self.hidden = hidden
+        self.gate = gate_activation(gate)
         self.gates = nn.Conv2d(in_channels + hidden, 4 * hidden, kernel, padding=kernel // 2)
 
     def initial_state(self, b: int, h: int, w: int, like: torch.Tensor):
@@ -63,8 +135,8 @@ class ConvLSTMCell(nn.Module):
         :return: (h_new, (h_new, c_new))."""
         h, c = state
         i, f, g, o = torch.split(self.gates(torch.cat([x, h], 1)), self.hidden, dim=1)
-        c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        h_new = torch.sigmoid(o) * torch.tanh(c_new)
+        c_new = self.gate(f) * c + self.gate(i) * torch.tanh(g)
+        h_new = self.gate(o) * torch.tanh(c_new)
         return h_new, (h_new, c_new)
 
 

@@ -13,10 +13,13 @@ Shapes (paper size, 128x128): inputs <B, 16, 32, 32>; hidden/memories <B, 128, 3
 """
 from __future__ import annotations
 
+import math
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from baselines.configs import model_config
+from baselines.configs import PredRNNv2Training
 from baselines.layers import GridForecaster, from_patches, mix_inputs, to_patches
 from ogmbench.grid import GridSpec
 
@@ -55,23 +58,49 @@ class PredRNNv2(GridForecaster):
     """PredRNN v2 forecaster (keywords: ``baselines.configs.PredRNNv2Config``)."""
 
     name = "predrnn-v2"
+    training_config = PredRNNv2Training
 
     def __init__(self, grid: GridSpec | None = None, **config):
-        super().__init__()
-        self.config = model_config(self.name, config)
-        self.grid = grid
+        super().__init__(grid, **config)
         cfg = self.config
         nh, p = list(cfg.num_hidden), cfg.patch_size
         if len(set(nh)) != 1:
             raise TypeError("predrnn-v2: all layers must have the same width (M zigzags)")
-        self.size_multiple = p
         self.cells = nn.ModuleList(STLSTMCell(p * p if l == 0 else nh[l - 1], nh[l],
                                               cfg.filter_size, cfg.forget_bias)
                                    for l in range(len(nh)))
         self.conv_last = nn.Conv2d(nh[-1], p * p, 1, bias=False)
         self.adapter = nn.Conv2d(nh[0], nh[0], 1, bias=False)
-        if grid is not None:
-            self.check_grid(grid.height, grid.width)
+
+    @property
+    def size_multiple(self) -> int:
+        return self.config.patch_size
+
+    def true_frame_probabilities(self, training: PredRNNv2Training, progress: float, past: int,
+                                 future: int) -> torch.Tensor:
+        """Reverse scheduled sampling over the ``true_mask`` steps 1..P+F-2: encoder inputs (steps 1..P-1) true with
+        probability r, forecaster inputs (P..P+F-2) with eta. Until ``rss_start`` both are
+        0.5; then r rises as 1 - 0.5 exp(-(s - start) / alpha) and eta falls linearly, reaching
+        1 and 0 at ``rss_end`` (s, start, end, alpha as fractions of the run)."""
+        t = training
+        if progress < t.rss_start:
+            r, eta = 0.5, 0.5
+        elif progress < t.rss_end:
+            r = 1.0 - 0.5 * math.exp(-(progress - t.rss_start) / t.rss_alpha)
+            eta = 0.5 - 0.5 * (progress - t.rss_start) / (t.rss_end - t.rss_start)
+        else:
+            r, eta = 1.0, 0.0
+        return torch.tensor([r] * (past - 1) + [eta] * (future - 1))
+
+    def extra_losses(self, training: PredRNNv2Training, outputs: dict) -> dict[str, torch.Tensor]:
+        """``decouple_beta`` x the memory decoupling loss: mean |cos| between adapter(dC) and
+        adapter(dM), per channel over positions, averaged over layers and steps."""
+        terms = []
+        for dc, dm in outputs["decouple"]:
+            a = F.normalize(dc.flatten(2), dim=2)
+            b = F.normalize(dm.flatten(2), dim=2)
+            terms.append((a * b).sum(2).abs().mean())
+        return {"decouple": training.decouple_beta * torch.stack(terms).mean()}
 
     def forward(self, past: torch.Tensor, horizon: int, future: torch.Tensor | None = None,
                 true_mask: torch.Tensor | None = None) -> dict:

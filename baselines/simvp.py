@@ -21,7 +21,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from baselines.configs import model_config
 from baselines.layers import GridForecaster
 from ogmbench.grid import GridSpec
 
@@ -94,20 +93,22 @@ class GSTABlock(nn.Module):
         return self.reduction(x)
 
 
+# Frames per pass when ``chunk`` is None: the benchmark's P (the architecture config holds no
+# training fields, so the window length is not read from there).
+PAST_FRAMES = 5
+
+
 class SimVP(GridForecaster):
     """SimVP v2 with the gSTA translator (keywords: ``baselines.configs.SimVPConfig``)."""
 
     name = "simvp"
 
     def __init__(self, grid: GridSpec | None = None, **config):
-        super().__init__()
-        self.config = model_config(self.name, config)
-        self.grid = grid
+        super().__init__(grid, **config)
         cfg = self.config
         if cfg.n_s < 2 or cfg.n_s % 2 or cfg.n_t < 2:
             raise TypeError("simvp: n_s must be even and >= 2, n_t >= 2")
-        self.t = cfg.chunk or cfg.past
-        self.size_multiple = 2 ** (cfg.n_s // 2)
+        self.t = cfg.chunk or PAST_FRAMES
         k, hs, ht = cfg.spatio_kernel, cfg.hid_s, cfg.hid_t
         modes = ["same", "down"] * (cfg.n_s // 2)
         self.enc = nn.ModuleList(ConvSC(1 if i == 0 else hs, hs, k, m) for i, m in enumerate(modes))
@@ -120,8 +121,10 @@ class SimVP(GridForecaster):
         self.translator = nn.Sequential(*(GSTABlock(dims[i], dims[i + 1], cfg.lka_kernel,
                                                     cfg.mlp_ratio, rates[i])
                                           for i in range(cfg.n_t)))
-        if grid is not None:
-            self.check_grid(grid.height, grid.width)
+
+    @property
+    def size_multiple(self) -> int:
+        return 2 ** (self.config.n_s // 2)
 
     def step(self, frames: torch.Tensor) -> torch.Tensor:
         """One pass. :param frames: <B, T, H, W> probabilities. :return: <B, T, H, W> logits of

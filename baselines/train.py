@@ -1,205 +1,316 @@
-"""One grid-space trainer for the five learned baselines (``ogmbench train --model NAME``).
+"""One grid-space trainer for the learned baselines (``ogmbench train --model NAME``).
 
-All five train the same way: windows of P = 5 past and F = 15 future frames from the store's
-``train`` split (batches built whole by ``WindowDataset``, loaded with a ``BatchSampler`` as the
-evaluator does), AdamW with cosine decay, the loss on the F predicted frames' occupancy
-probabilities (binary cross-entropy by default, or MSE), gradient clipping, optional validation
-loss on the ``val`` split, and the project's Lightning set-up (``ogmbench.training``): CSV +
+It names no model: a model is its registered forecaster class (a
+:class:`baselines.layers.GridForecaster`) plus its presets in ``baselines.configs.PRESETS``,
+and every model-specific part of training is a hook on the model:
+
+- ``teacher_mask(training, progress, ...)``: scheduled sampling of the inputs, drawn per step
+  from the model's schedule at ``progress`` = step / max_steps;
+- ``extra_losses(training, outputs)``: loss terms besides the frame loss;
+
+``training`` being the model's own training config (``Preset.model_training``). This file must
+name no model (a test greps it for every registered name).
+
+What all share: windows of P = 5 past and F = 15 future frames from the store's ``train`` split
+(batches built whole by ``WindowDataset``, loaded with a ``BatchSampler`` as the evaluator does),
+AdamW with cosine decay, the loss on the F predicted frames' occupancy probabilities
+(binary cross-entropy, optionally class-weighted with ``pos_weight`` on the occupied part; or
+MSE), gradient clipping, and the project's Lightning set-up (``ogmbench.training``): CSV +
 TensorBoard logs, checkpoints, ``--resume``, DDP with ``--devices N``.
 
-Model-specific training, where the model defines it:
-
-- PredRNN v2: reverse scheduled sampling (encoder inputs: true frame with probability rising from
-  0.5 to 1 between ``rss_step_1`` and ``rss_step_2``; forecaster inputs: true frame with
-  probability falling from 0.5 to 0), plus ``decouple_beta`` x the memory decoupling loss (mean
-  absolute cosine similarity, per channel over positions, of adapter(dC) and adapter(dM)).
-- E3D-LSTM: scheduled sampling of the forecaster inputs (true-frame probability falling linearly
-  from 1 to 0 over ``ss_stop`` steps).
-- PredNet, TAAConvLSTM, SimVP v2: none (PredNet-type models train in extrapolation mode, SimVP
-  iterates its chunks), as their papers do.
-
-Losses live here, not in the models' ``forward``. At the end the trained weights are written as
-a forecaster checkpoint ``<out>/<model>.safetensors`` that ``ogmbench evaluate --checkpoint``
-loads; the function returns its path.
+Validation: every ``val_every`` steps and at the end, the model rolls out (no teacher forcing)
+on ``val_windows`` fixed, evenly spaced windows of the ``val`` split; the decoded occupancy
+probabilities of their first ``val_frames`` future frames are scored with
+``ogmbench.metrics.image_similarity`` (the evaluator's thresholds), averaged per window over the
+frames and then over windows (``val/IS_5->15``, lower is better), logged with the rollout loss.
+The forecaster checkpoint ``<out>/<model>.safetensors`` (what ``ogmbench evaluate
+--checkpoint`` loads, and what ``train`` returns) holds the weights of the best validation so
+far; without validation, the final weights. ``--resume`` continues from
+``<out>/checkpoints/last.ckpt`` with the recorded config (``<out>/run_config.json``): the same
+schedule, step count, sampling draws, data order and best-so-far. At the end,
+``ogmbench.train_report.write_train_report`` writes loss curves and ``train_summary.json``.
 """
 from __future__ import annotations
 
 import json
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
-from baselines.configs import CONFIG_CLASSES, PRESETS
+from baselines.configs import PRESETS, Preset, preset_from_fields
+from ogmbench import metrics
+from ogmbench.evaluate import EvalConfig
 from ogmbench.forecaster import create_forecaster, save_checkpoint
-from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, resolve_config,
-                               window_batch_loader)
+from ogmbench.train_report import write_train_report
+from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, read_config_file,
+                               resume_path)
 from ogmbench.windows import WindowConfig, WindowDataset
 
-import pytorch_lightning as pl
+RUN_CONFIG = "run_config.json"
 
 
-def rss_probabilities(step: int, cfg) -> tuple[float, float]:
-    """PredRNN v2's reverse scheduled sampling at ``step``: (encoder true-frame probability,
-    forecaster true-frame probability)."""
-    if step < cfg.rss_step_1:
-        return 0.5, 0.5
-    if step < cfg.rss_step_2:
-        r = 1.0 - 0.5 * math.exp(-(step - cfg.rss_step_1) / cfg.rss_alpha)
-        eta = 0.5 - 0.5 * (step - cfg.rss_step_1) / (cfg.rss_step_2 - cfg.rss_step_1)
-        return r, eta
-    return 1.0, 0.0
+def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, kind: str,
+                   pos_weight: float = 1.0) -> torch.Tensor:
+    """Loss on the predicted frames. :param logits, target: <B, F, H, W> (target: probabilities).
 
-
-def sampling_mask(model_name: str, cfg, step: int, b: int, generator: torch.Generator
-                  ) -> torch.Tensor | None:
-    """The teacher-forcing mask a model's ``forward`` takes while training, or None.
-
-    PredRNN v2: <B, P+F-2> over input steps 1..P+F-2; E3D-LSTM: <B, F-1> over the forecast
-    inputs. 1 = feed the true frame.
+    ``bce``: mean of -(w y log p + (1 - y) log(1 - p)), w = ``pos_weight`` (1: plain BCE).
     """
-    p, f = cfg.past, cfg.future
-    if model_name == "predrnn-v2":
-        r, eta = rss_probabilities(step, cfg)
-        probs = torch.tensor([r] * (p - 1) + [eta] * (f - 1))
-    elif model_name == "e3dlstm":
-        probs = torch.full((f - 1,), max(0.0, 1.0 - step / max(cfg.ss_stop, 1)))
-    else:
-        return None
-    return (torch.rand(b, len(probs), generator=generator) < probs).float()
-
-
-def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
-    """Loss on the predicted frames. :param logits, target: <B, F, H, W> (target: probabilities)."""
     if kind == "bce":
-        return F.binary_cross_entropy_with_logits(logits, target)
+        weight = None if pos_weight == 1.0 else logits.new_tensor(pos_weight)
+        return F.binary_cross_entropy_with_logits(logits, target, pos_weight=weight)
     if kind == "mse":
         return F.mse_loss(torch.sigmoid(logits), target)
     raise TrainingError(f"loss must be 'bce' or 'mse', got {kind!r}")
 
 
-def decoupling_loss(pairs: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-    """PredRNN v2's memory decoupling loss: mean |cos| between adapter(dC) and adapter(dM),
-    per channel over positions, averaged over layers and steps."""
-    terms = []
-    for dc, dm in pairs:
-        a = F.normalize(dc.flatten(2), dim=2)
-        b = F.normalize(dm.flatten(2), dim=2)
-        terms.append((a * b).sum(2).abs().mean())
-    return torch.stack(terms).mean()
+def validation_image_similarity(probs: np.ndarray, truth: np.ndarray) -> float:
+    """Mean over windows of each window's mean IS over frames, the evaluator's options.
+
+    :param probs, truth: <np.float32: N, F, H, W> occupancy probabilities.
+    """
+    n, f = probs.shape[:2]
+    scores = metrics.image_similarity(probs.reshape(n * f, *probs.shape[2:]),
+                                      truth.reshape(n * f, *truth.shape[2:]),
+                                      **EvalConfig().metric_options())
+    return float(np.asarray(scores, dtype=np.float64).reshape(n, f).mean(axis=1).mean())
+
+
+def val_windows(store: str, preset: Preset) -> dict[str, torch.Tensor] | None:
+    """The fixed validation set: ``val_windows`` windows evenly spaced over the ``val`` split,
+    ``past`` + ``val_frames`` frames each (``past``/``future`` <float32: N, P|F, H, W>), or
+    None when validation is off or the store has no usable val split."""
+    t = preset.train
+    if not t.val_windows:
+        return None
+    try:
+        ds = WindowDataset(store, "val", WindowConfig(past=t.past, future=t.val_frames))
+    except ValueError:  # StoreError / WindowError: no val scenes or none long enough
+        return None
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(t.val_windows, len(ds))).round().astype(int))
+    raw = ds[idx.tolist()]
+    return {"past": torch.from_numpy(raw["past"]["ogm"]).float(),
+            "future": torch.from_numpy(raw["future"]["ogm"]).float()}
 
 
 class BaselineModule(pl.LightningModule):
-    """Lightning wrapper: the forecaster, its losses and its optimizer."""
+    """Lightning wrapper: the forecaster, the shared loss, the model's hooks, validation."""
 
-    def __init__(self, model_name: str, cfg, grid, seed: int = 0):
+    def __init__(self, model_name: str, preset: Preset, grid, seed: int = 0,
+                 val: dict[str, torch.Tensor] | None = None, checkpoint_path: Path | None = None,
+                 checkpoint_extra: dict | None = None):
         super().__init__()
-        self.model_name, self.cfg = model_name, cfg
-        self.model = create_forecaster(model_name, grid=grid, **cfg.model_kwargs())
+        self.model_name, self.preset, self.grid = model_name, preset, grid
+        self.model = create_forecaster(model_name, grid=grid, **preset.to_dict()["arch"])
         self._gen = torch.Generator().manual_seed(seed)
+        self.val = val
+        self.checkpoint_path, self.checkpoint_extra = checkpoint_path, checkpoint_extra or {}
+        self.best_val: float | None = None
+        self.best_step: int | None = None
+        self.val_history: list[tuple[int, float]] = []
+
+    @property
+    def val_metric(self) -> str:
+        t = self.preset.train
+        return f"IS_{t.past}->{t.val_frames}"
 
     def losses(self, batch: dict, step: int) -> dict[str, torch.Tensor]:
+        t, extra_cfg = self.preset.train, self.preset.model_training
         past = batch["past"]["ogm"].float()
         future = batch["future"]["ogm"].float()
-        mask = sampling_mask(self.model_name, self.cfg, step, past.shape[0], self._gen)
-        teacher = future if mask is not None else None
-        out = self.model(past, future.shape[1], future=teacher,
+        mask = self.model.teacher_mask(extra_cfg, step / t.max_steps, past.shape[0], t.past,
+                                       future.shape[1], self._gen)
+        out = self.model(past, future.shape[1], future=None if mask is None else future,
                          true_mask=None if mask is None else mask.to(past.device))
-        terms = {"frames": occupancy_loss(out["logits"], future, self.cfg.loss)}
-        if self.model_name == "predrnn-v2":
-            terms["decouple"] = decoupling_loss(out["decouple"])
-            terms["loss"] = terms["frames"] + self.cfg.decouple_beta * terms["decouple"]
-        else:
-            terms["loss"] = terms["frames"]
+        terms = {"frames": occupancy_loss(out["logits"], future, t.loss, t.pos_weight)}
+        terms.update(self.model.extra_losses(extra_cfg, out))
+        terms["loss"] = sum(terms.values())
         return terms
 
     def training_step(self, batch, batch_idx):
         terms = self.losses(batch, int(self.global_step))
         for key, value in terms.items():
-            self.log(f"train/{key}", value, prog_bar=key == "loss", batch_size=self.cfg.batch_size)
+            self.log(f"train/{key}", value, prog_bar=key == "loss",
+                     batch_size=self.preset.train.batch_size)
         return terms["loss"]
 
-    def validation_step(self, batch, batch_idx):
-        past = batch["past"]["ogm"].float()
-        future = batch["future"]["ogm"].float()
-        logits = self.model(past, future.shape[1])["logits"]      # no teacher forcing
-        loss = occupancy_loss(logits, future, self.cfg.loss)
-        self.log("val/loss", loss, prog_bar=True, batch_size=past.shape[0])
+    def on_train_batch_end(self, outputs, batch, batch_idx):
+        step, t = int(self.global_step), self.preset.train
+        if self.val is not None and (step % t.val_every == 0 or step >= t.max_steps):
+            self.validate(step)
+
+    @torch.no_grad()
+    def validate(self, step: int) -> float:
+        """Score the fixed val windows at ``step``; keep the weights if best so far."""
+        t = self.preset.train
+        was_training = self.model.training
+        self.model.eval()
+        logits = torch.cat([self.model(p.to(self.device), t.val_frames)["logits"].cpu()
+                            for p in self.val["past"].split(t.batch_size)])
+        self.model.train(was_training)
+        truth = self.val["future"]
+        loss = float(occupancy_loss(logits, truth, t.loss, t.pos_weight))
+        score = validation_image_similarity(torch.sigmoid(logits).numpy(), truth.numpy())
+        self.val_history.append((step, score))
+        for logger in self.loggers:
+            logger.log_metrics({f"val/{self.val_metric}": score, "val/loss": loss}, step=step)
+        if self.best_val is None or score < self.best_val:
+            self.best_val, self.best_step = score, step
+            self.write_forecaster_checkpoint(step)
+        return score
+
+    def write_forecaster_checkpoint(self, step: int) -> None:
+        if self.checkpoint_path is None or self.global_rank != 0:
+            return
+        extra = {**self.checkpoint_extra, "steps": step,
+                 "selected_by": f"best val {self.val_metric}" if self.best_val is not None
+                 else "final weights (no validation)"}
+        if self.best_val is not None:
+            extra["val_" + self.val_metric] = self.best_val
+        save_checkpoint(self.checkpoint_path, self.model, self.grid,
+                        config=self.preset.to_dict()["arch"], extra=extra)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # what a resumed run needs to continue exactly: sampling draws and the best so far
+        checkpoint["baselines"] = {"mask_generator": self._gen.get_state(),
+                                   "best_val": self.best_val, "best_step": self.best_step,
+                                   "val_history": self.val_history}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        state = checkpoint.get("baselines", {})
+        if "mask_generator" in state:
+            self._gen.set_state(state["mask_generator"])
+        self.best_val, self.best_step = state.get("best_val"), state.get("best_step")
+        self.val_history = [tuple(x) for x in state.get("val_history", [])]
 
     def configure_optimizers(self):
-        opt = torch.optim.AdamW(self.model.parameters(), lr=self.cfg.lr,
-                                weight_decay=self.cfg.weight_decay)
-        total = max(self.cfg.max_steps, 1)
+        t = self.preset.train
+        opt = torch.optim.AdamW(self.model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+        total = t.max_steps
         sched = torch.optim.lr_scheduler.LambdaLR(
             opt, lambda s: 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
-def _loader(dataset, batch_size: int, *, shuffle: bool, num_samples: int | None = None,
-            seed: int = 0):
-    return window_batch_loader(dataset, batch_size, shuffle=shuffle, seed=seed,
-                               num_samples=num_samples)
+class SkipBatches(torch.utils.data.Sampler):
+    """A batch sampler without its first ``skip`` batches (a resumed run's data order goes on
+    where the interrupted one stopped)."""
+
+    def __init__(self, batches, skip: int):
+        self.batches, self.skip = batches, skip
+
+    def __iter__(self):
+        it = iter(self.batches)
+        for _ in range(self.skip):
+            next(it, None)
+        yield from it
+
+    def __len__(self) -> int:
+        return max(0, len(self.batches) - self.skip)
+
+
+def train_loader(dataset, preset: Preset, seed: int, skip: int = 0):
+    """Shuffled batches for every step of the run (drawn with replacement, seeded), less the
+    first ``skip`` (already trained on)."""
+    from torch.utils.data import BatchSampler, DataLoader, RandomSampler
+
+    t = preset.train
+    sampler = RandomSampler(dataset, replacement=True, num_samples=t.batch_size * t.max_steps,
+                            generator=torch.Generator().manual_seed(seed))
+    batches = SkipBatches(BatchSampler(sampler, t.batch_size, drop_last=True), skip)
+    return DataLoader(dataset, batch_size=None, sampler=batches)
+
+
+def resolve_preset(request: TrainRequest) -> Preset:
+    """The run's config: a preset name or a JSON file of fields, ``--max-steps`` applied."""
+    name = request.model
+    if request.config in PRESETS[name]:
+        preset = PRESETS[name][request.config]
+    else:
+        path, data = read_config_file(request.config, PRESETS[name])
+        try:
+            preset = preset_from_fields(name, data, str(path))
+        except ValueError as exc:
+            raise TrainingError(str(exc)) from None
+    if request.max_steps is not None:
+        try:
+            preset = replace(preset, train=replace(preset.train, max_steps=request.max_steps))
+        except ValueError as exc:
+            raise TrainingError(f"--max-steps: {exc}") from None
+    return preset
+
+
+def _check_resume(out_dir: Path, preset: Preset) -> int:
+    """The step ``last.ckpt`` stopped at, after checking the recorded config is this one."""
+    recorded = out_dir / RUN_CONFIG
+    if recorded.is_file():
+        old = json.loads(recorded.read_text())
+        if old != preset.to_dict():
+            diff = sorted(f"{part}.{k}" for part in old for k in old[part]
+                          if old[part].get(k) != preset.to_dict().get(part, {}).get(k))
+            raise TrainingError(f"--resume: the config differs from the recorded "
+                                f"{recorded} ({', '.join(diff) or 'fields'}); resume with the "
+                                "same --config and --max-steps")
+    ckpt = torch.load(out_dir / "checkpoints" / "last.ckpt", map_location="cpu",
+                      weights_only=True)
+    return int(ckpt["global_step"])
 
 
 def train(request: TrainRequest) -> Path:
     """Train ``request.model`` on ``request.store``; return the forecaster checkpoint written."""
     name = request.model
-    if name not in CONFIG_CLASSES:
+    if name not in PRESETS:
         raise TrainingError(f"baselines.train: unknown baseline {name!r}; "
-                            f"known: {', '.join(CONFIG_CLASSES)}")
-    cfg = resolve_config(CONFIG_CLASSES[name], PRESETS[name], request.config)
-    if request.max_steps is not None:
-        from dataclasses import replace
-        cfg = replace(cfg, max_steps=request.max_steps)
-    if cfg.num_threads:
-        torch.set_num_threads(cfg.num_threads)
+                            f"known: {', '.join(PRESETS)}")
+    preset = resolve_preset(request)
+    t = preset.train
+    if t.num_threads:
+        torch.set_num_threads(t.num_threads)
     if not Path(request.store).exists():
         raise TrainingError(f"--store: {request.store} does not exist")
     out_dir = Path(request.out)
-    wcfg = WindowConfig(past=cfg.past, future=cfg.future, stride=cfg.train_stride)
-    train_ds = WindowDataset(request.store, "train", wcfg)
+    ckpt_path = resume_path(request, out_dir)
+    start_step = _check_resume(out_dir, preset) if ckpt_path else 0
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / RUN_CONFIG).write_text(json.dumps(preset.to_dict(), indent=1))
+
+    train_ds = WindowDataset(request.store, "train",
+                             WindowConfig(past=t.past, future=t.future, stride=t.train_stride))
     grid = train_ds.grid
-    val_loader = None
-    if cfg.val_windows:
-        try:
-            val_ds = WindowDataset(request.store, "val", WindowConfig(past=cfg.past,
-                                   future=cfg.future, stride=4), max_windows=cfg.val_windows)
-            val_loader = _loader(val_ds, cfg.batch_size, shuffle=False)
-        except Exception:  # a store without a val split trains without validation
-            val_loader = None
-    module = BaselineModule(name, cfg, grid, seed=request.seed)
-    # enough samples for every step (Lightning stops at max_steps); epochs never end early
-    loader = _loader(train_ds, cfg.batch_size, shuffle=True,
-                     num_samples=cfg.batch_size * cfg.max_steps, seed=request.seed)
-    trainer = lightning_trainer(request, out_dir, cfg.max_steps,
-                                val_check_interval=cfg.val_every if val_loader else None,
-                                checkpoint_every=cfg.checkpoint_every,
-                                gradient_clip_val=cfg.gradient_clip, log_every=10)
+    forecaster_ckpt = out_dir / f"{name}.safetensors"
+    module = BaselineModule(name, preset, grid, seed=request.seed,
+                            val=val_windows(request.store, preset),
+                            checkpoint_path=forecaster_ckpt,
+                            checkpoint_extra={"train_config": preset.to_dict(),
+                                              "store": str(request.store), "seed": request.seed})
+    trainer = lightning_trainer(request, out_dir, t.max_steps, val_check_interval=None,
+                                checkpoint_every=t.checkpoint_every,
+                                gradient_clip_val=t.gradient_clip,
+                                log_every=min(10, t.max_steps))
     t0 = time.perf_counter()
-    trainer.fit(module, train_dataloaders=loader, val_dataloaders=val_loader,
-                ckpt_path=_resume(request, out_dir))
+    trainer.fit(module, train_dataloaders=train_loader(train_ds, preset, request.seed, start_step),
+                ckpt_path=ckpt_path)
     wall = time.perf_counter() - t0
-    ckpt = out_dir / f"{name}.safetensors"
+    steps = int(trainer.global_step)
+    if module.best_val is None:  # no validation: the final weights are the checkpoint
+        module.write_forecaster_checkpoint(steps)
     if trainer.global_rank == 0:
-        config = cfg.model_kwargs()
-        save_checkpoint(ckpt, module.model, grid, config=config,
-                        extra={"train_config": json.loads(json.dumps(_plain(cfg))),
-                               "steps": int(trainer.global_step), "train_wall_s": round(wall, 1),
-                               "store": str(request.store), "seed": request.seed})
-        (out_dir / "train_summary.json").write_text(json.dumps(
-            {"model": name, "config": request.config, "steps": int(trainer.global_step),
-             "wall_s": round(wall, 1), "threads": torch.get_num_threads(),
-             "train_windows": len(train_ds), "checkpoint": str(ckpt)}, indent=2))
-    return ckpt
-
-
-def _resume(request: TrainRequest, out_dir: Path) -> str | None:
-    from ogmbench.training import resume_path
-    return resume_path(request, out_dir)
-
-
-def _plain(cfg) -> dict:
-    from dataclasses import asdict
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
+        trained = steps - start_step
+        write_train_report(out_dir, {
+            "model": name, "config": request.config, "steps": steps,
+            "steps_this_attempt": trained, "resumed_from_step": start_step if ckpt_path else None,
+            "wall_s": round(wall, 1),
+            "frames_per_s": round(trained * t.batch_size * (t.past + t.future) / wall, 2)
+            if wall > 0 else None,
+            "threads": torch.get_num_threads(), "train_windows": len(train_ds),
+            "val_windows": 0 if module.val is None else len(module.val["past"]),
+            "val_metric": module.val_metric if module.val is not None else None,
+            "best_val": module.best_val, "best_val_step": module.best_step,
+            "val_history": module.val_history, "checkpoint": str(forecaster_ckpt),
+            "checkpoint_selected_by": "best val" if module.best_val is not None else "final"})
+    return forecaster_ckpt

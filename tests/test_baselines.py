@@ -11,12 +11,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from baselines.configs import PRESETS, E3DLSTMConfig
+from baselines.configs import PRESETS, E3DLSTMConfig, Preset, TrainConfig
 from baselines.layers import ConvLSTMCell
 from baselines.train import BaselineModule, train
 from ogmbench.forecaster import count_parameters, create_forecaster
 from ogmbench.grid import GridSpec
-from ogmbench.training import TrainRequest
+from ogmbench.training import TrainingError, TrainRequest
 from ogmbench.windows import WindowConfig, WindowDataset
 
 from conftest import SceneSpec
@@ -31,10 +31,8 @@ TINY = {
                         ahat_filt_sizes=[3, 3, 3], r_filt_sizes=[3, 3, 3], heads=2,
                         key_ratio=0.5, value_ratio=0.5),
     "simvp": dict(hid_s=8, hid_t=16, n_s=2, n_t=2, mlp_ratio=2.0),
-    "predrnn-v2": dict(num_hidden=[8, 8], filter_size=3, rss_step_1=0, rss_step_2=10,
-                       rss_alpha=3.0),
-    "e3dlstm": dict(num_hidden=[4, 4], filter_size=[2, 3, 3], patch_size=4, recall_length=3,
-                    ss_stop=10),
+    "predrnn-v2": dict(num_hidden=[8, 8], filter_size=3),
+    "e3dlstm": dict(num_hidden=[4, 4], filter_size=[2, 3, 3], patch_size=4, recall_length=3),
 }
 SLOW_TRAIN = {"e3dlstm"}
 
@@ -49,11 +47,11 @@ def sequence(b: int = 2, t: int = 20, seed: int = 0) -> torch.Tensor:
     return torch.rand(b, t, *GRID.shape, generator=g)
 
 
-def tiny_cfg(name: str, **train_fields):
-    """The tiny architecture as a full training config of the model's config class."""
-    cls = PRESETS[name]["cpu"].__class__
+def tiny_cfg(name: str, **train_fields) -> Preset:
+    """The tiny architecture with the given training fields and the model's paper schedule."""
+    paper = PRESETS[name]["paper"]
     arch = {k: (tuple(v) if isinstance(v, list) else v) for k, v in TINY[name].items()}
-    return cls(**arch, **train_fields)
+    return Preset(type(paper.arch)(**arch), TrainConfig(**train_fields), paper.model_training)
 
 
 def window_batch(store, indices) -> dict:
@@ -175,7 +173,7 @@ def test_e3d_cell_updates_global_memory():
 def test_every_parameter_gets_a_gradient(name, make_store):
     """No dead, never-called convolutions: one training loss reaches every parameter."""
     store = make_store({"a": SceneSpec(frames=40, split="train")}, grid=GRID)
-    module = BaselineModule(name, tiny_cfg(name, batch_size=2), GRID)
+    module = BaselineModule(name, tiny_cfg(name, batch_size=2, max_steps=10), GRID)
     batch = window_batch(store, [0, 3])
     module.losses(batch, step=5)["loss"].backward()
     missing = [n for n, p in module.model.named_parameters()
@@ -235,17 +233,40 @@ def test_parameter_counts_match_published():
     assert _close(ours + m_m_convs + ln_affine_vs_groupnorm, 51.0e6)
 
 
-def test_paper_presets_build_and_taa_counts_follow_prednet():
-    """TAAConvLSTM has no published count: check it is exactly PredNet's minus the top cell's
-    attention share of the hidden convolution plus the attention's own weights."""
-    prednet = create_forecaster("prednet")
-    taa = create_forecaster("taaconvlstm")
-    c = 192
-    dv = dk = 48
-    k = 3
-    removed = 4 * dv * c * k * k        # the hidden conv gives 4*(C-dv) channels, not 4*C
-    attention = 4 * ((c * dk + dk) * 2 + (c * dv + dv) + 4 * 33 * 33 + 4)
-    assert count_parameters(taa) == count_parameters(prednet) - removed + attention
+def authors_taaconvlstm_parameters(stacks=(1, 48, 96, 192), k=3, side=128, ratio=250,
+                                   heads=4, horizon=4) -> int:
+    """Parameters of sisl/AttentionAugmentedConvLSTM's PredNet_with_TAAConvLSTM_Kitti, counted
+    from its layer definitions (model/model.py, ConvLSTMCell.py, TAAConvLSTMCell.py,
+    TAAConv2d.py, SpatialAttention.py, SpatioTemporalAttention.py) with 1 input channel."""
+    n = len(stacks)
+    total = 0
+    for l, s in enumerate(stacks):
+        if l < n - 1:   # ConvLSTMCell: W_i, W_f, W_o, W_c on [R, E, up(R_{l+1})], with bias
+            cin = 3 * s + stacks[l + 1]
+            total += 4 * (cin * s * k * k + s)
+        total += s * s * k * k + s                              # conv_ahat
+        if l < n - 1:
+            total += 2 * s * stacks[l + 1] * k * k + stacks[l + 1]   # conv_a
+    c, top = stacks[-1], side >> (n - 1)
+    dk = dv = ratio * c // 1000
+    total += 4 * (2 * c * c * k * k + c)                        # W_x* on E (2C), with bias
+    taa_conv2d = (c * (c - dv) * k * k                           # conv, no bias
+                  + 2 * (c * heads * dk + heads * dk)            # q_conv, k_conv
+                  + c * heads * dv + heads * dv                  # v_conv
+                  + heads * dv * dv + dv                         # attn_out
+                  + 2 * (2 * top - 1) * dk                       # key_rel_w, key_rel_h
+                  + horizon)                                     # temporal_weights
+    total += 4 * taa_conv2d                                      # W_h*
+    total += 3 * c * top * top                                   # peepholes W_ci, W_cf, W_co
+    return total
+
+
+def test_taaconvlstm_parameter_count_matches_authors():
+    reference = authors_taaconvlstm_parameters()
+    assert reference == 7_219_146
+    ours = count_parameters(create_forecaster("taaconvlstm"))
+    assert _close(ours, reference)          # in fact equal: see docs/baselines.md
+    assert ours == reference
 
 
 # ---------------------------------------------------------------------------------------------
@@ -262,7 +283,7 @@ def tiny_store(make_store):
 @pytest.mark.parametrize("name", [train_param(n) for n in NAMES])
 def test_few_steps_lower_the_loss(name, tiny_store):
     torch.manual_seed(0)
-    module = BaselineModule(name, tiny_cfg(name, lr=3e-3, batch_size=4), GRID)
+    module = BaselineModule(name, tiny_cfg(name, lr=3e-3, batch_size=4, max_steps=12), GRID)
     batch = window_batch(tiny_store, list(range(0, 16, 4)))
     opt = torch.optim.Adam(module.model.parameters(), lr=3e-3)
 
@@ -305,14 +326,33 @@ def test_train_checkpoint_evaluates(name, tiny_store, tmp_path):
     assert res["parameters"] == count_parameters(create_forecaster(name, grid=GRID, **TINY[name]))
 
 
-def test_resume_continues_from_last_checkpoint(tiny_store, tmp_path):
-    cfg = {**TINY["predrnn-v2"], "max_steps": 2, "batch_size": 2, "val_windows": 0,
+def test_resume_continues_same_schedule_and_steps(tiny_store, tmp_path):
+    """An interrupted run resumed from its step-2 checkpoint ends with the same weights as
+    the uninterrupted 4-step run: same step count, schedule, sampling draws and data order."""
+    import shutil
+
+    from safetensors.torch import load_file
+
+    cfg = {**TINY["predrnn-v2"], "max_steps": 4, "batch_size": 2, "val_windows": 0,
            "checkpoint_every": 2, "num_threads": 1}
     cfg_path = tmp_path / "cfg.json"
     cfg_path.write_text(json.dumps(cfg))
-    common = dict(model="predrnn-v2", store=str(tiny_store.path), out=str(tmp_path / "run"),
-                  config=str(cfg_path), progress=False)
-    train(TrainRequest(**common))
-    train(TrainRequest(**common, resume=True, max_steps=3))
-    summary = json.loads((tmp_path / "run" / "train_summary.json").read_text())
-    assert summary["steps"] == 3
+    common = dict(model="predrnn-v2", store=str(tiny_store.path), config=str(cfg_path),
+                  progress=False)
+    full = train(TrainRequest(**common, out=str(tmp_path / "full")))
+    # the "interrupted" run: the same directory as it was after step 2
+    part = tmp_path / "part"
+    shutil.copytree(tmp_path / "full", part)
+    (part / full.name).unlink()
+    step2 = next((part / "checkpoints").glob("*step=2.ckpt"))
+    shutil.copy(step2, part / "checkpoints" / "last.ckpt")
+    resumed = train(TrainRequest(**common, out=str(part), resume=True))
+    summary = json.loads((part / "train_summary.json").read_text())
+    assert summary["steps"] == 4 and summary["resumed_from_step"] == 2
+    assert summary["steps_this_attempt"] == 2
+    a, b = load_file(str(full)), load_file(str(resumed))
+    assert a.keys() == b.keys()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    # a resume asking for another schedule is refused with one line
+    with pytest.raises(TrainingError, match="differs from the recorded"):
+        train(TrainRequest(**common, out=str(part), resume=True, max_steps=6))
