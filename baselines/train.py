@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from baselines.configs import PRESETS, Preset, preset_from_fields
 from ogmbench import metrics
 from ogmbench.evaluate import EvalConfig
-from ogmbench.forecaster import create_forecaster, save_checkpoint
+from ogmbench.forecaster import ForecasterError, create_forecaster, save_checkpoint
 from ogmbench.train_report import write_train_report
 from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, read_config_file,
                                resume_path)
@@ -276,18 +276,25 @@ def train(request: TrainRequest) -> Path:
     out_dir = Path(request.out)
     ckpt_path = resume_path(request, out_dir)
     start_step = _check_resume(out_dir, preset) if ckpt_path else 0
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / RUN_CONFIG).write_text(json.dumps(preset.to_dict(), indent=1))
 
-    train_ds = WindowDataset(request.store, "train",
-                             WindowConfig(past=t.past, future=t.future, stride=t.train_stride))
+    try:
+        train_ds = WindowDataset(request.store, "train",
+                                 WindowConfig(past=t.past, future=t.future, stride=t.train_stride))
+    except ValueError as exc:  # StoreError / WindowError: no usable train split
+        raise TrainingError(f"--store: {exc}") from None
     grid = train_ds.grid
     forecaster_ckpt = out_dir / f"{name}.safetensors"
-    module = BaselineModule(name, preset, grid, seed=request.seed,
-                            val=val_windows(request.store, preset),
-                            checkpoint_path=forecaster_ckpt,
-                            checkpoint_extra={"train_config": preset.to_dict(),
-                                              "store": str(request.store), "seed": request.seed})
+    try:
+        module = BaselineModule(name, preset, grid, seed=request.seed,
+                                val=val_windows(request.store, preset),
+                                checkpoint_path=forecaster_ckpt,
+                                checkpoint_extra={"train_config": preset.to_dict(),
+                                                  "store": str(request.store),
+                                                  "seed": request.seed})
+    except ForecasterError as exc:  # an architecture the model's constructor refuses
+        raise TrainingError(f"--config {request.config}: {exc}") from None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / RUN_CONFIG).write_text(json.dumps(preset.to_dict(), indent=1))
     trainer = lightning_trainer(request, out_dir, t.max_steps, val_check_interval=None,
                                 checkpoint_every=t.checkpoint_every,
                                 gradient_clip_val=t.gradient_clip,

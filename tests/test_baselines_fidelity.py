@@ -297,3 +297,25 @@ def test_e3d_memory_script_runs_a_point():
     from baselines import memory_e3d
     p = memory_e3d.measure_point(16, 1)
     assert p["step_growth"] > 0 and p["parameters"] == 47_547_392
+
+
+@pytest.mark.parametrize("fields_, message", [
+    ({"bogus": 1}, "unknown config field"),
+    ({"ss_end": 1.5}, "ss_end"),
+    ({"num_hidden": [8, 4]}, "same width"),
+])
+def test_cli_train_bad_config_is_one_line(make_store, tmp_path, fields_, message):
+    from click.testing import CliRunner
+
+    from cli.main import main
+
+    store = make_store({"tr": SceneSpec(frames=30, split="train")}, grid=GRID)
+    cfg = tmp_path / "bad.json"
+    cfg.write_text(json.dumps({**TINY["e3dlstm"], **fields_}))
+    result = CliRunner().invoke(main, ["train", "--model", "e3dlstm", "--store", str(store.path),
+                                       "--config", str(cfg), "--out", str(tmp_path / "run"),
+                                       "--no-progress"])
+    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert message in result.output and str(cfg) in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    assert not (tmp_path / "run" / "run_config.json").exists()
