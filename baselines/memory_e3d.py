@@ -12,7 +12,10 @@ tensor, so the step's memory is linear in batch x cells; a least-squares fit
 ``growth = a + b * batch * side^2`` on the measured points is extrapolated to the paper's batch
 16 at 128x128, and the fit's worst relative error on the measured points is reported beside
 it. The growth includes the gradients and AdamW's two moments (allocated by the first step);
-the extrapolated peak adds the weights (parameters x 4 bytes).
+the extrapolated peak adds the weights (parameters x 4 bytes) and the recall's largest
+transient, which the small measured sides (fewer cells than one chunk) cannot show: while a
+chunk is recomputed in the backward pass, its logits, softmax and their gradient, three
+<B, chunk, t*N> float32 maps at the longest history t = P+F-2.
 
 For comparison the script also prints what the recall attention maps alone would keep without
 checkpointing: one <B, N, t*N> float32 map per layer and step t = 1..P+F-2 (N = window x
@@ -65,6 +68,13 @@ def attention_maps_unchunked(batch: int, side: int, patch: int = 4, window: int 
     return sum(batch * n * (t * n) * 4 for t in range(1, steps)) * layers
 
 
+def recall_transient(batch: int, side: int, chunk: int = 512, patch: int = 4, window: int = 2
+                     ) -> int:
+    """Bytes of three <B, min(chunk, N), t*N> float32 maps at the longest history."""
+    n = window * (side // patch) ** 2
+    return 3 * batch * min(chunk, n) * (PAST + FUTURE - 2) * n * 4
+
+
 def fit(points: list[dict]) -> tuple[float, float, float]:
     """(a, b, worst relative error) of ``growth = a + b * batch * side^2``."""
     import numpy as np
@@ -105,16 +115,18 @@ def main(argv: list[str] | None = None) -> int:
     params = points[0]["parameters"]
     states = 4 * params                            # float32 weights (grads and moments: in growth)
     paper_step = a + b * PAPER_BATCH * PAPER_SIDE ** 2
+    transient = recall_transient(PAPER_BATCH, PAPER_SIDE)
     report = {"points": points, "fit_a_bytes": a, "fit_b_bytes_per_cell": b,
               "fit_worst_relative_error": worst, "parameters": params,
               "paper_batch": PAPER_BATCH, "paper_side": PAPER_SIDE,
               "paper_step_growth_bytes": paper_step,
-              "paper_peak_bytes": paper_step + states,
+              "paper_recall_transient_bytes": transient,
+              "paper_peak_bytes": paper_step + states + transient,
               "unchunked_attention_maps_bytes": attention_maps_unchunked(PAPER_BATCH, PAPER_SIDE)}
     print(f"fit: growth = {a / 2**20:.1f} MiB + {b:.1f} B x batch x cells "
           f"(worst error on the points {100 * worst:.1f} %)")
     print(f"paper (batch {PAPER_BATCH}, {PAPER_SIDE}x{PAPER_SIDE}): step {paper_step / 2**30:.1f} GiB"
-          f" + weights {states / 2**30:.2f} GiB = "
+          f" + weights {states / 2**30:.2f} GiB + recall transient {transient / 2**30:.1f} GiB = "
           f"{report['paper_peak_bytes'] / 2**30:.1f} GiB")
     print(f"without the checkpointed recall, the attention maps alone: "
           f"{report['unchunked_attention_maps_bytes'] / 1e9:.0f} GB")

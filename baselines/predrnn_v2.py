@@ -3,8 +3,9 @@
 Frames enter as patches (space to depth, ``patch_size`` 4: <B, 16, H/4, W/4>). Each ST-LSTM
 layer keeps a temporal memory C (per layer, along time) and a spatiotemporal memory M that
 zigzags: up the layers within a step and from the top layer to the bottom one across steps.
-The cell returns the memory increments dC = i*g and dM = i'*g'; the decoupling loss (computed
-in ``baselines.train``) pushes a shared 1x1 ``adapter`` of them towards orthogonality. At step t
+The cell returns the memory increments dC = i*g and dM = i'*g'; the decoupling loss (the
+model's ``extra_losses`` training hook, outside ``forward``) pushes a shared 1x1 ``adapter`` of
+them towards orthogonality; ``true_frame_probabilities`` is its reverse scheduled sampling. At step t
 the model predicts frame t+1 from input frame t, which is the true frame or, under (reverse)
 scheduled sampling during training and always at prediction time after the P observed frames,
 its own previous prediction.

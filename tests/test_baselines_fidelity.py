@@ -286,6 +286,8 @@ def test_e3d_memory_script_figures(monkeypatch, capsys):
     n = 2 * 32 * 32
     assert maps == 4 * sum(16 * n * t * n * 4 for t in range(1, 19))
     assert 180e9 < maps < 190e9
+    assert memory_e3d.recall_transient(16, 128) == 3 * 16 * 512 * 18 * n * 4
+    assert memory_e3d.recall_transient(1, 32) == 3 * 1 * 128 * 18 * 128 * 4   # N < chunk
     points = [{"side": s, "batch": b, "step_growth": 1000 + 7 * b * s * s, "peak_rss": 0,
                "parameters": 10} for s in (32, 48) for b in (1, 2)]
     a, b, worst = memory_e3d.fit(points)
