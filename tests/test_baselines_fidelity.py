@@ -18,15 +18,14 @@ import torch
 
 from baselines.configs import PRESETS, TrainConfig, preset_from_fields
 from baselines.layers import ConvLSTMCell, hard_sigmoid
-from baselines.train import (BaselineModule, occupancy_loss, train,
+from baselines.train import (BaselineModule, occupancy_loss, train, val_windows,
                              validation_image_similarity)
 from ogmbench import metrics
-from ogmbench.forecaster import available_forecasters, create_forecaster, load_checkpoint
-from ogmbench.grid import GridSpec
+from ogmbench.forecaster import available_forecasters, load_forecaster
 from ogmbench.training import TrainRequest
 
 from conftest import SceneSpec
-from test_baselines import GRID, NAMES, TINY, sequence, tiny
+from test_baselines import GRID, TINY, sequence, tiny
 
 
 @pytest.fixture(autouse=True)
@@ -203,20 +202,14 @@ def test_training_scores_val_is_and_keeps_best(make_store, tmp_path):
     assert [s for s, _ in history] == [2, 4]
     best_step, best = min(history, key=lambda sv: sv[1])
     assert summary["best_val"] == best and summary["best_val_step"] == best_step
-    extra = load_checkpoint(ckpt).extra
-    assert extra["steps"] == best_step and extra["val_IS_5->6"] == best
-    assert (tmp_path / "run" / "loss_curves.csv").is_file()
+    model, loaded = load_forecaster("simvp", grid=GRID, checkpoint=ckpt)
+    assert loaded.extra["steps"] == best_step and loaded.extra["val_IS_5->6"] == best
     header = (tmp_path / "run" / "loss_curves.csv").read_text().splitlines()[0]
     assert "val/IS_5->6" in header and "train/loss" in header
-    # the checkpoint's weights score the best val IS again
-    model = create_forecaster("simvp", grid=GRID, **load_checkpoint(ckpt).config)
-    model.load_state_dict(load_checkpoint(ckpt).state_dict)
-    module = BaselineModule("simvp", PRESETS["simvp"]["paper"], GRID)
-    module.model = model.eval()
-    from baselines.train import val_windows
-    from baselines.configs import preset_from_fields as pff
-    module.preset = pff("simvp", cfg, "cfg")
-    module.val = val_windows(str(store.path), module.preset)
+    # the kept weights score the best val IS again
+    preset = preset_from_fields("simvp", cfg, "cfg")
+    module = BaselineModule("simvp", preset, GRID, val=val_windows(str(store.path), preset))
+    module.model = model
     assert module.validate(best_step) == pytest.approx(best)
 
 
