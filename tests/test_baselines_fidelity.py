@@ -21,7 +21,7 @@ from baselines.layers import ConvLSTMCell, hard_sigmoid
 from baselines.train import (BaselineModule, occupancy_loss, train, val_windows,
                              validation_image_similarity)
 from ogmbench import metrics
-from ogmbench.forecaster import available_forecasters, load_forecaster
+from ogmbench.forecaster import available_forecasters, create_forecaster, load_forecaster
 from ogmbench.training import TrainRequest
 
 from conftest import SceneSpec
