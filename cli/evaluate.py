@@ -1,6 +1,7 @@
 """``ogmbench evaluate``: one forecaster on one store's split -> results JSON."""
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -27,33 +28,55 @@ from cli._user_errors import user_errors
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--label", default=None, help="Row name in the leaderboard (default: model name).")
+@click.option("--model-option", "model_options", multiple=True, metavar="KEY=VALUE",
+              help="Constructor keyword of the model, repeatable (e.g. motion=damped for "
+                   "cv-warp); recorded in the results.")
 @click.option("--out", type=click.Path(path_type=Path), default=Path("results.json"),
               show_default=True, help="Results JSON to write.")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
 def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_windows, stride,
-             seed, device, label, out, no_progress):
+             seed, device, label, model_options, out, no_progress):
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
-    from ogmbench.evaluate import EvalConfig, evaluate_model, read_results
+    from ogmbench.evaluate import EvalConfig, evaluate_model, load_results
 
     if device.startswith("cuda"):
         import torch
         if not torch.cuda.is_available():
             raise click.UsageError(f"--device {device}: this torch has no CUDA device")
+    model_config = _parse_options(model_options)
     config = EvalConfig(split=split, samples=samples, batch_size=batch_size,
                         max_windows=max_windows, stride=stride, seed=seed, device=device,
                         label=label)
     with user_errors():
         path = evaluate_model(model_name, store, config, checkpoint=checkpoint, out=out,
-                              progress=not no_progress, command=sys.argv)
-        run = read_results(path)
-    m, t = run["metrics"]["best_of_k"], run["timing"]
-    n, f = run["windows"]["count"], run["protocol"]["future"]
-    parts = [f"{key} {m[key]['mean']:.3f}" for key in m if key.startswith("IS_") and "->" in key]
-    acc = m["Acc"]["mean"]
-    parts.append(f"Acc {acc:.3f}" if acc is not None else "Acc n/a")
-    k = run["protocol"]["K"]
-    click.echo(f"{run['label']}: " + ", ".join(parts) + f" over {n} windows (K={k})")
-    click.echo(f"evaluated {n} windows x {f} frames in {t['total_s']:.1f} s "
-               f"({t['windows_per_s']:.1f} windows/s; predict {t['predict_s']:.1f} s, "
-               f"metrics {t['metric_s']:.1f} s)")
+                              model_config=model_config, progress=not no_progress,
+                              command=sys.argv)
+        run = load_results(path)
+    m, t = run.metrics.best_of_k, run.timing
+    n, f = run.windows.count, run.protocol.future
+    parts = [f"{key} {stat.mean:.3f} ± {stat.se:.3f}" if stat.se is not None
+             else f"{key} {stat.mean:.3f}" for key, stat in m.IS.items()]
+    parts.append(f"Acc {m.Acc.mean:.3f}" if m.Acc.mean is not None else "Acc n/a")
+    click.echo(f"{run.label}: " + ", ".join(parts) + f" over {n} windows of "
+               f"{run.windows.scenes} scenes (K={run.protocol.K}; ± scene-bootstrap SE)")
+    missing = m.missing_class_rate["occupied"]
+    click.echo("predicted frames without an occupied cell: "
+               + ", ".join(f"{100 * v:.1f} % ({key})" for key, v in missing.items()))
+    click.echo(f"evaluated {n} windows x {f} frames in {t.total_s:.1f} s "
+               f"({t.windows_per_s:.1f} windows/s; predict {t.predict_s:.1f} s, "
+               f"metrics {t.metric_s:.1f} s)")
     click.echo(f"results: {path}")
+
+
+def _parse_options(options: tuple[str, ...]) -> dict:
+    """``KEY=VALUE`` pairs; a VALUE that parses as JSON (numbers, true, null) is taken as such."""
+    parsed = {}
+    for option in options:
+        key, sep, value = option.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"{option!r} is not KEY=VALUE", param_hint="--model-option")
+        try:
+            parsed[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            parsed[key.strip()] = value
+    return parsed

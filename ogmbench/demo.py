@@ -1,7 +1,7 @@
 """``ogmbench demo``: the whole main job on the built-in simulated data, in one folder.
 
 simulate (nuScenes format) -> build-grids -> evaluate every forecaster that needs no training
-(last-frame) and every trained checkpoint found in ``checkpoints`` -> leaderboard CSV and
+(``TRAINING_FREE``: last-frame and cv-warp) and every trained checkpoint found in ``checkpoints`` -> leaderboard CSV and
 Markdown -> figures (IS against horizon, prediction strips, a scene GIF). Every step calls the
 same library function as its own CLI command.
 """
@@ -19,6 +19,7 @@ from ogmbench.sources.nuscenes import NuScenesSource
 from ogmbench.store import OgmStore
 
 DEMO_VERSION = "v1.0-mini"
+TRAINING_FREE = ("last-frame", "cv-warp")  # 0-parameter forecasters: evaluated without weights
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoResult:
 
     clock = time.perf_counter()
     eval_config = EvalConfig(samples=config.samples, max_windows=config.max_windows)
-    models: list[tuple[str, Path | None]] = [("last-frame", None)]
+    models: list[tuple[str, Path | None]] = [(name, None) for name in TRAINING_FREE]
     models += sorted(find_checkpoints(config.checkpoints).items())
     results_dir = out / "results"
     for name, checkpoint in models:

@@ -1,20 +1,26 @@
-"""The common evaluator (DESIGN.md §4): one protocol for every forecaster, one results JSON a run.
+"""The common evaluator: one protocol for every forecaster, one results file a run.
 
 Protocol, exactly (see ``docs/evaluation.md``):
 
 - windows of P = 5 past and F = 30 future frames of the asked split (``ogmbench.windows``), in
   their deterministic order, stride 1 unless asked; ``max_windows`` keeps the first n;
-- the model sees ``batch["past"]`` only (OGMs, timestamps and, when it asks, camera/map of the
-  past frames); the evaluator also checks every past timestamp precedes every future one;
+- the model sees ``batch["past"]`` only (OGMs, timestamps and, when it asks, camera/map/ego pose
+  of the past frames); the evaluator also checks every past timestamp precedes every future one;
 - IS per future frame t = 1..F (``ogmbench.metrics.image_similarity``, batched);
   ``IS_5->15`` of a window is its mean over t = 1..15, ``IS_5->30`` over t = 1..30;
 - ``Acc`` is ``ogmbench.metrics.occupied_accuracy`` at t = 30; a window whose truth at t = 30 has
   no occupied cell is left out of Acc's mean and counted;
 - stochastic models draw K samples (default 10); per window the sample with the lowest mean IS
-  over t = 1..F is the best-of-K sample, and all its metrics (IS curve, parts, Acc) are that
-  sample's; the mean over the K samples of each per-window metric is reported beside it;
-- reported: mean and standard error over windows (SE = sample std / sqrt(n)), per-frame curves,
-  per-class IS parts, latency of ``predict`` per window (median, p90 over batches), parameters.
+  over t = 1..F is the best-of-K sample, and all its metrics (IS curve, parts, Acc, missing
+  classes) are that sample's; the mean over the K samples of each per-window metric is reported
+  beside it;
+- reported: mean over windows with a scene-level (block) bootstrap standard error (and the
+  per-window i.i.d. one beside it), per-frame curves, per-class IS parts, the missing-class rate
+  of the predictions, latency of ``predict`` per window (median, p90 over batches), parameters.
+
+The run is four steps: :func:`make_loader` (windows), :func:`score_batches` (predict and score,
+batch by batch), :func:`summarize` (means and errors) and :func:`build_results` (the
+:class:`~ogmbench.results.Results` record).
 """
 from __future__ import annotations
 
@@ -39,12 +45,18 @@ import ogmbench
 from ogmbench import metrics
 from ogmbench.forecaster import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
                                  count_parameters, load_forecaster)
+from ogmbench.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION, AccStat, Curve, Latency,
+                              Metrics, ModelInfo, Protocol, Results, ResultsFormatError, Stat,
+                              StoreInfo, Summary, Timing, WindowsInfo)
 from ogmbench.store import OgmStore
 from ogmbench.windows import WindowConfig, WindowDataset
 
-RESULTS_FORMAT = "ogmbench-results"
-RESULTS_FORMAT_VERSION = 1
 IS_CLASSES = metrics.CLASS_NAMES  # order of the per-class parts: occupied, occluded, free
+
+__all__ = ["EvalConfig", "evaluate", "evaluate_model", "frame_scores", "missing_classes",
+           "scene_bootstrap_se", "summarize", "is_key", "load_results", "read_results",
+           "write_results", "Results", "ResultsFormatError", "RESULTS_FORMAT",
+           "RESULTS_FORMAT_VERSION"]
 
 
 @dataclass(frozen=True)
@@ -58,12 +70,13 @@ class EvalConfig:
     :param samples: K, samples drawn from a stochastic model (deterministic ones give 1).
     :param batch_size: Windows per ``predict`` call.
     :param max_windows: Evaluate only the first n windows (None: all).
-    :param seed: Seeds torch, numpy and Python's RNG before the first batch.
+    :param seed: Seeds torch, numpy and Python's RNG before the first batch, and the bootstrap.
     :param is_horizons: Frames h of the ``IS_P->h`` means.
     :param acc_frame: Future frame (1-based) at which Acc is measured.
     :param occupied_threshold: p >= this is occupied (IS classes and Acc).
     :param free_threshold: p < this is free (IS classes).
     :param empty_class_rule: How IS scores a class missing from a grid (see metrics notes).
+    :param bootstrap_resamples: Scene resamples of the block-bootstrap standard errors.
     :param device: torch device for the model.
     :param num_workers: DataLoader workers reading windows.
     :param label: Row name in the leaderboard (default: the model name).
@@ -82,13 +95,14 @@ class EvalConfig:
     occupied_threshold: float = 0.85
     free_threshold: float = 0.20
     empty_class_rule: str = "reference"
+    bootstrap_resamples: int = 1000
     device: str = "cpu"
     num_workers: int = 0
     label: str | None = None
 
     def __post_init__(self) -> None:
-        if self.samples < 1 or self.batch_size < 1:
-            raise ValueError("samples and batch_size must be positive")
+        if self.samples < 1 or self.batch_size < 1 or self.bootstrap_resamples < 2:
+            raise ValueError("samples and batch_size must be positive, bootstrap_resamples >= 2")
         bad = [h for h in self.is_horizons if not 1 <= h <= self.future]
         if bad or not 1 <= self.acc_frame <= self.future:
             raise ValueError(f"IS horizons {list(self.is_horizons)} and acc_frame {self.acc_frame} "
@@ -124,10 +138,11 @@ def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
     totals = np.empty((b, k, f))
     parts = np.empty((b, k, f, len(IS_CLASSES)))
     for s in range(k):  # one sample at a time keeps memory at one (B*F, H, W) stack
-        total, by_class = _image_similarity_parts(
-            np.ascontiguousarray(pred[:, s].reshape(b * f, h, w)), truth_frames, opts)
-        totals[:, s] = total.reshape(b, f)
-        parts[:, s] = by_class.reshape(b, f, len(IS_CLASSES))
+        total, by_class = metrics.image_similarity(
+            np.ascontiguousarray(pred[:, s].reshape(b * f, h, w)), truth_frames, per_class=True,
+            **opts)
+        totals[:, s] = np.asarray(total, dtype=np.float64).reshape(b, f)
+        parts[:, s] = np.asarray(by_class, dtype=np.float64).reshape(b, f, len(IS_CLASSES))
     t = config.acc_frame - 1
     acc_pred = np.ascontiguousarray(pred[:, :, t].reshape(b * k, h, w))
     acc_truth = np.ascontiguousarray(np.repeat(truth[:, t], k, axis=0))
@@ -137,15 +152,20 @@ def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
     return totals, parts, acc
 
 
-def _image_similarity_parts(pred: np.ndarray, truth: np.ndarray, opts: dict
-                            ) -> tuple[np.ndarray, np.ndarray]:
-    """``metrics.image_similarity(per_class=True)`` of two stacks.
+def missing_classes(pred: np.ndarray, config: EvalConfig) -> np.ndarray:
+    """Which IS classes have no cell in each predicted frame.
 
-    :return: (total <np.float64: N>, parts <np.float64: N, 3> in ``IS_CLASSES`` order).
+    :param pred: <np.float32: B, K, F, H, W>.
+    :return: <np.bool_: B, K, F, 3> in ``IS_CLASSES`` order (occupied ``p >= occupied_threshold``,
+        free ``p < free_threshold``, occluded otherwise), True where the class is absent.
     """
-    total, parts = metrics.image_similarity(pred, truth, per_class=True, **opts)
-    parts = np.asarray(parts, dtype=np.float64).reshape(len(pred), len(IS_CLASSES))
-    return np.asarray(total, dtype=np.float64).reshape(len(pred)), parts
+    flat = pred.reshape(*pred.shape[:3], -1)
+    occ = np.float32(config.occupied_threshold)
+    free = np.float32(config.free_threshold)
+    has_occupied = (flat >= occ).any(axis=-1)
+    has_free = (flat < free).any(axis=-1)
+    has_occluded = ((flat >= free) & (flat < occ)).any(axis=-1)
+    return ~np.stack([has_occupied, has_occluded, has_free], axis=-1)
 
 
 @dataclass
@@ -160,11 +180,13 @@ class _Accumulator:
     is_mean: list = field(default_factory=list)
     parts_best: list = field(default_factory=list)  # (F, 3)
     parts_mean: list = field(default_factory=list)
+    missing_best: list = field(default_factory=list)  # (F, 3) 0/1
+    missing_mean: list = field(default_factory=list)  # (F, 3) fraction of the K samples
     acc_best: list = field(default_factory=list)
     acc_mean: list = field(default_factory=list)
 
-    def add(self, scenes, starts, is_total, is_parts, acc) -> None:
-        """:param is_total: <B, K, F>; is_parts: <B, K, F, 3>; acc: <B, K>."""
+    def add(self, scenes, starts, is_total, is_parts, acc, missing) -> None:
+        """:param is_total: <B, K, F>; is_parts: <B, K, F, 3>; acc: <B, K>; missing <B, K, F, 3>."""
         scores = is_total.mean(axis=2)  # (B, K): the best-of-K criterion
         best = np.argmin(scores, axis=1)  # first minimum on ties
         rows = np.arange(len(best))
@@ -176,51 +198,112 @@ class _Accumulator:
         self.is_mean += list(is_total.mean(axis=1))
         self.parts_best += list(is_parts[rows, best])
         self.parts_mean += list(is_parts.mean(axis=1))
+        self.missing_best += list(missing[rows, best].astype(np.float64))
+        self.missing_mean += list(missing.mean(axis=1, dtype=np.float64))
         self.acc_best += acc[rows, best].tolist()
         # NaN truth-side for every sample at once, so the mean stays NaN exactly there.
         self.acc_mean += acc.mean(axis=1).tolist()
 
 
-def mean_and_se(values: np.ndarray) -> dict:
-    """Mean and standard error (std with ddof=1 over sqrt(n)) over windows; NaNs left out.
+@dataclass
+class _Scored:
+    """What :func:`score_batches` returns: per-window arrays plus timings."""
 
-    :return: {"mean", "se", "n"}; None where undefined (n = 0, or n = 1 for se).
+    gathered: _Accumulator
+    latencies_ms: list
+    predict_s: float
+    metric_s: float
+    total_s: float
+    k: int
+
+
+# --------------------------------------------------------------------------------------------
+# Means and standard errors
+# --------------------------------------------------------------------------------------------
+
+def scene_bootstrap_se(values: np.ndarray, scenes, resamples: int = 1000, seed: int = 0
+                       ) -> np.ndarray | float | None:
+    """Standard error of the mean over windows from a scene-level (block) bootstrap.
+
+    Windows of one scene overlap and are correlated, so scenes, not windows, are resampled: each
+    of ``resamples`` draws picks S scenes with replacement out of the S scenes present (the
+    draws are ``numpy.random.default_rng(seed).integers(0, S, (resamples, S))`` over the sorted
+    scene names), pools all windows of the drawn scenes (a scene drawn twice counts twice) and
+    takes their mean. The SE is the standard deviation (ddof = 1) of those means. NaN values are
+    left out (per column); a resample with no finite value is skipped.
+
+    :param values: <np.float64: N> or <np.float64: N, M> per-window values.
+    :param scenes: N scene names (or any hashable labels).
+    :return: float (or <np.float64: M>) SE; None with fewer than 2 scenes.
     """
     v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    n = int(v.size)
-    mean = float(v.mean()) if n else None
-    se = float(v.std(ddof=1) / math.sqrt(n)) if n > 1 else None
-    return {"mean": mean, "se": se, "n": n}
+    column = v.ndim == 1
+    v = v.reshape(len(v), -1)
+    names, inverse = np.unique(np.asarray(scenes, dtype=object).astype(str), return_inverse=True)
+    s = len(names)
+    if s < 2:
+        return None
+    finite = np.isfinite(v)
+    sums = np.zeros((s, v.shape[1]))
+    counts = np.zeros((s, v.shape[1]))
+    np.add.at(sums, inverse, np.where(finite, v, 0.0))
+    np.add.at(counts, inverse, finite)
+    draws = np.random.default_rng(seed).integers(0, s, size=(resamples, s))
+    weights = np.zeros((resamples, s))  # how often each scene is drawn in each resample
+    np.add.at(weights, (np.repeat(np.arange(resamples), s), draws.ravel()), 1.0)
+    total, count = weights @ sums, weights @ counts
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = total / count
+    se = np.array([np.std(col[np.isfinite(col)], ddof=1) if np.isfinite(col).sum() > 1 else np.nan
+                   for col in means.T])
+    return float(se[0]) if column else se
+
+
+def window_stat(values: np.ndarray, scenes: list, config: EvalConfig) -> Stat:
+    """Mean over windows (NaNs left out) with its bootstrap and i.i.d. standard errors."""
+    v = np.asarray(values, dtype=np.float64)
+    finite = np.isfinite(v)
+    n = int(finite.sum())
+    mean = float(v[finite].mean()) if n else None
+    se_iid = float(v[finite].std(ddof=1) / math.sqrt(n)) if n > 1 else None
+    used = np.asarray(scenes, dtype=object)[finite]
+    # all scenes are resampled (the scene sample is the design); NaN windows count in none
+    se = scene_bootstrap_se(v, scenes, config.bootstrap_resamples, config.seed) if n else None
+    if se is not None and not math.isfinite(se):
+        se = None
+    return Stat(mean=mean, se=se, se_iid=se_iid, n=n, scenes=len(set(used.tolist())))
 
 
 def summarize(is_frames: np.ndarray, is_parts: np.ndarray, acc: np.ndarray,
-              config: EvalConfig) -> dict:
+              missing: np.ndarray, scenes: list, config: EvalConfig) -> Summary:
     """Summary of one selection (best-of-K or mean over samples).
 
-    :param is_frames: <np.float64: N, F>; is_parts: <N, F, 3>; acc: <N> (NaN = left out).
+    :param is_frames: <np.float64: N, F>; is_parts: <N, F, 3>; acc: <N> (NaN = left out);
+        missing: <N, F, 3> (1 where the class is absent from the prediction; sample-mean: the
+        fraction of samples); scenes: N scene names.
     """
-    out: dict[str, Any] = {}
-    for h in config.is_horizons:
-        out[is_key(config.past, h)] = mean_and_se(is_frames[:, :h].mean(axis=1))
-    acc_stats = mean_and_se(acc)
-    acc_stats["left_out"] = int(np.sum(~np.isfinite(acc)))
-    acc_stats["frame"] = config.acc_frame
-    out["Acc"] = acc_stats
-    out["IS_parts"] = {
-        name: {is_key(config.past, h): mean_and_se(is_parts[:, :h, c].mean(axis=1))
-               for h in config.is_horizons}
-        for c, name in enumerate(IS_CLASSES)}
-    out["IS_per_frame"] = {
-        "frame": list(range(1, is_frames.shape[1] + 1)),
-        "seconds": [round(0.1 * t, 1) for t in range(1, is_frames.shape[1] + 1)],
-        "mean": is_frames.mean(axis=0).tolist(),
-        "se": (is_frames.std(axis=0, ddof=1) / math.sqrt(len(is_frames))).tolist()
-        if len(is_frames) > 1 else None,
-    }
-    out["IS_parts_per_frame"] = {name: is_parts[:, :, c].mean(axis=0).tolist()
-                                 for c, name in enumerate(IS_CLASSES)}
-    return out
+    keys = {h: is_key(config.past, h) for h in config.is_horizons}
+    acc_base = window_stat(acc, scenes, config)
+    curve_se = scene_bootstrap_se(is_frames, scenes, config.bootstrap_resamples, config.seed)
+    f = is_frames.shape[1]
+    return Summary(
+        IS={key: window_stat(is_frames[:, :h].mean(axis=1), scenes, config)
+            for h, key in keys.items()},
+        Acc=AccStat(**vars(acc_base), left_out=int(np.sum(~np.isfinite(acc))),
+                    frame=config.acc_frame),
+        IS_parts={name: {key: window_stat(is_parts[:, :h, c].mean(axis=1), scenes, config)
+                         for h, key in keys.items()}
+                  for c, name in enumerate(IS_CLASSES)},
+        missing_class_rate={name: {key: float(missing[:, :h, c].mean()) for h, key in keys.items()}
+                            for c, name in enumerate(IS_CLASSES)},
+        IS_per_frame=Curve(frame=list(range(1, f + 1)),
+                           seconds=[round(0.1 * t, 1) for t in range(1, f + 1)],
+                           mean=is_frames.mean(axis=0).tolist(),
+                           se=None if curve_se is None else curve_se.tolist()),
+        IS_parts_per_frame={name: is_parts[:, :, c].mean(axis=0).tolist()
+                            for c, name in enumerate(IS_CLASSES)},
+        missing_class_per_frame={name: missing[:, :, c].mean(axis=0).tolist()
+                                 for c, name in enumerate(IS_CLASSES)})
 
 
 # --------------------------------------------------------------------------------------------
@@ -271,39 +354,31 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig | None = None,
-             *, out: str | Path | None = None, checkpoint: Checkpoint | None = None,
-             model_config: dict | None = None, progress: bool = True,
-             command: list[str] | None = None) -> dict:
-    """Run the protocol for ``model`` on a store; return the results dict (written to ``out``).
+def make_loader(model: Forecaster, store: OgmStore, config: EvalConfig
+                ) -> tuple[WindowDataset, DataLoader]:
+    """The protocol's windows of ``config.split``, reading only the modalities ``model`` asks for.
 
-    :param model: Any object following the ``Forecaster`` protocol.
-    :param checkpoint: The checkpoint loaded into ``model``, recorded (path, SHA-256).
-    :param model_config: Constructor keywords, recorded.
-    :return: The results dict (see ``docs/evaluation.md``, "Results JSON").
+    Batches are built whole by the dataset (numpy, zero-copy to torch): see
+    ``WindowDataset.__getitem__`` for why not torch's collate.
     """
-    config = config or EvalConfig()
-    check_forecaster(model)
-    store = store if isinstance(store, OgmStore) else OgmStore.open(store)
     wcfg = WindowConfig(past=config.past, future=config.future, stride=config.stride,
-                        camera="camera" in model.inputs, map="map" in model.inputs)
+                        camera="camera" in model.inputs, map="map" in model.inputs,
+                        ego_pose="ego_pose" in model.inputs)
     dataset = WindowDataset(store, config.split, wcfg, max_windows=config.max_windows)
-    # Batches are built whole by the dataset (numpy, zero-copy to torch): see
-    # WindowDataset.__getitem__ for why not torch's collate.
     loader = DataLoader(dataset, batch_size=None, num_workers=config.num_workers,
                         sampler=BatchSampler(SequentialSampler(dataset), config.batch_size,
                                              drop_last=False))
-    k = config.samples if model.stochastic else 1
-    hw = store.grid.shape
-    if isinstance(model, torch.nn.Module):
-        model.to(config.device).eval()
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed % 2**32)
+    return dataset, loader
 
+
+def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tuple,
+                  config: EvalConfig, progress: bool = True) -> _Scored:
+    """Predict every batch (past frames only) and score it against its future."""
+    k = config.samples if model.stochastic else 1
     gathered = _Accumulator()
     latencies_ms, predict_s, metric_s = [], 0.0, 0.0
     t_run = time.perf_counter()
-    with tqdm(total=len(dataset), unit="window", desc=f"evaluate {model.name}",
+    with tqdm(total=n_windows, unit="window", desc=f"evaluate {model.name}",
               disable=not progress, file=sys.stderr) as bar:
         for batch in loader:
             past = batch["past"]
@@ -324,81 +399,104 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
             pred = _check_prediction(pred, model, b, k, config.future, hw)
             t0 = time.perf_counter()
             is_total, is_parts, acc = frame_scores(pred, batch["future"]["ogm"].numpy(), config)
+            missing = missing_classes(pred, config)
             metric_s += time.perf_counter() - t0
-            gathered.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc)
+            gathered.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc, missing)
             bar.update(b)
-    total_s = time.perf_counter() - t_run
+    return _Scored(gathered, latencies_ms, predict_s, metric_s, time.perf_counter() - t_run, k)
 
-    n = len(gathered.scene)
-    is_best, is_mean = np.stack(gathered.is_best), np.stack(gathered.is_mean)
-    parts_best, parts_mean = np.stack(gathered.parts_best), np.stack(gathered.parts_mean)
-    acc_best, acc_mean = np.asarray(gathered.acc_best), np.asarray(gathered.acc_mean)
+
+def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, scored: _Scored,
+                  config: EvalConfig, *, checkpoint: Checkpoint | None = None,
+                  model_config: dict | None = None, command: list[str] | None = None) -> Results:
+    """The :class:`Results` record of a scored run."""
+    g = scored.gathered
+    n = len(g.scene)
+    is_best, is_mean = np.stack(g.is_best), np.stack(g.is_mean)
+    parts_best, parts_mean = np.stack(g.parts_best), np.stack(g.parts_mean)
+    missing_best, missing_mean = np.stack(g.missing_best), np.stack(g.missing_mean)
+    acc_best, acc_mean = np.asarray(g.acc_best), np.asarray(g.acc_mean)
     # The first batch carries one-off costs (allocation, JIT, cudnn autotune): left out when
     # there are others.
-    timed = latencies_ms[1:] if len(latencies_ms) > 1 else latencies_ms
-    windows = [[s, st] for s, st in zip(gathered.scene, gathered.start)]
+    lat = scored.latencies_ms
+    timed = lat[1:] if len(lat) > 1 else lat
+    windows = [[s, st] for s, st in zip(g.scene, g.start)]
     windows_sha = hashlib.sha256(json.dumps(windows).encode()).hexdigest()
-    store_path = str(Path(store.path).resolve())
-    label = config.label or model.name
-
-    results = {
-        "format": RESULTS_FORMAT,
-        "format_version": RESULTS_FORMAT_VERSION,
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "label": label,
-        "model": {
-            "name": model.name, "stochastic": bool(model.stochastic),
-            "inputs": list(model.inputs), "parameters": count_parameters(model),
-            "config": {k_: _jsonable(v) for k_, v in (model_config or {}).items()},
-            "checkpoint": str(Path(checkpoint.path).resolve()) if checkpoint else None,
-            "checkpoint_sha256": checkpoint.sha256 if checkpoint else None,
-        },
-        "store": {"path": store_path, "attrs": _jsonable(store.attrs),
-                  "grid": store.grid.to_dict(), "scenes": list(dataset.scene_order)},
-        "split": config.split,
-        "protocol": {
-            "past": config.past, "future": config.future, "stride": config.stride,
-            "is_horizons": list(config.is_horizons), "acc_frame": config.acc_frame,
-            "samples_requested": config.samples, "K": k,
-            "selection": f"best-of-K: per window the sample with the lowest mean IS over future "
-                         f"frames 1..{config.future}",
-            "occupied_threshold": config.occupied_threshold,
-            "free_threshold": config.free_threshold,
-            "empty_class_rule": config.empty_class_rule,
-            "max_windows": config.max_windows, "batch_size": config.batch_size,
-            "seed": config.seed,
-        },
-        "windows": {"count": n, "sha256": windows_sha,
-                    "acc_counted": int(np.isfinite(acc_best).sum()),
-                    "acc_left_out": int((~np.isfinite(acc_best)).sum())},
-        "metrics": {
-            "best_of_k": summarize(is_best, parts_best, acc_best, config),
-            "sample_mean": summarize(is_mean, parts_mean, acc_mean, config),
-        },
-        "latency_ms_per_window": {
-            "median": float(np.median(timed)), "p90": float(np.percentile(timed, 90)),
-            "batches_timed": len(timed), "first_batch_excluded": len(latencies_ms) > 1,
-            "batch_size": config.batch_size, "device": config.device,
-            "note": "predict() wall time of a batch divided by its windows",
-        },
-        "timing": {"total_s": total_s, "predict_s": predict_s, "metric_s": metric_s,
-                   "windows_per_s": n / total_s if total_s > 0 else None},
-        "per_window": {
-            "scene": gathered.scene, "start": gathered.start, "best_sample": gathered.best_sample,
-            **{is_key(config.past, h) + "_best": is_best[:, :h].mean(axis=1).tolist()
+    past = config.past
+    return Results(
+        created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        label=config.label or model.name,
+        model=ModelInfo(
+            name=model.name, stochastic=bool(model.stochastic), inputs=list(model.inputs),
+            parameters=count_parameters(model),
+            config={k_: _jsonable(v) for k_, v in (model_config or {}).items()},
+            checkpoint=str(Path(checkpoint.path).resolve()) if checkpoint else None,
+            checkpoint_sha256=checkpoint.sha256 if checkpoint else None),
+        store=StoreInfo(path=str(Path(store.path).resolve()), attrs=_jsonable(store.attrs),
+                        grid=store.grid.to_dict(), scenes=list(dataset.scene_order)),
+        split=config.split,
+        protocol=Protocol(
+            past=past, future=config.future, stride=config.stride,
+            is_horizons=list(config.is_horizons), acc_frame=config.acc_frame,
+            samples_requested=config.samples, K=scored.k,
+            selection=f"best-of-K: per window the sample with the lowest mean IS over future "
+                      f"frames 1..{config.future}",
+            occupied_threshold=config.occupied_threshold, free_threshold=config.free_threshold,
+            empty_class_rule=config.empty_class_rule, max_windows=config.max_windows,
+            batch_size=config.batch_size, seed=config.seed,
+            bootstrap_resamples=config.bootstrap_resamples),
+        windows=WindowsInfo(count=n, scenes=len(set(g.scene)), sha256=windows_sha,
+                            acc_counted=int(np.isfinite(acc_best).sum()),
+                            acc_left_out=int((~np.isfinite(acc_best)).sum())),
+        metrics=Metrics(
+            best_of_k=summarize(is_best, parts_best, acc_best, missing_best, g.scene, config),
+            sample_mean=summarize(is_mean, parts_mean, acc_mean, missing_mean, g.scene, config)),
+        latency_ms_per_window=Latency(
+            median=float(np.median(timed)), p90=float(np.percentile(timed, 90)),
+            batches_timed=len(timed), first_batch_excluded=len(lat) > 1,
+            batch_size=config.batch_size, device=config.device),
+        timing=Timing(total_s=scored.total_s, predict_s=scored.predict_s,
+                      metric_s=scored.metric_s,
+                      windows_per_s=n / scored.total_s if scored.total_s > 0 else None),
+        per_window={
+            "scene": g.scene, "start": g.start, "best_sample": g.best_sample,
+            **{is_key(past, h) + "_best": is_best[:, :h].mean(axis=1).tolist()
                for h in config.is_horizons},
-            **{is_key(config.past, h) + "_sample_mean": is_mean[:, :h].mean(axis=1).tolist()
+            **{is_key(past, h) + "_sample_mean": is_mean[:, :h].mean(axis=1).tolist()
                for h in config.is_horizons},
             "Acc_best": _nan_to_none(acc_best), "Acc_sample_mean": _nan_to_none(acc_mean),
-            "sample_scores": [np.asarray(s).tolist() for s in gathered.sample_scores],
+            "sample_scores": [np.asarray(s).tolist() for s in g.sample_scores],
         },
-        "ogmbench_version": ogmbench.__version__,
-        "machine": _machine(config.device),
-        "command": command,
-    }
-    results = _finite_json(results)
+        ogmbench_version=ogmbench.__version__,
+        machine=_machine(config.device),
+        command=list(command) if command is not None else None)
+
+
+def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig | None = None,
+             *, out: str | Path | None = None, checkpoint: Checkpoint | None = None,
+             model_config: dict | None = None, progress: bool = True,
+             command: list[str] | None = None) -> Results:
+    """Run the protocol for ``model`` on a store; return the results (written to ``out``).
+
+    :param model: Any object following the ``Forecaster`` protocol.
+    :param checkpoint: The checkpoint loaded into ``model``, recorded (path, SHA-256).
+    :param model_config: Constructor keywords, recorded.
+    """
+    config = config or EvalConfig()
+    check_forecaster(model)
+    if out is not None and Path(out).is_dir():  # fail before the run, not after it
+        raise ResultsFormatError(f"{out}: is a folder; give a results file name")
+    store = store if isinstance(store, OgmStore) else OgmStore.open(store)
+    dataset, loader = make_loader(model, store, config)
+    if isinstance(model, torch.nn.Module):
+        model.to(config.device).eval()
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed % 2**32)
+    scored = score_batches(model, loader, len(dataset), store.grid.shape, config, progress)
+    results = build_results(model, store, dataset, scored, config, checkpoint=checkpoint,
+                            model_config=model_config, command=command)
     if out is not None:
-        write_results(results, out)
+        results.to_json(out)
     return results
 
 
@@ -406,53 +504,22 @@ def _nan_to_none(values: np.ndarray) -> list:
     return [None if not math.isfinite(v) else float(v) for v in np.asarray(values, dtype=float)]
 
 
-def _finite_json(value: Any) -> Any:
-    """Replace NaN/inf floats by None: strict JSON has no NaN."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_json(v) for v in value]
-    return value
+def write_results(results: Results, path: str | Path) -> Path:
+    """Write results as JSON (atomically: a crash never leaves half a file)."""
+    return results.to_json(path)
 
 
-def write_results(results: dict, path: str | Path) -> Path:
-    """Write a results dict as JSON (atomically: a crash never leaves half a file)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(results, indent=1, allow_nan=False))
-    tmp.replace(path)
-    return path
-
-
-class ResultsFormatError(ValueError):
-    """A results file that is not ogmbench results of the format this version reads."""
+def load_results(path: str | Path) -> Results:
+    """Read and check a results file (:meth:`Results.from_json`)."""
+    return Results.from_json(path)
 
 
 def read_results(path: str | Path) -> dict:
-    """Load a results JSON and check its format version.
+    """A results file as a plain dict, after the same checks as :func:`load_results`.
 
     :raises ResultsFormatError: one line naming the file and what is wrong.
     """
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise ResultsFormatError(f"{path}: results file not found") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ResultsFormatError(f"{path}: not a JSON results file ({type(exc).__name__})") \
-            from None
-    if not isinstance(data, dict) or data.get("format") != RESULTS_FORMAT:
-        raise ResultsFormatError(f"{path}: not an ogmbench results file (no "
-                                 f"'format': {RESULTS_FORMAT!r})")
-    version = data.get("format_version")
-    if version != RESULTS_FORMAT_VERSION:
-        raise ResultsFormatError(f"{path}: results format version {version!r}; this ogmbench "
-                                 f"{ogmbench.__version__} reads version {RESULTS_FORMAT_VERSION} "
-                                 "(re-run `ogmbench evaluate`)")
-    return data
+    return load_results(path).to_dict()
 
 
 def evaluate_model(name: str, store: str | Path, config: EvalConfig | None = None, *,

@@ -1,6 +1,6 @@
 """Figures: IS against horizon, prediction strips (PNG/GIF), and a store viewer (PNG/GIF).
 
-Rasters are drawn exactly as stored (DESIGN.md §2): row 0 at the top, so ego-left is up and
+Rasters are drawn exactly as stored (the grid rule of ``ogmbench/grid.py``): row 0 at the top, so ego-left is up and
 forward is right; nothing is flipped or rotated. OGMs are drawn as ``1 - p`` in grey: free white,
 unknown grey, occupied black.
 """
@@ -18,8 +18,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from ogmbench.evaluate import EvalConfig, frame_scores, read_results  # noqa: E402
+from ogmbench.evaluate import EvalConfig, frame_scores, load_results  # noqa: E402
 from ogmbench.forecaster import load_forecaster  # noqa: E402
+from ogmbench.results import Results  # noqa: E402
 from ogmbench.store import OgmStore, StoreError  # noqa: E402
 from ogmbench.windows import WindowConfig, WindowDataset  # noqa: E402
 
@@ -101,6 +102,16 @@ def _check_out(out: str | Path, allowed: tuple[str, ...]) -> Path:
 # IS against horizon
 # --------------------------------------------------------------------------------------------
 
+def run_label(run: Results) -> str:
+    """Legend/row name of a run: its label, K when sampled, and the inputs beyond the OGM
+    (``cv-warp [+ego_pose]``), so rows that use ego motion or other modalities are marked."""
+    label = run.label or run.model.name
+    if run.protocol.K > 1:
+        label += f" (K={run.protocol.K})"
+    extra = [m for m in run.model.inputs if m != "ogm"]
+    return label + (f" [+{'+'.join(extra)}]" if extra else "")
+
+
 def plot_is_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
                        selection: str = "best_of_k", title: str | None = None) -> Path:
     """Mean IS per future frame (± one standard error) for several runs, one line each.
@@ -110,23 +121,21 @@ def plot_is_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
     out = _check_out(out, (".png",))
     if selection not in ("best_of_k", "sample_mean"):
         raise FigureError(f"selection must be best_of_k or sample_mean, got {selection!r}")
-    runs = [read_results(p) for p in results_paths]
+    runs = [load_results(p) for p in results_paths]
     if not runs:
         raise FigureError("no results files given")
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for run in runs:
-        curve = run["metrics"][selection]["IS_per_frame"]
-        x, y = np.asarray(curve["seconds"]), np.asarray(curve["mean"], dtype=float)
-        k = run["protocol"]["K"]
-        label = run.get("label") or run["model"]["name"]
-        line, = ax.plot(x, y, label=f"{label} (K={k})" if k > 1 else label)
-        if curve.get("se") is not None:
-            se = np.asarray(curve["se"], dtype=float)
+        curve = run.metrics.select(selection).IS_per_frame
+        x, y = np.asarray(curve.seconds), np.asarray(curve.mean, dtype=float)
+        line, = ax.plot(x, y, label=run_label(run))
+        if curve.se is not None:
+            se = np.asarray([np.nan if v is None else v for v in curve.se], dtype=float)
             ax.fill_between(x, y - se, y + se, color=line.get_color(), alpha=0.2, linewidth=0)
     ax.set_xlabel("prediction horizon (s)")
     ax.set_ylabel("IS per frame (lower is better)")
     ax.set_title(title or f"IS vs horizon ({selection.replace('_', ' ')}, "
-                          f"{runs[0]['windows']['count']} windows)")
+                          f"{runs[0].windows.count} windows; band: ± scene-bootstrap SE)")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -149,31 +158,33 @@ def predict_windows(results: dict | str | Path, windows: Sequence[int], *,
 
     :param windows: Indices into the run's window list (``per_window``).
     :return: per window: {"scene", "start", "index", "past" <np.float32: P, H, W>,
-        "truth" <F, H, W>, "samples" <K, F, H, W>, "best" (sample index), "random" (sample index)}.
+        "truth" <F, H, W>, "samples" <K, F, H, W>, "best" (sample index), "random" (sample index),
+        "model" (the run's label with its extra inputs, see :func:`run_label`)}.
     """
-    run = read_results(results) if not isinstance(results, dict) else results
-    count = run["windows"]["count"]
+    run = results if isinstance(results, Results) else load_results(results)
+    count = run.windows.count
     bad = [w for w in windows if not 0 <= w < count]
     if bad:
         raise FigureError(f"window indices {bad} outside the run's 0..{count - 1}")
-    proto = run["protocol"]
-    store = OgmStore.open(run["store"]["path"])
-    if store.grid.to_dict() != run["store"]["grid"]:
+    proto = run.protocol
+    store = OgmStore.open(run.store.path)
+    if store.grid.to_dict() != run.store.grid:
         raise StoreError(f"{store.path}: grid changed since the evaluation run")
-    model, _ = load_forecaster(run["model"]["name"], grid=store.grid,
-                               checkpoint=run["model"]["checkpoint"], **run["model"]["config"])
-    wanted = [(run["per_window"]["scene"][w], run["per_window"]["start"][w]) for w in windows]
-    dataset = WindowDataset(store, run["split"], WindowConfig(
-        past=proto["past"], future=proto["future"], stride=proto["stride"],
-        camera="camera" in model.inputs, map="map" in model.inputs),
+    model, _ = load_forecaster(run.model.name, grid=store.grid,
+                               checkpoint=run.model.checkpoint, **run.model.config)
+    wanted = [(run.per_window["scene"][w], run.per_window["start"][w]) for w in windows]
+    dataset = WindowDataset(store, run.split, WindowConfig(
+        past=proto.past, future=proto.future, stride=proto.stride,
+        camera="camera" in model.inputs, map="map" in model.inputs,
+        ego_pose="ego_pose" in model.inputs),
         scenes=sorted({s for s, _ in wanted}))
     where = {w: i for i, w in enumerate(dataset.windows())}
-    config = EvalConfig(split=run["split"], past=proto["past"], future=proto["future"],
-                        is_horizons=tuple(proto["is_horizons"]), acc_frame=proto["acc_frame"],
-                        occupied_threshold=proto["occupied_threshold"],
-                        free_threshold=proto["free_threshold"],
-                        empty_class_rule=proto["empty_class_rule"])
-    seed = proto["seed"] if seed is None else seed
+    config = EvalConfig(split=run.split, past=proto.past, future=proto.future,
+                        is_horizons=tuple(proto.is_horizons), acc_frame=proto.acc_frame,
+                        occupied_threshold=proto.occupied_threshold,
+                        free_threshold=proto.free_threshold,
+                        empty_class_rule=proto.empty_class_rule)
+    seed = proto.seed if seed is None else seed
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     out = []
@@ -184,14 +195,14 @@ def predict_windows(results: dict | str | Path, windows: Sequence[int], *,
         future = dataset.read_future(where[key])
         batch = {k: torch.from_numpy(np.asarray(v))[None] for k, v in past.items()}
         with torch.inference_mode():
-            pred = model.predict(batch, proto["future"], proto["K"])
+            pred = model.predict(batch, proto.future, proto.K)
         samples = pred[0].detach().cpu().numpy().astype(np.float32)
         is_total, _, _ = frame_scores(samples[None], future["ogm"][None], config)
         best = int(np.argmin(is_total[0].mean(axis=1)))
         others = [k for k in range(len(samples)) if k != best] or [best]
         out.append({"scene": key[0], "start": key[1], "index": w, "past": past["ogm"],
                     "truth": future["ogm"], "samples": samples, "best": best,
-                    "random": int(rng.choice(others))})
+                    "random": int(rng.choice(others)), "model": run_label(run)})
     return out
 
 
@@ -254,6 +265,9 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
                 ax.imshow(ogm_to_rgb(seq[t - 1]), interpolation="nearest")
                 if r == 0:
                     ax.set_title(f"+{t / 10:.1f} s", fontsize=7)
+    models = sorted({p["model"] for p in predictions if "model" in p})
+    if models:
+        fig.suptitle(", ".join(models), fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
@@ -266,9 +280,9 @@ def visualize_results(results: str | Path, out: str | Path, *,
                       seed: int | None = None) -> Path:
     """Prediction strip of a results file (default: ``num_windows`` windows evenly spaced over
     the run)."""
-    run = read_results(results)
+    run = load_results(results)
     if windows is None:
-        count = run["windows"]["count"]
+        count = run.windows.count
         spread = np.linspace(0, count - 1, min(num_windows, count))
         windows = sorted({int(round(x)) for x in spread})
     return draw_prediction_strip(predict_windows(run, list(windows), seed=seed), out)

@@ -1,40 +1,54 @@
-"""Leaderboard: results JSONs of ``ogmbench evaluate`` gathered into the paper's table.
+"""Leaderboard: results files of ``ogmbench evaluate`` gathered into the paper's table.
 
-Every number comes from a results file; rows are never typed by hand. Columns (CSV):
+Every number comes from a results file (read as :class:`~ogmbench.results.Results`, which
+refuses a file with a missing or non-numeric field, naming the file and field); rows are never
+typed by hand. Columns (CSV):
 
-    model, IS_5->15, IS_5->15_se, IS_5->30, IS_5->30_se, Acc, Acc_se, params, latency_ms,
-    windows, K, then: latency_p90_ms, Acc_windows, Acc_left_out, IS_5->15_sample_mean,
-    IS_5->30_sample_mean, Acc_sample_mean, stochastic, split, checkpoint_sha256, results
+    model, inputs, IS_5->15, IS_5->15_se, IS_5->30, IS_5->30_se, Acc, Acc_se, params, latency_ms,
+    windows, scenes, K, then: latency_p90_ms, Acc_windows, Acc_left_out, IS_5->15_sample_mean,
+    IS_5->30_sample_mean, Acc_sample_mean, per horizon h and class c (occupied, occluded, free)
+    IS_5->h_<c> (the class's part of IS) and missing_<c>_5->h (fraction of predicted frames
+    1..h without a cell of class c), stochastic, split, checkpoint_sha256, results
 
 IS and Acc columns are the best-of-K scores (deterministic models: K = 1, the only sample); the
-``*_sample_mean`` columns are the means over the K samples. Runs are checked to share one
-protocol (split, windows, thresholds, rule, grid) before they share a table.
+``*_sample_mean`` columns are the means over the K samples. ``*_se`` are scene-bootstrap
+standard errors (``docs/evaluation.md``). ``inputs`` lists the modalities beside the OGM that
+the model reads (``ego_pose`` marks rows that use the ego's own motion). Runs are checked to
+share one protocol (split, windows, thresholds, rule, grid) before they share a table.
 """
 from __future__ import annotations
 
 import csv
+import re
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
-from ogmbench.evaluate import is_key, read_results
+from ogmbench.evaluate import load_results
+from ogmbench.results import IS_CLASSES, Results
 
 # Protocol fields that must agree for two rows to be comparable.
-_COMPARABLE = (
-    ("split",), ("protocol", "past"), ("protocol", "future"), ("protocol", "stride"),
-    ("protocol", "acc_frame"), ("protocol", "occupied_threshold"),
-    ("protocol", "free_threshold"), ("protocol", "empty_class_rule"), ("store", "grid"),
-    ("windows", "sha256"),
+_COMPARABLE: tuple[tuple[str, Callable[[Results], object]], ...] = (
+    ("split", lambda r: r.split),
+    ("protocol.past", lambda r: r.protocol.past),
+    ("protocol.future", lambda r: r.protocol.future),
+    ("protocol.stride", lambda r: r.protocol.stride),
+    ("protocol.acc_frame", lambda r: r.protocol.acc_frame),
+    ("protocol.occupied_threshold", lambda r: r.protocol.occupied_threshold),
+    ("protocol.free_threshold", lambda r: r.protocol.free_threshold),
+    ("protocol.empty_class_rule", lambda r: r.protocol.empty_class_rule),
+    ("store.grid", lambda r: r.store.grid),
+    ("windows.sha256", lambda r: r.windows.sha256),
 )
+_HORIZONS = (15, 30)  # the paper's two IS columns
 
 
 class LeaderboardError(ValueError):
     """Results that cannot share one table."""
 
 
-def _get(d: dict, keys: tuple):
-    for key in keys:
-        d = d.get(key) if isinstance(d, dict) else None
-    return d
+def inputs_label(inputs: Iterable[str]) -> str:
+    """The modalities a model reads, ``+``-joined (``ogm``, ``ogm+ego_pose``, ...)."""
+    return "+".join(inputs)
 
 
 def leaderboard_rows(results_paths: Iterable[str | Path], *, allow_mixed: bool = False,
@@ -42,22 +56,23 @@ def leaderboard_rows(results_paths: Iterable[str | Path], *, allow_mixed: bool =
     """One row per results file (in the given order unless ``sort_by`` names a column, which
     sorts ascending with missing values last).
 
-    :raises ResultsFormatError: a file of an older or unknown format.
-    :raises LeaderboardError: runs of different protocols (unless ``allow_mixed``).
+    :raises ResultsFormatError: a file of an older or unknown format, or with a missing or
+        non-numeric field (naming the file and field).
+    :raises LeaderboardError: runs of different protocols (unless ``allow_mixed``), or a run
+        without the paper's horizons.
     """
     paths = [Path(p) for p in results_paths]
     if not paths:
         raise LeaderboardError("no results files given")
-    runs = [(p, read_results(p)) for p in paths]
+    runs = [(p, load_results(p)) for p in paths]
     ref_path, ref = runs[0]
     if not allow_mixed:
         for path, run in runs[1:]:
-            for keys in _COMPARABLE:
-                if _get(run, keys) != _get(ref, keys):
+            for name, get in _COMPARABLE:
+                if get(run) != get(ref):
                     raise LeaderboardError(
-                        f"{path} and {ref_path} differ in {'.'.join(keys)} "
-                        f"({_get(run, keys)!r} vs {_get(ref, keys)!r}): not comparable; "
-                        "pass --allow-mixed to tabulate anyway")
+                        f"{path} and {ref_path} differ in {name} ({get(run)!r} vs {get(ref)!r}): "
+                        "not comparable; pass --allow-mixed to tabulate anyway")
     rows = [_row(path, run) for path, run in runs]
     if sort_by is not None:
         if sort_by not in rows[0]:
@@ -66,36 +81,42 @@ def leaderboard_rows(results_paths: Iterable[str | Path], *, allow_mixed: bool =
     return rows
 
 
-def _row(path: Path, run: dict) -> dict:
-    past = run["protocol"]["past"]
-    best, mean = run["metrics"]["best_of_k"], run["metrics"]["sample_mean"]
-    short, long_ = (is_key(past, h) for h in (15, 30))
-    row = {"model": run.get("label") or run["model"]["name"]}
-    for key in (short, long_):
-        row[key] = _stat(best, key, "mean")
-        row[key + "_se"] = _stat(best, key, "se")
-    row["Acc"] = best["Acc"]["mean"]
-    row["Acc_se"] = best["Acc"]["se"]
-    row["params"] = run["model"]["parameters"]
-    row["latency_ms"] = run["latency_ms_per_window"]["median"]
-    row["windows"] = run["windows"]["count"]
-    row["K"] = run["protocol"]["K"]
-    row["latency_p90_ms"] = run["latency_ms_per_window"]["p90"]
-    row["Acc_windows"] = best["Acc"]["n"]
-    row["Acc_left_out"] = best["Acc"]["left_out"]
-    row[short + "_sample_mean"] = _stat(mean, short, "mean")
-    row[long_ + "_sample_mean"] = _stat(mean, long_, "mean")
-    row["Acc_sample_mean"] = mean["Acc"]["mean"]
-    row["stochastic"] = run["model"]["stochastic"]
-    row["split"] = run["split"]
-    row["checkpoint_sha256"] = run["model"]["checkpoint_sha256"]
+def _row(path: Path, run: Results) -> dict:
+    best, mean = run.metrics.best_of_k, run.metrics.sample_mean
+    keys = [f"IS_{run.protocol.past}->{h}" for h in _HORIZONS]
+    for key in keys:
+        if key not in best.IS:
+            raise LeaderboardError(f"{path}: metrics.best_of_k.IS.{key} is missing (the run's "
+                                   f"horizons are {run.is_keys})")
+    row: dict = {"model": run.label or run.model.name, "inputs": inputs_label(run.model.inputs)}
+    for key in keys:
+        row[key] = best.IS[key].mean
+        row[key + "_se"] = best.IS[key].se
+    row["Acc"] = best.Acc.mean
+    row["Acc_se"] = best.Acc.se
+    row["params"] = run.model.parameters
+    row["latency_ms"] = run.latency_ms_per_window.median
+    row["windows"] = run.windows.count
+    row["scenes"] = run.windows.scenes
+    row["K"] = run.protocol.K
+    row["latency_p90_ms"] = run.latency_ms_per_window.p90
+    row["Acc_windows"] = best.Acc.n
+    row["Acc_left_out"] = best.Acc.left_out
+    for key in keys:
+        row[key + "_sample_mean"] = mean.IS[key].mean
+    row["Acc_sample_mean"] = mean.Acc.mean
+    for key in keys:
+        for c in IS_CLASSES:
+            row[f"{key}_{c}"] = best.IS_parts[c][key].mean
+    for key in keys:
+        horizon = key.split("_", 1)[1]  # "5->15"
+        for c in IS_CLASSES:
+            row[f"missing_{c}_{horizon}"] = best.missing_class_rate[c][key]
+    row["stochastic"] = run.model.stochastic
+    row["split"] = run.split
+    row["checkpoint_sha256"] = run.model.checkpoint_sha256
     row["results"] = str(path)
     return row
-
-
-def _stat(summary: dict, key: str, what: str):
-    entry = summary.get(key)  # absent when the run's future was shorter than the horizon
-    return None if entry is None else entry[what]
 
 
 def write_leaderboard(results_paths: Iterable[str | Path], out_csv: str | Path,
@@ -119,23 +140,55 @@ def write_leaderboard(results_paths: Iterable[str | Path], out_csv: str | Path,
     return out_csv, out_md
 
 
+_MD_SPECIAL = re.compile(r"([\\`*_\[\]<>|])")
+
+
+def markdown_escape(text: str) -> str:
+    """``text`` safe inside one Markdown table cell: whitespace runs (newlines included) become
+    one space, and Markdown/HTML punctuation is backslash-escaped, so a label can neither break
+    the row nor format the table."""
+    return _MD_SPECIAL.sub(r"\\\1", " ".join(str(text).split()))
+
+
 def markdown_table(rows: list[dict]) -> str:
-    """The paper's columns as a Markdown table, ``mean ± se``."""
-    keys = [k for k in rows[0] if k.startswith("IS_") and not k.endswith(("_se", "_sample_mean"))]
-    head = ["model", *keys, "Acc", "params", "latency (ms/window)", "windows", "K"]
-    align = ["---"] + ["---:"] * (len(head) - 1)  # numbers right-aligned
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
+    """The paper's columns as a Markdown table (``mean ± se``), then a diagnostics table: per
+    horizon, the per-class IS parts and the share of predicted frames missing each class."""
+    keys = [k for k in rows[0] if re.fullmatch(r"IS_\d+->\d+", k)]
+    head = ["model", "inputs", *keys, "Acc", "params", "latency (ms/window)", "windows", "K"]
+    lines = [_md_row(head), _md_align(len(head))]
     for r in rows:
-        cells = [str(r["model"]).replace("|", "\\|")]
+        cells = [markdown_escape(r["model"]), r["inputs"]]  # inputs: names from MODALITIES
         cells += [_pm(r[k], r[k + "_se"]) for k in keys]
         cells += [_pm(r["Acc"], r["Acc_se"], 3), _count(r["params"]), _num(r["latency_ms"], 3),
                   str(r["windows"]), str(r["K"])]
-        lines.append("| " + " | ".join(cells) + " |")
+        lines.append(_md_row(cells))
+    short = {k: k.split("_", 1)[1] for k in keys}  # IS_5->15 -> 5->15
+    head = ["model"] + [f"IS_{short[k]} {c}" for k in keys for c in IS_CLASSES] \
+        + [f"no {c} ({short[k]})" for k in keys for c in IS_CLASSES]
+    lines += ["", "Diagnostics (best-of-K): per-class parts of IS, and the share of predicted "
+                  "frames with no cell of a class.", "", _md_row(head), _md_align(len(head))]
+    for r in rows:
+        cells = [markdown_escape(r["model"])]
+        cells += [_num(r[f"{k}_{c}"]) for k in keys for c in IS_CLASSES]
+        cells += [_percent(r[f"missing_{c}_{short[k]}"]) for k in keys for c in IS_CLASSES]
+        lines.append(_md_row(cells))
     return "\n".join(lines) + "\n"
+
+
+def _md_row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _md_align(n: int) -> str:
+    return "|" + "|".join(["---"] + ["---:"] * (n - 1)) + "|"  # numbers right-aligned
 
 
 def _num(v, digits: int = 2) -> str:
     return "–" if v is None else f"{v:.{digits}f}"
+
+
+def _percent(v) -> str:
+    return "–" if v is None else f"{100 * v:.1f} %"
 
 
 def _pm(mean, se, digits: int = 2) -> str:

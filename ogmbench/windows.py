@@ -1,7 +1,8 @@
 """Windows of P past + F future frames over a store, as a torch ``Dataset``.
 
 A window lies inside one scene and inside one gap-free run of frames: every step between two of
-its consecutive frames is 100 ms within ``WindowConfig.gap_tolerance_us`` (10 Hz, DESIGN.md §2).
+its consecutive frames is 100 ms within ``WindowConfig.gap_tolerance_us`` (10 Hz, see
+``docs/evaluation.md``).
 Windows are ordered by scene name, then by start frame, so index ``i`` means the same window on
 every run and machine.
 
@@ -10,13 +11,19 @@ with a leading batch axis, see ``WindowDataset.__getitem__``)::
 
     {"past":   {"ogm": <np.float32: P, H, W>, "timestamp_us": <np.int64: P>,
                 "camera": <np.uint8: P, n_cam, 3, H, W>   (only when asked),
-                "map":    <np.uint8: P, n_layers, H, W>   (only when asked)},
+                "map":    <np.uint8: P, n_layers, H, W>   (only when asked),
+                "ego_pose": <np.float32: P, 3>          (only when asked)},
      "future": {"ogm": <np.float32: F, H, W>, "timestamp_us": <np.int64: F>},
      "scene": str, "start": int, "index": int}
 
 ``past`` is read from frames ``start .. start+P-1`` only and is the only thing a model may see;
-camera and map are read for past frames only (the published LOPR loader leaked future map and
-camera frames; here no code path reads them). ``future`` is the ground truth.
+camera, map and ego pose are read for past frames only (the published LOPR loader leaked future
+map and camera frames; here no code path reads them). ``future`` is the ground truth.
+
+``ego_pose`` is (x, y, yaw) of each past ego pose expressed in the frame of the *last* past ego
+pose (x forward, y left, metres; yaw radians, counter-clockwise), so row P-1 is (0, 0, 0) and a
+forward-driving ego has negative x in the earlier rows. It is the planar part of
+``inv(global_from_ego[last]) @ global_from_ego[i]`` of the store's ``ego_pose``.
 
 Reading: arrays are read in whole Zarr chunks (16 frames along T) into a bounded LRU cache of
 decoded uint8 blocks, so overlapping windows decode each chunk once. Zarr handles are opened once
@@ -49,6 +56,7 @@ class WindowConfig:
     :param stride: Frames between the starts of consecutive windows of a scene.
     :param camera: Read the camera of past frames.
     :param map: Read the map rasters of past frames.
+    :param ego_pose: Read the ego poses of past frames (relative to the last past pose).
     :param gap_tolerance_us: A step between consecutive frames that differs from 100 ms by more
         than this is a gap; no window spans a gap.
     """
@@ -58,6 +66,7 @@ class WindowConfig:
     stride: int = 1
     camera: bool = False
     map: bool = False
+    ego_pose: bool = False
     gap_tolerance_us: int = 25_000
 
     def __post_init__(self) -> None:
@@ -257,7 +266,7 @@ class WindowDataset(Dataset):
     def read_batch(self, indices) -> dict:
         """Windows ``indices`` stacked: past ``ogm`` <np.float32: B, P, H, W>, future ``ogm``
         <np.float32: B, F, H, W>, timestamps <np.int64: B, P> / <B, F>, camera/map <B, P, ...>
-        when asked, ``scene`` list of B names, ``start`` and ``index`` <np.int64: B>."""
+        and ego_pose <np.float32: B, P, 3> when asked, ``scene`` list of B names, ``start`` and ``index`` <np.int64: B>."""
         indices = [int(i) for i in indices]
         for i in indices:
             if not 0 <= i < len(self):
@@ -270,6 +279,7 @@ class WindowDataset(Dataset):
         past_ts = np.empty((b, p), np.int64)
         future_ts = np.empty((b, f), np.int64)
         extra = {key: None for key in ("camera", "map") if getattr(self.config, key)}
+        past_pose = np.empty((b, p, 3), np.float32) if self.config.ego_pose else None
         scenes, starts = [], np.empty(b, np.int64)
         for j, i in enumerate(indices):
             scene, start = self.window(i)
@@ -288,6 +298,10 @@ class WindowDataset(Dataset):
                 if extra[key] is None:
                     extra[key] = np.empty((b, *frames.shape), frames.dtype)
                 extra[key][j] = frames
+            if self.config.ego_pose:
+                past_pose[j] = poses_in_last_frame(self._frames(scene, "ego_pose", start, first))
+        if self.config.ego_pose:
+            extra["ego_pose"] = past_pose
         past = {"ogm": past_ogm, "timestamp_us": past_ts, **extra}
         return {"past": past, "future": {"ogm": future_ogm, "timestamp_us": future_ts},
                 "scene": scenes, "start": starts, "index": np.asarray(indices, np.int64)}
@@ -298,6 +312,25 @@ class WindowDataset(Dataset):
         state["_arrays"] = {}
         state["_cache"] = _ChunkCache(self._cache.max_bytes)
         return state
+
+
+def poses_in_last_frame(global_from_ego: np.ndarray) -> np.ndarray:
+    """Planar poses of a sequence in the frame of its last pose.
+
+    :param global_from_ego: <np.float64: P, 4, 4>.
+    :return: <np.float32: P, 3> (x, y, yaw) of ``inv(global_from_ego[-1]) @ global_from_ego[i]``;
+        the last row is exactly (0, 0, 0). Roll and pitch are dropped, as in the grids.
+    """
+    m = np.asarray(global_from_ego, dtype=np.float64)
+    r_last, t_last = m[-1, :3, :3], m[-1, :3, 3]
+    rel_r = np.einsum("ji,pjk->pik", r_last, m[:, :3, :3])  # R_last^T R_i
+    rel_t = np.einsum("ji,pj->pi", r_last, m[:, :3, 3] - t_last)  # R_last^T (t_i - t_last)
+    out = np.empty((len(m), 3), np.float32)
+    out[:, 0] = rel_t[:, 0]
+    out[:, 1] = rel_t[:, 1]
+    out[:, 2] = np.arctan2(rel_r[:, 1, 0], rel_r[:, 0, 0])
+    out[-1] = 0.0
+    return out
 
 
 def _unbatch(arrays: dict) -> dict:

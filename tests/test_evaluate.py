@@ -1,10 +1,10 @@
-"""The evaluator: best-of-K, leakage, end to end through the CLI, speed, and bad input."""
+"""The evaluator: best-of-K, leakage, bootstrap errors, missing classes, end to end through the
+CLI, and bad input. (Its speed is measured by ``ogmbench bench evaluation``, not here.)"""
 from __future__ import annotations
 
 import csv
 import json
 import re
-import time
 
 import numpy as np
 import pytest
@@ -15,17 +15,19 @@ from conftest import SceneSpec
 from baselines.last_frame import LastFrame
 from ogmbench import metrics
 from ogmbench.evaluate import (EvalConfig, ResultsFormatError, evaluate, evaluate_model,
-                               read_results)
+                               load_results, missing_classes, read_results, scene_bootstrap_se)
 from ogmbench.forecaster import ForecasterError, save_checkpoint
 from ogmbench.grid import GridSpec
 from ogmbench.store import uint8_to_probability
 from ogmbench.windows import WindowDataset
 
 LEADERBOARD_COLUMNS = [
-    "model", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se", "params",
-    "latency_ms", "windows", "K", "latency_p90_ms", "Acc_windows", "Acc_left_out",
-    "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean", "stochastic", "split",
-    "checkpoint_sha256", "results"]
+    "model", "inputs", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se",
+    "params", "latency_ms", "windows", "scenes", "K", "latency_p90_ms", "Acc_windows",
+    "Acc_left_out", "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean",
+    *[f"IS_5->{h}_{c}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
+    *[f"missing_{c}_5->{h}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
+    "stochastic", "split", "checkpoint_sha256", "results"]
 
 
 def _cli():
@@ -50,6 +52,22 @@ def _se(v):
     v = np.asarray(v, dtype=float)
     v = v[np.isfinite(v)]
     return v.std(ddof=1) / np.sqrt(len(v))
+
+
+def _bootstrap_se_brute_force(values, scenes, resamples, seed):
+    """The scene bootstrap written out loop by loop (the protocol of docs/evaluation.md):
+    resample S scene names with replacement, pool their windows, take the mean."""
+    values = np.asarray(values, dtype=float)
+    names = sorted(set(scenes))
+    by_scene = {n: values[[i for i, s in enumerate(scenes) if s == n]] for n in names}
+    draws = np.random.default_rng(seed).integers(0, len(names), size=(resamples, len(names)))
+    means = []
+    for row in draws:
+        pooled = np.concatenate([by_scene[names[j]] for j in row])
+        pooled = pooled[np.isfinite(pooled)]
+        if len(pooled):
+            means.append(pooled.mean())
+    return np.std(means, ddof=1)
 
 
 class OracleSampler:
@@ -84,10 +102,10 @@ def test_best_of_k_picks_the_known_best_sample_and_reports_the_sample_mean(make_
     model = OracleSampler(store)
     k = 4
     res = evaluate(model, store, EvalConfig(samples=k, batch_size=5), progress=False)
-    pw = res["per_window"]
+    pw = res.per_window
     windows = list(zip(pw["scene"], pw["start"]))
     assert windows == [("a", s) for s in range(13)] + [("b", s) for s in range(6)]
-    assert res["protocol"]["K"] == k
+    assert res.protocol.K == k
     # the truth sample wins in every window, and its index differs between windows
     assert pw["best_sample"] == [s % k for _, s in windows]
     assert len(set(pw["best_sample"])) == k
@@ -103,23 +121,27 @@ def test_best_of_k_picks_the_known_best_sample_and_reports_the_sample_mean(make_
         best15.append(is_[j, :15].mean()), best30.append(is_[j].mean())
         mean15.append(is_[:, :15].mean()), mean30.append(is_.mean())
         acc_best.append(acc[j]), acc_mean.append(acc.mean())
-    best, mean = res["metrics"]["best_of_k"], res["metrics"]["sample_mean"]
+    best, mean = res.metrics.best_of_k, res.metrics.sample_mean
     np.testing.assert_allclose(pw["IS_5->30_best"], best30)
     np.testing.assert_allclose(pw["IS_5->30_sample_mean"], mean30)
-    np.testing.assert_allclose(best["IS_5->15"]["mean"], np.mean(best15))
-    np.testing.assert_allclose(best["IS_5->30"]["mean"], np.mean(best30))
-    np.testing.assert_allclose(best["IS_5->30"]["se"], _se(best30))
-    np.testing.assert_allclose(mean["IS_5->15"]["mean"], np.mean(mean15))
-    np.testing.assert_allclose(mean["IS_5->30"]["mean"], np.mean(mean30))
-    np.testing.assert_allclose(best["Acc"]["mean"], np.mean(acc_best))
-    np.testing.assert_allclose(mean["Acc"]["mean"], np.mean(acc_mean))
-    assert best["Acc"]["mean"] == pytest.approx(1.0)  # the truth sample has every occupied cell
-    assert mean["IS_5->30"]["mean"] > best["IS_5->30"]["mean"]
+    np.testing.assert_allclose(best.IS["IS_5->15"].mean, np.mean(best15))
+    np.testing.assert_allclose(best.IS["IS_5->30"].mean, np.mean(best30))
+    np.testing.assert_allclose(best.IS["IS_5->30"].se_iid, _se(best30))
+    scenes = [s for s, _ in windows]
+    np.testing.assert_allclose(best.IS["IS_5->30"].se,
+                               _bootstrap_se_brute_force(best30, scenes, 1000, 0), rtol=1e-10)
+    assert best.IS["IS_5->30"].scenes == 2
+    np.testing.assert_allclose(mean.IS["IS_5->15"].mean, np.mean(mean15))
+    np.testing.assert_allclose(mean.IS["IS_5->30"].mean, np.mean(mean30))
+    np.testing.assert_allclose(best.Acc.mean, np.mean(acc_best))
+    np.testing.assert_allclose(mean.Acc.mean, np.mean(acc_mean))
+    assert best.Acc.mean == pytest.approx(1.0)  # the truth sample has every occupied cell
+    assert mean.IS["IS_5->30"].mean > best.IS["IS_5->30"].mean
     # per-class parts add up to the total, per frame and in the horizon means
-    parts = best["IS_parts"]
-    total = sum(parts[c]["IS_5->30"]["mean"] for c in ("occupied", "occluded", "free"))
-    assert total == pytest.approx(best["IS_5->30"]["mean"])
-    assert np.mean(best["IS_per_frame"]["mean"]) == pytest.approx(best["IS_5->30"]["mean"])
+    parts = best.IS_parts
+    total = sum(parts[c]["IS_5->30"].mean for c in ("occupied", "occluded", "free"))
+    assert total == pytest.approx(best.IS["IS_5->30"].mean)
+    assert np.mean(best.IS_per_frame.mean) == pytest.approx(best.IS["IS_5->30"].mean)
 
 
 class Spy:
@@ -160,7 +182,7 @@ def test_the_model_never_sees_a_future_frame(make_store):
             raw = uint8_to_probability(np.asarray(store.scene(scene).ogm[start:start + 5]))
             assert np.array_equal(batch["ogm"][i].numpy(), raw)
             seen.append((scene, start))
-    assert seen == list(zip(res["per_window"]["scene"], res["per_window"]["start"]))
+    assert seen == list(zip(res.per_window["scene"], res.per_window["start"]))
     assert len(seen) == 16 + 7  # a: 50 - 35 + 1; b: the gap after frame 3 leaves a 41-frame run
 
 
@@ -215,7 +237,7 @@ def test_seed_makes_stochastic_runs_repeatable(make_store):
     store = make_store({"a": SceneSpec(frames=38)})
     runs = [evaluate(NoisySampler(), store, EvalConfig(samples=3, seed=s), progress=False)
             for s in (7, 7, 8)]
-    key = lambda r: r["per_window"]["sample_scores"]  # noqa: E731
+    key = lambda r: r.per_window["sample_scores"]  # noqa: E731
     assert key(runs[0]) == key(runs[1])
     assert key(runs[0]) != key(runs[2])
 
@@ -226,8 +248,9 @@ def test_results_record_what_reproduces_the_run(make_store, tmp_path):
     digest = save_checkpoint(ckpt, LastFrame(), store.grid)
     out = evaluate_model("last-frame", store.path, EvalConfig(max_windows=3, seed=5),
                          checkpoint=ckpt, out=tmp_path / "r.json", progress=False)
+    assert load_results(out).model.checkpoint_sha256 == digest  # the typed view of the file
     res = read_results(out)
-    assert res["format_version"] == 1 and res["format"] == "ogmbench-results"
+    assert res["format_version"] == 2 and res["format"] == "ogmbench-results"
     assert res["model"]["name"] == "last-frame" and res["model"]["parameters"] == 0
     assert res["model"]["checkpoint_sha256"] == digest
     assert res["store"]["path"] == str(store.path.resolve())
@@ -265,7 +288,7 @@ def test_end_to_end_last_frame_through_the_cli(make_store, tmp_path):
     assert len(rows) == 1
     row = rows[0]
     # direct computation: windows a@0..9, b@0..5, empty@0..2; prediction = last past frame
-    per15, per30, acc = [], [], []
+    per15, per30, acc, scenes = [], [], [], []
     for scene, n in (("a", 10), ("b", 6), ("empty", 3)):
         ogm = uint8_to_probability(np.asarray(store.scene(scene).ogm[:]))
         for s in range(n):
@@ -274,38 +297,26 @@ def test_end_to_end_last_frame_through_the_cli(make_store, tmp_path):
             is_ = metrics.image_similarity(pred, truth)
             per15.append(is_[:15].mean()), per30.append(is_.mean())
             acc.append(metrics.occupied_accuracy(pred[29], truth[29]))
+            scenes.append(scene)
     acc = np.asarray(acc, dtype=float)
     assert int(row["windows"]) == 19 and int(row["K"]) == 1 and int(row["params"]) == 0
     assert row["model"] == "last-frame" and row["stochastic"] == "False" and row["split"] == "test"
     assert float(row["IS_5->15"]) == pytest.approx(np.mean(per15), rel=1e-12)
-    assert float(row["IS_5->15_se"]) == pytest.approx(_se(per15), rel=1e-9)
+    boot = lambda v: _bootstrap_se_brute_force(v, scenes, 1000, 0)  # noqa: E731
+    assert float(row["IS_5->15_se"]) == pytest.approx(boot(per15), rel=1e-9)
     assert float(row["IS_5->30"]) == pytest.approx(np.mean(per30), rel=1e-12)
-    assert float(row["IS_5->30_se"]) == pytest.approx(_se(per30), rel=1e-9)
+    assert float(row["IS_5->30_se"]) == pytest.approx(boot(per30), rel=1e-9)
     assert float(row["Acc"]) == pytest.approx(np.nanmean(acc), rel=1e-12)
-    assert float(row["Acc_se"]) == pytest.approx(_se(acc), rel=1e-9)
+    assert float(row["Acc_se"]) == pytest.approx(boot(acc), rel=1e-9)  # NaN windows left out
+    assert int(row["scenes"]) == 3 and row["inputs"] == "ogm"
     # the 3 windows of the scene without occupied cells are left out of Acc, and counted
     assert np.isnan(acc).sum() == 3
     assert int(row["Acc_windows"]) == 16 and int(row["Acc_left_out"]) == 3
     assert float(row["latency_ms"]) > 0
-    md = lb.with_suffix(".md").read_text()
-    assert md.splitlines()[0].startswith("| model | IS_5->15 | IS_5->30 | Acc |")
-    assert md.count("\n") == 3 and "| last-frame |" in md
-
-
-def test_1000_windows_of_30_frames_with_last_frame_under_30_s(make_store, tmp_path):
-    """The acceptance speed figure: 1,000 windows x 30 future frames on 128x128 grids, metric
-    included, through the CLI; the run prints its own timing."""
-    store = make_store({f"s{i}": SceneSpec(frames=284) for i in range(4)}, grid=GridSpec())
-    out = tmp_path / "speed.json"
-    t0 = time.perf_counter()
-    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store", str(store.path),
-                                    "--out", str(out), "--no-progress"])
-    wall = time.perf_counter() - t0
-    assert r.exit_code == 0, r.output
-    print("\n" + r.output.strip() + f"\n(wall time around the command: {wall:.1f} s)")
-    res = read_results(out)
-    assert res["windows"]["count"] == 1000
-    assert res["timing"]["total_s"] < 30.0 and wall < 30.0
+    md = lb.with_suffix(".md").read_text().splitlines()
+    assert md[0].startswith("| model | inputs | IS_5->15 | IS_5->30 | Acc |")
+    assert md[2].startswith("| last-frame | ogm | ")
+    assert sum(line.startswith("| last-frame |") for line in md) == 2  # scores and diagnostics
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,7 +387,7 @@ def test_bad_input_results_of_an_older_format(make_store, tmp_path):
                 ["plot", str(old_path), "--out", str(tmp_path / "p.png")],
                 ["visualize", "--results", str(old_path), "--out", str(tmp_path / "v.png")]):
         _one_line_error(CliRunner().invoke(_cli(), cmd),
-                        r"old\.json: results format version 0; this ogmbench .* reads version 1")
+                        r"old\.json: results format version 0; this ogmbench .* reads version 2")
     junk = tmp_path / "junk.json"
     junk.write_text("{not json")
     _one_line_error(CliRunner().invoke(_cli(), ["leaderboard", str(junk)]), "not a JSON results file")
