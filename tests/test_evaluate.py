@@ -149,7 +149,7 @@ class Spy:
 
     name = "spy"
     stochastic = False
-    inputs = ("ogm", "camera", "map")
+    inputs = ("ogm", "camera", "map", "ego_pose")
 
     def __init__(self):
         self.batches = []
@@ -168,7 +168,7 @@ def test_the_model_never_sees_a_future_frame(make_store):
     where = _frame_index(store)
     seen = []
     for batch in spy.batches:
-        assert set(batch) <= {"ogm", "timestamp_us", "camera", "map"}
+        assert set(batch) == {"ogm", "timestamp_us", "camera", "map", "ego_pose"}
         assert batch["ogm"].shape[1] == 5
         for i, ts in enumerate(batch["timestamp_us"].tolist()):
             scene, start = where[ts[0]]
@@ -179,6 +179,14 @@ def test_the_model_never_sees_a_future_frame(make_store):
             # camera and map pixels encode their frame index: past frames only
             assert batch["camera"][i, :, 0, 0, 0, 0].tolist() == list(range(start, start + 5))
             assert batch["map"][i, :, 0, 0, 0].tolist() == list(range(start, start + 5))
+            # ego poses: the synthetic ego drives 1 m per frame along x, so past frame j sits at
+            # x = j - 4 in the last past frame; any future pose would have x > 0
+            pose = store.scene(scene).ego_pose
+            expected = np.asarray(pose[start:start + 5])[:, 0, 3] - np.asarray(pose[start + 4])[0, 3]
+            np.testing.assert_array_equal(batch["ego_pose"][i, :, 0].numpy(), expected)
+            assert expected.tolist() == [-4, -3, -2, -1, 0]
+            assert float(batch["ego_pose"][i, :, 0].max()) == 0.0
+            np.testing.assert_array_equal(batch["ego_pose"][i, :, 1:].numpy(), 0.0)
             raw = uint8_to_probability(np.asarray(store.scene(scene).ogm[start:start + 5]))
             assert np.array_equal(batch["ogm"][i].numpy(), raw)
             seen.append((scene, start))
@@ -391,3 +399,120 @@ def test_bad_input_results_of_an_older_format(make_store, tmp_path):
     junk = tmp_path / "junk.json"
     junk.write_text("{not json")
     _one_line_error(CliRunner().invoke(_cli(), ["leaderboard", str(junk)]), "not a JSON results file")
+
+
+# --------------------------------------------------------------------------------------------
+# Standard errors, missing classes, results checks
+# --------------------------------------------------------------------------------------------
+
+def test_scene_bootstrap_equals_a_loop_over_resamples_and_the_exact_bootstrap():
+    rng = np.random.default_rng(1)
+    scenes = ["c"] * 7 + ["a"] * 3 + ["b"] * 12 + ["d"] * 5
+    values = rng.normal(size=len(scenes)) + np.array([{"a": 0, "b": 2, "c": -1, "d": 5}[s]
+                                                      for s in scenes])
+    values[[2, 15]] = np.nan  # left out, as Acc's windows without occupied truth
+    got = scene_bootstrap_se(values, scenes, resamples=500, seed=9)
+    assert got == pytest.approx(_bootstrap_se_brute_force(values, scenes, 500, 9), rel=1e-12)
+    assert got == scene_bootstrap_se(values, scenes, resamples=500, seed=9)  # deterministic
+    assert got != scene_bootstrap_se(values, scenes, resamples=500, seed=10)
+    # columns are bootstrapped independently with the same draws
+    both = scene_bootstrap_se(np.stack([values, 2 * values], axis=1), scenes, 500, 9)
+    np.testing.assert_allclose(both, [got, 2 * got], rtol=1e-12)
+    # the Monte-Carlo SE approaches the exact bootstrap SE: all 4^4 equally likely resamples
+    import itertools
+    names = sorted(set(scenes))
+    by = {n: values[[i for i, s in enumerate(scenes) if s == n]] for n in names}
+    means = []
+    for pick in itertools.product(names, repeat=len(names)):
+        pooled = np.concatenate([by[n] for n in pick])
+        means.append(np.nanmean(pooled))
+    exact = np.std(means)  # the bootstrap distribution itself (ddof 0)
+    assert scene_bootstrap_se(values, scenes, resamples=20000, seed=0) == pytest.approx(exact, rel=0.03)
+    assert scene_bootstrap_se(values, ["one"] * len(values)) is None  # one scene: undefined
+
+
+def test_bootstrap_se_is_larger_than_the_iid_one_for_correlated_windows(make_store):
+    """Overlapping windows of one scene have near-equal scores: the per-window SE understates
+    the spread between scenes, the scene bootstrap does not."""
+    store = make_store({f"s{i}": SceneSpec(frames=60) for i in range(4)})
+    res = evaluate(LastFrame(), store, EvalConfig(), progress=False)
+    stat = res.metrics.best_of_k.IS["IS_5->30"]
+    assert stat.scenes == 4 and stat.n == 4 * 26
+    assert stat.se > stat.se_iid
+    per = np.asarray(res.per_window["IS_5->30_best"])
+    assert stat.se == pytest.approx(
+        _bootstrap_se_brute_force(per, res.per_window["scene"], 1000, 0), rel=1e-10)
+
+
+def test_missing_class_rates_count_predicted_frames_without_a_class(make_store):
+    """A fake whose frame t holds only free cells for odd t, and all three classes for even t:
+    occupied and occluded are missing from exactly half of frames 1..30, free from none."""
+
+    class HalfEmpty:
+        name = "half-empty"
+        stochastic = False
+        inputs = ("ogm",)
+
+        def predict(self, batch, horizon, num_samples):
+            b, _, h, w = batch["ogm"].shape
+            out = torch.zeros(b, 1, horizon, h, w)
+            out[:, :, 1::2, 0, 0] = 0.9   # frames 2, 4, ...: one occupied cell
+            out[:, :, 1::2, 0, 1] = 0.5   # ... and one occluded cell
+            return out
+
+    store = make_store({"a": SceneSpec(frames=40)})
+    res = evaluate(HalfEmpty(), store, EvalConfig(), progress=False)
+    rate = res.metrics.best_of_k.missing_class_rate
+    assert rate["occupied"]["IS_5->30"] == rate["occluded"]["IS_5->30"] == 0.5
+    assert rate["occupied"]["IS_5->15"] == pytest.approx(8 / 15)  # frames 1, 3, ..., 15
+    assert rate["free"]["IS_5->30"] == 0.0
+    per_frame = res.metrics.best_of_k.missing_class_per_frame["occupied"]
+    assert per_frame == [1.0, 0.0] * 15
+    # direct check of the kernel on a 2-sample stack against a per-cell loop
+    pred = np.random.default_rng(0).choice(np.float32([0.1, 0.5, 0.9]), size=(2, 2, 3, 4, 4))
+    pred[0, 1, 2] = 0.1
+    got = missing_classes(pred, EvalConfig())
+    for idx in np.ndindex(2, 2, 3):
+        cells = pred[idx].ravel()
+        want = [not any(c >= 0.85 for c in cells), not any(0.2 <= c < 0.85 for c in cells),
+                not any(c < 0.2 for c in cells)]
+        assert got[idx].tolist() == want
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda r: r["metrics"]["best_of_k"]["IS"]["IS_5->30"].pop("mean"),
+     r"bad\.json: metrics\.best_of_k\.IS\.IS_5->30\.mean is missing"),
+    (lambda r: r["metrics"]["best_of_k"]["IS"]["IS_5->30"].update(mean="abc"),
+     r"bad\.json: metrics\.best_of_k\.IS\.IS_5->30\.mean is not a number \('abc'\)"),
+    (lambda r: r["metrics"]["best_of_k"]["Acc"].update(se=[1]),
+     r"bad\.json: metrics\.best_of_k\.Acc\.se is not a number"),
+    (lambda r: r["latency_ms_per_window"].pop("median"),
+     r"bad\.json: latency_ms_per_window\.median is missing"),
+    (lambda r: r["model"].update(inputs="ogm"), r"bad\.json: model\.inputs is not a list"),
+])
+def test_results_with_a_missing_or_non_numeric_field_are_refused(make_store, tmp_path, edit,
+                                                                  message):
+    store = make_store({"a": SceneSpec(frames=36)})
+    good = tmp_path / "good.json"
+    res = evaluate(LastFrame(), store, EvalConfig(), out=good, progress=False)
+    assert load_results(good) == res  # the round trip keeps every field
+    data = json.loads(good.read_text())
+    edit(data)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(ResultsFormatError, match=message):
+        load_results(bad)
+    for cmd in (["leaderboard", str(bad), "--out", str(tmp_path / "lb.csv")],
+                ["plot", str(bad), "--out", str(tmp_path / "p.png")]):
+        _one_line_error(CliRunner().invoke(_cli(), cmd), message)
+    assert not (tmp_path / "lb.csv").exists()
+
+
+def test_out_naming_a_folder_fails_before_the_run(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=36)})
+    folder = tmp_path / "adir"
+    folder.mkdir()
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store",
+                                    str(store.path), "--out", str(folder)])
+    _one_line_error(r, r"adir: is a folder")
+    assert list(tmp_path.glob("adir*")) == [folder] and not any(folder.iterdir())

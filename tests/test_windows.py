@@ -1,7 +1,5 @@
-"""Window dataset: gaps, splits, order, contents, past-only modalities, throughput."""
+"""Window dataset: gaps, splits, order, contents, past-only modalities and ego poses."""
 from __future__ import annotations
-
-import time
 
 import numpy as np
 import pytest
@@ -149,31 +147,59 @@ def test_dataloader_workers_give_the_same_batches(make_store):
         assert torch.equal(a["future"]["ogm"], b["future"]["ogm"])
 
 
-def test_throughput_on_full_size_grids(make_store):
-    """Training windows (5+15) of 128x128 grids through a DataLoader, batch 16, one process,
-    each pass on a fresh dataset (cold cache).
+def test_shuffled_and_cache_starved_reads_give_the_same_windows(make_store):
+    """Full-size grids through a DataLoader, sequential, shuffled, and shuffled with a 4-chunk
+    cache (almost every read misses): the same windows with the same contents. (Throughput is
+    measured by ``ogmbench bench evaluation``, not asserted here.)"""
+    store = make_store({f"s{i}": SceneSpec(frames=60) for i in range(2)}, grid=GridSpec())
 
-    Prints windows/s (quoted in docs/evaluation.md). The bound is loose, far below a training
-    step on 2 cores, so the test checks the reader is not pathologically slow."""
-    store = make_store({f"s{i}": SceneSpec(frames=200) for i in range(3)}, grid=GridSpec())
-
-    def rate(shuffle: bool, cache_bytes: int = 1 << 30) -> tuple[int, float]:
+    def read(shuffle: bool, cache_bytes: int = 1 << 30) -> dict:
         ds = WindowDataset(store, "test", WindowConfig.for_training(), cache_bytes=cache_bytes)
         order = (RandomSampler(ds, generator=torch.Generator().manual_seed(0)) if shuffle
                  else SequentialSampler(ds))
         loader = DataLoader(ds, batch_size=None, sampler=BatchSampler(order, 16, False))
-        t0 = time.perf_counter()
-        n = sum(batch["past"]["ogm"].shape[0] for batch in loader)
-        return n, n / (time.perf_counter() - t0)
+        out = {}
+        for batch in loader:
+            for j, i in enumerate(batch["index"].tolist()):
+                out[i] = (batch["past"]["ogm"][j].numpy(), batch["future"]["ogm"][j].numpy())
+        return out
 
-    n, seq = rate(False)
-    n2, rnd = rate(True)
-    n3, starved = rate(True, cache_bytes=4 * 16 * 128 * 128)  # 4 chunks: almost every read misses
-    print(f"\nwindow throughput (5+15, 128x128, batch 16, 0 workers, cold cache): sequential "
-          f"{seq:.0f} windows/s, shuffled {rnd:.0f} windows/s, shuffled with a 4-chunk cache "
-          f"{starved:.0f} windows/s, over {n} windows")
-    assert n == n2 == n3 == 3 * (200 - 20 + 1)
-    assert min(seq, rnd, starved) > 100
+    seq, rnd, starved = read(False), read(True), read(True, cache_bytes=4 * 16 * 128 * 128)
+    assert sorted(seq) == sorted(rnd) == sorted(starved) == list(range(2 * (60 - 20 + 1)))
+    for i in seq:
+        for a, b, c in zip(seq[i], rnd[i], starved[i]):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(a, c)
+
+
+def test_ego_pose_is_past_only_and_in_the_last_past_frame(make_store):
+    """``ego_pose`` rows are the past poses seen from the last past pose: checked against the
+    4x4 inverse of the store's poses, frame by frame; read only when asked."""
+    from ogmbench.grid import invert_transform, yaw_of
+
+    store = make_store({"a": SceneSpec(frames=50)})
+    rng = np.random.default_rng(3)
+    poses = np.tile(np.eye(4), (50, 1, 1))
+    yaw = np.cumsum(rng.uniform(-0.1, 0.1, 50))
+    poses[:, 0, 0], poses[:, 0, 1] = np.cos(yaw), -np.sin(yaw)
+    poses[:, 1, 0], poses[:, 1, 1] = np.sin(yaw), np.cos(yaw)
+    poses[:, :3, 3] = np.cumsum(rng.normal(0, 1, (50, 3)), axis=0)
+    store.root["scenes"]["a"]["ego_pose"][:] = poses
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=30, ego_pose=True, stride=3))
+    for i in range(len(ds)):
+        item = ds[i]
+        s = item["start"]
+        got = item["past"]["ego_pose"]
+        assert got.shape == (5, 3) and got.dtype == np.float32
+        assert "ego_pose" not in item["future"]
+        last = invert_transform(poses[s + 4])
+        for j in range(5):
+            rel = last @ poses[s + j]
+            np.testing.assert_allclose(got[j], [rel[0, 3], rel[1, 3], yaw_of(rel)], atol=1e-5)
+        assert np.all(got[-1] == 0.0)
+    assert "ego_pose" not in WindowDataset(store, "test", WindowConfig())[0]["past"]
+    batch = ds[[0, 1]]
+    assert batch["past"]["ego_pose"].shape == (2, 5, 3)
 
 
 def test_uint8_round_trip_of_window_values(make_store):
