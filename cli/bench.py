@@ -38,6 +38,30 @@ def kernels(pairs: int, reference_pairs: int, cold: bool, as_json: bool) -> None
         click.echo(format_report("ogmbench bench kernels (measured in this run)", results))
 
 
+@bench.command("evaluation")
+@click.option("--windows/--no-windows", default=True, show_default=True,
+              help="Window-reading throughput (5+15 windows, batch 16).")
+@click.option("--evaluate/--no-evaluate", "evaluate_1000", default=True, show_default=True,
+              help="A whole last-frame evaluation of 1,000 windows x 30 frames.")
+@click.option("--cv-warp/--no-cv-warp", "cv_warp", default=True, show_default=True,
+              help="cv-warp predict latency per 30-frame window on one thread.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
+def evaluation(windows: bool, evaluate_1000: bool, cv_warp: bool, as_json: bool) -> None:
+    """Window reading, a 1,000-window evaluation and cv-warp latency on 128x128 grids."""
+    import os
+
+    from ogmbench.bench import format_report, machine_summary
+    from ogmbench.bench.evaluation import bench_evaluation
+
+    results = {"machine": machine_summary(),
+               "load_average_1_5_15": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+               **bench_evaluation(windows, evaluate_1000, cv_warp)}
+    if as_json:
+        click.echo(json.dumps(results, indent=2, default=float))
+    else:
+        click.echo(format_report("ogmbench bench evaluation (measured in this run)", results))
+
+
 @bench.command("ground")
 @click.option("--dataroot", type=click.Path(file_okay=False), default=None,
               help="nuScenes dataroot with lidarseg (default: simulate 2 scenes of 4 s now).")

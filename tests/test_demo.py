@@ -50,12 +50,15 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     assert r.exit_code == 0, r.output
     with open(out / "leaderboard.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [row["model"] for row in rows] == ["last-frame"]
-    assert int(rows[0]["windows"]) == 6
-    assert (out / "leaderboard.md").read_text().count("| last-frame |") == 1
+    assert [row["model"] for row in rows] == ["last-frame", "cv-warp"]
+    assert [row["inputs"] for row in rows] == ["ogm", "ogm+ego_pose"]
+    assert int(rows[0]["windows"]) == int(rows[1]["windows"]) == 6
+    board = (out / "leaderboard.md").read_text()
+    assert board.count("| last-frame | ogm |") == 1 and board.count("| cv-warp | ogm+ego_pose |") == 1
     figures = sorted(p.name for p in (out / "figures").iterdir())
     assert "is_vs_horizon.png" in figures and any(f.endswith(".gif") for f in figures)
     assert (out / "results" / "last-frame.json").is_file()
+    assert (out / "results" / "cv-warp.json").is_file() and "cv-warp_predictions.png" in figures
     for path in (out / "figures").iterdir():
         assert path.stat().st_size > 1000
     assert "leaderboard:" in r.output and "done in" in r.output

@@ -113,3 +113,21 @@ def test_stochastic_strip_shows_truth_best_and_random(tmp_path):
         assert im.size == (3 * 32 + 2 * 4, 2 * (16 + 32 + 4))
     png = draw_prediction_strip([p], tmp_path / "s.png", frames=(1, 30))
     assert Image.open(png).format == "PNG"
+
+
+def test_cv_warp_runs_are_marked_by_their_inputs_and_redrawn_from_ego_poses(make_store, tmp_path):
+    from baselines.cv_warp import CvWarp
+    from ogmbench.evaluate import load_results
+    from ogmbench.figures import run_label
+
+    store = make_store({"a": SceneSpec(frames=45)})
+    path = tmp_path / "cv.json"
+    res = evaluate(CvWarp(store.grid), store, EvalConfig(), out=path, progress=False)
+    assert run_label(load_results(path)) == "cv-warp [+ego_pose]"
+    # the strip re-runs the model on the run's windows, ego poses included: same scores
+    redrawn = predict_windows(path, [0, 3])
+    assert [p["model"] for p in redrawn] == ["cv-warp [+ego_pose]"] * 2
+    from ogmbench import metrics
+    for p, w in zip(redrawn, (0, 3)):
+        is_ = metrics.image_similarity(p["samples"][0], p["truth"])
+        assert is_.mean() == pytest.approx(res.per_window["IS_5->30_best"][w], rel=1e-9)

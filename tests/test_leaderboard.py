@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import re
 
 import pytest
 import torch
@@ -60,12 +61,20 @@ def test_rows_carry_the_results_numbers(runs):
     for row, key in zip(rows, ("last-frame", "all-unknown", "jitter")):
         res = json.loads(runs[key].read_text())
         best, mean = res["metrics"]["best_of_k"], res["metrics"]["sample_mean"]
-        assert row["IS_5->15"] == best["IS_5->15"]["mean"]
-        assert row["IS_5->30_se"] == best["IS_5->30"]["se"]
+        assert row["IS_5->15"] == best["IS"]["IS_5->15"]["mean"]
+        assert row["IS_5->30_se"] == best["IS"]["IS_5->30"]["se"]
         assert row["Acc"] == best["Acc"]["mean"]
-        assert row["IS_5->30_sample_mean"] == mean["IS_5->30"]["mean"]
+        assert row["IS_5->30_sample_mean"] == mean["IS"]["IS_5->30"]["mean"]
         assert row["latency_ms"] == res["latency_ms_per_window"]["median"]
-        assert row["windows"] == 11 + 6
+        assert row["windows"] == 11 + 6 and row["scenes"] == 2 and row["inputs"] == "ogm"
+        for c in ("occupied", "occluded", "free"):
+            assert row[f"IS_5->30_{c}"] == best["IS_parts"][c]["IS_5->30"]["mean"]
+            assert row[f"missing_{c}_5->15"] == best["missing_class_rate"][c]["IS_5->15"]
+        assert sum(row[f"IS_5->15_{c}"] for c in ("occupied", "occluded", "free")) == \
+            pytest.approx(row["IS_5->15"])
+    # all-unknown predicts 0.5 everywhere: every frame lacks the occupied and free classes
+    assert rows[1]["missing_occupied_5->30"] == rows[1]["missing_free_5->15"] == 1.0
+    assert rows[1]["missing_occluded_5->30"] == 0.0
     assert [r["K"] for r in rows] == [1, 1, 3]
     assert [r["params"] for r in rows] == [0, 1234, None]
     # best-of-3 is never worse than the mean over the 3 samples
@@ -76,9 +85,11 @@ def test_sorting_and_markdown(runs):
     rows = leaderboard_rows([runs["all-unknown"], runs["last-frame"]], sort_by="IS_5->30")
     assert rows[0]["IS_5->30"] <= rows[1]["IS_5->30"]
     md = markdown_table(rows).splitlines()
-    assert md[0] == ("| model | IS_5->15 | IS_5->30 | Acc | params | latency (ms/window) | "
-                     "windows | K |")
-    assert len(md) == 4 and " ± " in md[2]
+    assert md[0] == ("| model | inputs | IS_5->15 | IS_5->30 | Acc | params | "
+                     "latency (ms/window) | windows | K |")
+    assert len(md) == 4 + 3 + 4 and " ± " in md[2]  # scores, caption, diagnostics
+    diag = [line for line in md[7:] if line.startswith("| all-unknown | ")]
+    assert len(diag) == 1 and diag[0].endswith("| 100.0 % | 0.0 % | 100.0 % |")
     assert "1.2k" in "\n".join(md)  # all-unknown's 1234 parameters
     with pytest.raises(LeaderboardError, match="cannot sort by 'speed'"):
         leaderboard_rows([runs["last-frame"]], sort_by="speed")
@@ -99,7 +110,7 @@ def test_write_leaderboard_files(runs, tmp_path):
         rows = list(csv.DictReader(f))
     assert [r["model"] for r in rows] == ["last-frame", "jitter"]
     assert rows[1]["params"] == ""  # unknown parameter count: empty cell, not a made-up number
-    assert md_path.read_text().count("\n") == 4
+    assert md_path.read_text().count("\n") == 4 + 3 + 4  # scores, caption, diagnostics
 
 
 def test_leaderboard_cli(runs, tmp_path):
@@ -125,3 +136,27 @@ def test_unknown_files_are_refused(tmp_path):
         leaderboard_rows([tmp_path / "missing.json"])
     with pytest.raises(LeaderboardError, match="no results"):
         leaderboard_rows([])
+
+
+def test_labels_are_escaped_and_the_inputs_column_marks_ego_motion(make_store, tmp_path):
+    class EgoAware(LastFrame):
+        name = "ego-aware"
+        inputs = ("ogm", "ego_pose")
+
+    store = make_store({"a": SceneSpec(frames=40)})
+    paths = [tmp_path / "a.json", tmp_path / "b.json"]
+    evaluate(LastFrame(), store, EvalConfig(label="two\nlines | *bold* <b>"), out=paths[0],
+             progress=False)
+    evaluate(EgoAware(), store, EvalConfig(), out=paths[1], progress=False)
+    _, md_path = write_leaderboard(paths, tmp_path / "lb.csv")
+    lines = md_path.read_text().splitlines()
+    assert lines[2].startswith("| two lines \\| \\*bold\\* \\<b\\> | ogm | ")
+    assert lines[3].startswith("| ego-aware | ogm+ego_pose | ")
+    # every table row has as many cells as its header: no label broke a row
+    for table in (lines[0:4], lines[7:11]):
+        widths = {len(re.split(r"(?<!\\)\|", line)) for line in table}
+        assert len(widths) == 1, table
+    with open(tmp_path / "lb.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["model"] == "two\nlines | *bold* <b>"  # the CSV keeps the label as given
+    assert rows[1]["inputs"] == "ogm+ego_pose"
