@@ -18,7 +18,9 @@ time ``tau`` after the last past frame (``g(tau)``: the elapsed "effective" time
 - ``"ca"``: constant acceleration ``a`` along the arc (fitted over the past), stopping at zero
   speed (``g = tau + a tau^2 / (2 v)``, held once the speed reaches 0).
 
-The default was chosen on the val split by measurement (see ``docs/results.md``, "cv-warp").
+The default (``damped``, ``history=1``, ``damping_s=1.0``) was chosen on the val split by
+measurement: the lowest IS_5->30 among the candidates whose IS_5->15 is below last-frame's (see
+``docs/results.md``, "cv-warp", for every candidate's figures).
 """
 from __future__ import annotations
 
@@ -48,8 +50,8 @@ class CvWarp(torch.nn.Module):
     stochastic = False
     inputs = ("ogm", "ego_pose")
 
-    def __init__(self, grid: GridSpec | None = None, motion: str = "ctrv", history: int = 4,
-                 damping_s: float = 2.0, frame_period_s: float = 0.1):
+    def __init__(self, grid: GridSpec | None = None, motion: str = "damped", history: int = 1,
+                 damping_s: float = 1.0, frame_period_s: float = 0.1):
         super().__init__()
         if motion not in MOTION_MODELS:
             raise ForecasterError(f"cv-warp motion must be one of {MOTION_MODELS}, got {motion!r}")
@@ -123,7 +125,7 @@ def _arc_speed(start: np.ndarray, end: np.ndarray, dt: float) -> tuple[float, fl
 
 
 def future_poses(poses: np.ndarray, timestamp_us: np.ndarray, tau: np.ndarray, motion: str,
-                 history: int = 4, damping_s: float = 2.0) -> np.ndarray:
+                 history: int = 1, damping_s: float = 1.0) -> np.ndarray:
     """Extrapolated ego poses at times ``tau`` after the last past frame, in the last past frame.
 
     :param poses: <np.float64: P, 3>; timestamp_us <np.int64: P>; tau <np.float64: F> seconds.

@@ -245,3 +245,25 @@ def test_cv_warp_is_registered_and_evaluates_with_ego_pose(tmp_path):
     assert res.windows.count == 6
     with pytest.raises(ForecasterError, match="motion must be one of"):
         create_forecaster("cv-warp", motion="warp-drive")
+
+
+def test_model_options_reach_the_constructor_through_the_cli(tmp_path):
+    from click.testing import CliRunner
+
+    from cli.main import main
+    from ogmbench.evaluate import load_results
+
+    grid = GridSpec(32, 32, 0.5)
+    store = _store(tmp_path / "s.zarr", [(0.3 * i, 0.0, 0.0) for i in range(40)],
+                   np.array([[8.0, 0.0]]), grid)
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(main, ["evaluate", "--model", "cv-warp", "--store", str(store.path),
+                                  "--model-option", "motion=damped", "--model-option",
+                                  "damping_s=1.5", "--out", str(out), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert load_results(out).model.config == {"motion": "damped", "damping_s": 1.5}
+    for option, message in (("motion=warp", "motion must be one of"), ("nokey", "not KEY=VALUE")):
+        r = CliRunner().invoke(main, ["evaluate", "--model", "cv-warp", "--store", str(store.path),
+                                      "--model-option", option, "--out", str(tmp_path / "x.json")])
+        assert r.exit_code != 0 and message in r.output and "Traceback" not in r.output
+        assert not (tmp_path / "x.json").exists()
