@@ -167,8 +167,8 @@ def warp_into_frames(ogm: np.ndarray, last_from_future: np.ndarray, grid: GridSp
     is the source grid bilinearly interpolated at ``last_from_future[t] @ q``, with 0.5 for any
     interpolation neighbour outside the source. Same geometry as
     ``ogmbench.fusion.warp_bilinear`` (checked against it in the tests); OpenCV's warpAffine
-    does the sampling because it is ~2x faster for this one-channel case (its bilinear weights
-    are quantised to 1/32 cell).
+    does the sampling because it is faster for this one-channel case (3.4x in one side-by-side
+    run of ``ogmbench bench evaluation``; its sub-cell positions are quantised to 1/32 cell).
 
     :param ogm: <np.float32: H, W> probabilities.
     :param last_from_future: <np.float64: F, 3> poses (x, y, yaw) of the future frames in the

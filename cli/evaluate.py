@@ -39,10 +39,14 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
     from ogmbench.evaluate import EvalConfig, evaluate_model, load_results
 
-    if device.startswith("cuda"):
-        import torch
-        if not torch.cuda.is_available():
-            raise click.UsageError(f"--device {device}: this torch has no CUDA device")
+    import torch
+    try:
+        torch.device(device)
+    except (RuntimeError, ValueError):
+        raise click.UsageError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, ...)") \
+            from None
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise click.UsageError(f"--device {device}: this torch has no CUDA device")
     model_config = _parse_options(model_options)
     config = EvalConfig(split=split, samples=samples, batch_size=batch_size,
                         max_windows=max_windows, stride=stride, seed=seed, device=device,

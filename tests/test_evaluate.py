@@ -516,3 +516,13 @@ def test_out_naming_a_folder_fails_before_the_run(make_store, tmp_path):
                                     str(store.path), "--out", str(folder)])
     _one_line_error(r, r"adir: is a folder")
     assert list(tmp_path.glob("adir*")) == [folder] and not any(folder.iterdir())
+
+
+def test_bad_input_device_is_one_line(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=36)})
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store",
+                                    str(store.path), "--device", "banana",
+                                    "--out", str(tmp_path / "r.json")])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert "--device 'banana' is not a torch device" in r.output
+    assert not (tmp_path / "r.json").exists()
