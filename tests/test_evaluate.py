@@ -1,10 +1,10 @@
-"""The evaluator: best-of-K, leakage, end to end through the CLI, speed, and bad input."""
+"""The evaluator: best-of-K, leakage, bootstrap errors, missing classes, end to end through the
+CLI, and bad input. (Its speed is measured by ``ogmbench bench evaluation``, not here.)"""
 from __future__ import annotations
 
 import csv
 import json
 import re
-import time
 
 import numpy as np
 import pytest
@@ -15,17 +15,19 @@ from conftest import SceneSpec
 from baselines.last_frame import LastFrame
 from ogmbench import metrics
 from ogmbench.evaluate import (EvalConfig, ResultsFormatError, evaluate, evaluate_model,
-                               read_results)
+                               load_results, missing_classes, read_results, scene_bootstrap_se)
 from ogmbench.forecaster import ForecasterError, save_checkpoint
 from ogmbench.grid import GridSpec
 from ogmbench.store import uint8_to_probability
 from ogmbench.windows import WindowDataset
 
 LEADERBOARD_COLUMNS = [
-    "model", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se", "params",
-    "latency_ms", "windows", "K", "latency_p90_ms", "Acc_windows", "Acc_left_out",
-    "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean", "stochastic", "split",
-    "checkpoint_sha256", "results"]
+    "model", "inputs", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se",
+    "params", "latency_ms", "windows", "scenes", "K", "latency_p90_ms", "Acc_windows",
+    "Acc_left_out", "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean",
+    *[f"IS_5->{h}_{c}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
+    *[f"missing_{c}_5->{h}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
+    "stochastic", "split", "checkpoint_sha256", "results"]
 
 
 def _cli():
@@ -50,6 +52,22 @@ def _se(v):
     v = np.asarray(v, dtype=float)
     v = v[np.isfinite(v)]
     return v.std(ddof=1) / np.sqrt(len(v))
+
+
+def _bootstrap_se_brute_force(values, scenes, resamples, seed):
+    """The scene bootstrap written out loop by loop (the protocol of docs/evaluation.md):
+    resample S scene names with replacement, pool their windows, take the mean."""
+    values = np.asarray(values, dtype=float)
+    names = sorted(set(scenes))
+    by_scene = {n: values[[i for i, s in enumerate(scenes) if s == n]] for n in names}
+    draws = np.random.default_rng(seed).integers(0, len(names), size=(resamples, len(names)))
+    means = []
+    for row in draws:
+        pooled = np.concatenate([by_scene[names[j]] for j in row])
+        pooled = pooled[np.isfinite(pooled)]
+        if len(pooled):
+            means.append(pooled.mean())
+    return np.std(means, ddof=1)
 
 
 class OracleSampler:
@@ -84,10 +102,10 @@ def test_best_of_k_picks_the_known_best_sample_and_reports_the_sample_mean(make_
     model = OracleSampler(store)
     k = 4
     res = evaluate(model, store, EvalConfig(samples=k, batch_size=5), progress=False)
-    pw = res["per_window"]
+    pw = res.per_window
     windows = list(zip(pw["scene"], pw["start"]))
     assert windows == [("a", s) for s in range(13)] + [("b", s) for s in range(6)]
-    assert res["protocol"]["K"] == k
+    assert res.protocol.K == k
     # the truth sample wins in every window, and its index differs between windows
     assert pw["best_sample"] == [s % k for _, s in windows]
     assert len(set(pw["best_sample"])) == k
@@ -103,23 +121,27 @@ def test_best_of_k_picks_the_known_best_sample_and_reports_the_sample_mean(make_
         best15.append(is_[j, :15].mean()), best30.append(is_[j].mean())
         mean15.append(is_[:, :15].mean()), mean30.append(is_.mean())
         acc_best.append(acc[j]), acc_mean.append(acc.mean())
-    best, mean = res["metrics"]["best_of_k"], res["metrics"]["sample_mean"]
+    best, mean = res.metrics.best_of_k, res.metrics.sample_mean
     np.testing.assert_allclose(pw["IS_5->30_best"], best30)
     np.testing.assert_allclose(pw["IS_5->30_sample_mean"], mean30)
-    np.testing.assert_allclose(best["IS_5->15"]["mean"], np.mean(best15))
-    np.testing.assert_allclose(best["IS_5->30"]["mean"], np.mean(best30))
-    np.testing.assert_allclose(best["IS_5->30"]["se"], _se(best30))
-    np.testing.assert_allclose(mean["IS_5->15"]["mean"], np.mean(mean15))
-    np.testing.assert_allclose(mean["IS_5->30"]["mean"], np.mean(mean30))
-    np.testing.assert_allclose(best["Acc"]["mean"], np.mean(acc_best))
-    np.testing.assert_allclose(mean["Acc"]["mean"], np.mean(acc_mean))
-    assert best["Acc"]["mean"] == pytest.approx(1.0)  # the truth sample has every occupied cell
-    assert mean["IS_5->30"]["mean"] > best["IS_5->30"]["mean"]
+    np.testing.assert_allclose(best.IS["IS_5->15"].mean, np.mean(best15))
+    np.testing.assert_allclose(best.IS["IS_5->30"].mean, np.mean(best30))
+    np.testing.assert_allclose(best.IS["IS_5->30"].se_iid, _se(best30))
+    scenes = [s for s, _ in windows]
+    np.testing.assert_allclose(best.IS["IS_5->30"].se,
+                               _bootstrap_se_brute_force(best30, scenes, 1000, 0), rtol=1e-10)
+    assert best.IS["IS_5->30"].scenes == 2
+    np.testing.assert_allclose(mean.IS["IS_5->15"].mean, np.mean(mean15))
+    np.testing.assert_allclose(mean.IS["IS_5->30"].mean, np.mean(mean30))
+    np.testing.assert_allclose(best.Acc.mean, np.mean(acc_best))
+    np.testing.assert_allclose(mean.Acc.mean, np.mean(acc_mean))
+    assert best.Acc.mean == pytest.approx(1.0)  # the truth sample has every occupied cell
+    assert mean.IS["IS_5->30"].mean > best.IS["IS_5->30"].mean
     # per-class parts add up to the total, per frame and in the horizon means
-    parts = best["IS_parts"]
-    total = sum(parts[c]["IS_5->30"]["mean"] for c in ("occupied", "occluded", "free"))
-    assert total == pytest.approx(best["IS_5->30"]["mean"])
-    assert np.mean(best["IS_per_frame"]["mean"]) == pytest.approx(best["IS_5->30"]["mean"])
+    parts = best.IS_parts
+    total = sum(parts[c]["IS_5->30"].mean for c in ("occupied", "occluded", "free"))
+    assert total == pytest.approx(best.IS["IS_5->30"].mean)
+    assert np.mean(best.IS_per_frame.mean) == pytest.approx(best.IS["IS_5->30"].mean)
 
 
 class Spy:
@@ -127,7 +149,7 @@ class Spy:
 
     name = "spy"
     stochastic = False
-    inputs = ("ogm", "camera", "map")
+    inputs = ("ogm", "camera", "map", "ego_pose")
 
     def __init__(self):
         self.batches = []
@@ -146,7 +168,7 @@ def test_the_model_never_sees_a_future_frame(make_store):
     where = _frame_index(store)
     seen = []
     for batch in spy.batches:
-        assert set(batch) <= {"ogm", "timestamp_us", "camera", "map"}
+        assert set(batch) == {"ogm", "timestamp_us", "camera", "map", "ego_pose"}
         assert batch["ogm"].shape[1] == 5
         for i, ts in enumerate(batch["timestamp_us"].tolist()):
             scene, start = where[ts[0]]
@@ -157,10 +179,18 @@ def test_the_model_never_sees_a_future_frame(make_store):
             # camera and map pixels encode their frame index: past frames only
             assert batch["camera"][i, :, 0, 0, 0, 0].tolist() == list(range(start, start + 5))
             assert batch["map"][i, :, 0, 0, 0].tolist() == list(range(start, start + 5))
+            # ego poses: the synthetic ego drives 1 m per frame along x, so past frame j sits at
+            # x = j - 4 in the last past frame; any future pose would have x > 0
+            pose = store.scene(scene).ego_pose
+            expected = np.asarray(pose[start:start + 5])[:, 0, 3] - np.asarray(pose[start + 4])[0, 3]
+            np.testing.assert_array_equal(batch["ego_pose"][i, :, 0].numpy(), expected)
+            assert expected.tolist() == [-4, -3, -2, -1, 0]
+            assert float(batch["ego_pose"][i, :, 0].max()) == 0.0
+            np.testing.assert_array_equal(batch["ego_pose"][i, :, 1:].numpy(), 0.0)
             raw = uint8_to_probability(np.asarray(store.scene(scene).ogm[start:start + 5]))
             assert np.array_equal(batch["ogm"][i].numpy(), raw)
             seen.append((scene, start))
-    assert seen == list(zip(res["per_window"]["scene"], res["per_window"]["start"]))
+    assert seen == list(zip(res.per_window["scene"], res.per_window["start"]))
     assert len(seen) == 16 + 7  # a: 50 - 35 + 1; b: the gap after frame 3 leaves a 41-frame run
 
 
@@ -215,7 +245,7 @@ def test_seed_makes_stochastic_runs_repeatable(make_store):
     store = make_store({"a": SceneSpec(frames=38)})
     runs = [evaluate(NoisySampler(), store, EvalConfig(samples=3, seed=s), progress=False)
             for s in (7, 7, 8)]
-    key = lambda r: r["per_window"]["sample_scores"]  # noqa: E731
+    key = lambda r: r.per_window["sample_scores"]  # noqa: E731
     assert key(runs[0]) == key(runs[1])
     assert key(runs[0]) != key(runs[2])
 
@@ -226,8 +256,9 @@ def test_results_record_what_reproduces_the_run(make_store, tmp_path):
     digest = save_checkpoint(ckpt, LastFrame(), store.grid)
     out = evaluate_model("last-frame", store.path, EvalConfig(max_windows=3, seed=5),
                          checkpoint=ckpt, out=tmp_path / "r.json", progress=False)
+    assert load_results(out).model.checkpoint_sha256 == digest  # the typed view of the file
     res = read_results(out)
-    assert res["format_version"] == 1 and res["format"] == "ogmbench-results"
+    assert res["format_version"] == 2 and res["format"] == "ogmbench-results"
     assert res["model"]["name"] == "last-frame" and res["model"]["parameters"] == 0
     assert res["model"]["checkpoint_sha256"] == digest
     assert res["store"]["path"] == str(store.path.resolve())
@@ -265,7 +296,7 @@ def test_end_to_end_last_frame_through_the_cli(make_store, tmp_path):
     assert len(rows) == 1
     row = rows[0]
     # direct computation: windows a@0..9, b@0..5, empty@0..2; prediction = last past frame
-    per15, per30, acc = [], [], []
+    per15, per30, acc, scenes = [], [], [], []
     for scene, n in (("a", 10), ("b", 6), ("empty", 3)):
         ogm = uint8_to_probability(np.asarray(store.scene(scene).ogm[:]))
         for s in range(n):
@@ -274,38 +305,26 @@ def test_end_to_end_last_frame_through_the_cli(make_store, tmp_path):
             is_ = metrics.image_similarity(pred, truth)
             per15.append(is_[:15].mean()), per30.append(is_.mean())
             acc.append(metrics.occupied_accuracy(pred[29], truth[29]))
+            scenes.append(scene)
     acc = np.asarray(acc, dtype=float)
     assert int(row["windows"]) == 19 and int(row["K"]) == 1 and int(row["params"]) == 0
     assert row["model"] == "last-frame" and row["stochastic"] == "False" and row["split"] == "test"
     assert float(row["IS_5->15"]) == pytest.approx(np.mean(per15), rel=1e-12)
-    assert float(row["IS_5->15_se"]) == pytest.approx(_se(per15), rel=1e-9)
+    boot = lambda v: _bootstrap_se_brute_force(v, scenes, 1000, 0)  # noqa: E731
+    assert float(row["IS_5->15_se"]) == pytest.approx(boot(per15), rel=1e-9)
     assert float(row["IS_5->30"]) == pytest.approx(np.mean(per30), rel=1e-12)
-    assert float(row["IS_5->30_se"]) == pytest.approx(_se(per30), rel=1e-9)
+    assert float(row["IS_5->30_se"]) == pytest.approx(boot(per30), rel=1e-9)
     assert float(row["Acc"]) == pytest.approx(np.nanmean(acc), rel=1e-12)
-    assert float(row["Acc_se"]) == pytest.approx(_se(acc), rel=1e-9)
+    assert float(row["Acc_se"]) == pytest.approx(boot(acc), rel=1e-9)  # NaN windows left out
+    assert int(row["scenes"]) == 3 and row["inputs"] == "ogm"
     # the 3 windows of the scene without occupied cells are left out of Acc, and counted
     assert np.isnan(acc).sum() == 3
     assert int(row["Acc_windows"]) == 16 and int(row["Acc_left_out"]) == 3
     assert float(row["latency_ms"]) > 0
-    md = lb.with_suffix(".md").read_text()
-    assert md.splitlines()[0].startswith("| model | IS_5->15 | IS_5->30 | Acc |")
-    assert md.count("\n") == 3 and "| last-frame |" in md
-
-
-def test_1000_windows_of_30_frames_with_last_frame_under_30_s(make_store, tmp_path):
-    """The acceptance speed figure: 1,000 windows x 30 future frames on 128x128 grids, metric
-    included, through the CLI; the run prints its own timing."""
-    store = make_store({f"s{i}": SceneSpec(frames=284) for i in range(4)}, grid=GridSpec())
-    out = tmp_path / "speed.json"
-    t0 = time.perf_counter()
-    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store", str(store.path),
-                                    "--out", str(out), "--no-progress"])
-    wall = time.perf_counter() - t0
-    assert r.exit_code == 0, r.output
-    print("\n" + r.output.strip() + f"\n(wall time around the command: {wall:.1f} s)")
-    res = read_results(out)
-    assert res["windows"]["count"] == 1000
-    assert res["timing"]["total_s"] < 30.0 and wall < 30.0
+    md = lb.with_suffix(".md").read_text().splitlines()
+    assert md[0].startswith("| model | inputs | IS_5->15 | IS_5->30 | Acc |")
+    assert md[2].startswith("| last-frame | ogm | ")
+    assert sum(line.startswith("| last-frame |") for line in md) == 2  # scores and diagnostics
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,7 +395,134 @@ def test_bad_input_results_of_an_older_format(make_store, tmp_path):
                 ["plot", str(old_path), "--out", str(tmp_path / "p.png")],
                 ["visualize", "--results", str(old_path), "--out", str(tmp_path / "v.png")]):
         _one_line_error(CliRunner().invoke(_cli(), cmd),
-                        r"old\.json: results format version 0; this ogmbench .* reads version 1")
+                        r"old\.json: results format version 0; this ogmbench .* reads version 2")
     junk = tmp_path / "junk.json"
     junk.write_text("{not json")
     _one_line_error(CliRunner().invoke(_cli(), ["leaderboard", str(junk)]), "not a JSON results file")
+
+
+# --------------------------------------------------------------------------------------------
+# Standard errors, missing classes, results checks
+# --------------------------------------------------------------------------------------------
+
+def test_scene_bootstrap_equals_a_loop_over_resamples_and_the_exact_bootstrap():
+    rng = np.random.default_rng(1)
+    scenes = ["c"] * 7 + ["a"] * 3 + ["b"] * 12 + ["d"] * 5
+    values = rng.normal(size=len(scenes)) + np.array([{"a": 0, "b": 2, "c": -1, "d": 5}[s]
+                                                      for s in scenes])
+    values[[2, 15]] = np.nan  # left out, as Acc's windows without occupied truth
+    got = scene_bootstrap_se(values, scenes, resamples=500, seed=9)
+    assert got == pytest.approx(_bootstrap_se_brute_force(values, scenes, 500, 9), rel=1e-12)
+    assert got == scene_bootstrap_se(values, scenes, resamples=500, seed=9)  # deterministic
+    assert got != scene_bootstrap_se(values, scenes, resamples=500, seed=10)
+    # columns are bootstrapped independently with the same draws
+    both = scene_bootstrap_se(np.stack([values, 2 * values], axis=1), scenes, 500, 9)
+    np.testing.assert_allclose(both, [got, 2 * got], rtol=1e-12)
+    # the Monte-Carlo SE approaches the exact bootstrap SE: all 4^4 equally likely resamples
+    import itertools
+    names = sorted(set(scenes))
+    by = {n: values[[i for i, s in enumerate(scenes) if s == n]] for n in names}
+    means = []
+    for pick in itertools.product(names, repeat=len(names)):
+        pooled = np.concatenate([by[n] for n in pick])
+        means.append(np.nanmean(pooled))
+    exact = np.std(means)  # the bootstrap distribution itself (ddof 0)
+    assert scene_bootstrap_se(values, scenes, resamples=20000, seed=0) == pytest.approx(exact, rel=0.03)
+    assert scene_bootstrap_se(values, ["one"] * len(values)) is None  # one scene: undefined
+
+
+def test_bootstrap_se_is_larger_than_the_iid_one_for_correlated_windows(make_store):
+    """Overlapping windows of one scene have near-equal scores: the per-window SE understates
+    the spread between scenes, the scene bootstrap does not."""
+    store = make_store({f"s{i}": SceneSpec(frames=60) for i in range(4)})
+    res = evaluate(LastFrame(), store, EvalConfig(), progress=False)
+    stat = res.metrics.best_of_k.IS["IS_5->30"]
+    assert stat.scenes == 4 and stat.n == 4 * 26
+    assert stat.se > stat.se_iid
+    per = np.asarray(res.per_window["IS_5->30_best"])
+    assert stat.se == pytest.approx(
+        _bootstrap_se_brute_force(per, res.per_window["scene"], 1000, 0), rel=1e-10)
+
+
+def test_missing_class_rates_count_predicted_frames_without_a_class(make_store):
+    """A fake whose frame t holds only free cells for odd t, and all three classes for even t:
+    occupied and occluded are missing from exactly half of frames 1..30, free from none."""
+
+    class HalfEmpty:
+        name = "half-empty"
+        stochastic = False
+        inputs = ("ogm",)
+
+        def predict(self, batch, horizon, num_samples):
+            b, _, h, w = batch["ogm"].shape
+            out = torch.zeros(b, 1, horizon, h, w)
+            out[:, :, 1::2, 0, 0] = 0.9   # frames 2, 4, ...: one occupied cell
+            out[:, :, 1::2, 0, 1] = 0.5   # ... and one occluded cell
+            return out
+
+    store = make_store({"a": SceneSpec(frames=40)})
+    res = evaluate(HalfEmpty(), store, EvalConfig(), progress=False)
+    rate = res.metrics.best_of_k.missing_class_rate
+    assert rate["occupied"]["IS_5->30"] == rate["occluded"]["IS_5->30"] == 0.5
+    assert rate["occupied"]["IS_5->15"] == pytest.approx(8 / 15)  # frames 1, 3, ..., 15
+    assert rate["free"]["IS_5->30"] == 0.0
+    per_frame = res.metrics.best_of_k.missing_class_per_frame["occupied"]
+    assert per_frame == [1.0, 0.0] * 15
+    # direct check of the kernel on a 2-sample stack against a per-cell loop
+    pred = np.random.default_rng(0).choice(np.float32([0.1, 0.5, 0.9]), size=(2, 2, 3, 4, 4))
+    pred[0, 1, 2] = 0.1
+    got = missing_classes(pred, EvalConfig())
+    for idx in np.ndindex(2, 2, 3):
+        cells = pred[idx].ravel()
+        want = [not any(c >= 0.85 for c in cells), not any(0.2 <= c < 0.85 for c in cells),
+                not any(c < 0.2 for c in cells)]
+        assert got[idx].tolist() == want
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda r: r["metrics"]["best_of_k"]["IS"]["IS_5->30"].pop("mean"),
+     r"bad\.json: metrics\.best_of_k\.IS\.IS_5->30\.mean is missing"),
+    (lambda r: r["metrics"]["best_of_k"]["IS"]["IS_5->30"].update(mean="abc"),
+     r"bad\.json: metrics\.best_of_k\.IS\.IS_5->30\.mean is not a number \('abc'\)"),
+    (lambda r: r["metrics"]["best_of_k"]["Acc"].update(se=[1]),
+     r"bad\.json: metrics\.best_of_k\.Acc\.se is not a number"),
+    (lambda r: r["latency_ms_per_window"].pop("median"),
+     r"bad\.json: latency_ms_per_window\.median is missing"),
+    (lambda r: r["model"].update(inputs="ogm"), r"bad\.json: model\.inputs is not a list"),
+])
+def test_results_with_a_missing_or_non_numeric_field_are_refused(make_store, tmp_path, edit,
+                                                                  message):
+    store = make_store({"a": SceneSpec(frames=36)})
+    good = tmp_path / "good.json"
+    res = evaluate(LastFrame(), store, EvalConfig(), out=good, progress=False)
+    assert load_results(good) == res  # the round trip keeps every field
+    data = json.loads(good.read_text())
+    edit(data)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(data))
+    with pytest.raises(ResultsFormatError, match=message):
+        load_results(bad)
+    for cmd in (["leaderboard", str(bad), "--out", str(tmp_path / "lb.csv")],
+                ["plot", str(bad), "--out", str(tmp_path / "p.png")]):
+        _one_line_error(CliRunner().invoke(_cli(), cmd), message)
+    assert not (tmp_path / "lb.csv").exists()
+
+
+def test_out_naming_a_folder_fails_before_the_run(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=36)})
+    folder = tmp_path / "adir"
+    folder.mkdir()
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store",
+                                    str(store.path), "--out", str(folder)])
+    _one_line_error(r, r"adir: is a folder")
+    assert list(tmp_path.glob("adir*")) == [folder] and not any(folder.iterdir())
+
+
+def test_bad_input_device_is_one_line(make_store, tmp_path):
+    store = make_store({"a": SceneSpec(frames=36)})
+    r = CliRunner().invoke(_cli(), ["evaluate", "--model", "last-frame", "--store",
+                                    str(store.path), "--device", "banana",
+                                    "--out", str(tmp_path / "r.json")])
+    assert r.exit_code == 2 and "Traceback" not in r.output
+    assert "--device 'banana' is not a torch device" in r.output
+    assert not (tmp_path / "r.json").exists()
