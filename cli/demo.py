@@ -16,7 +16,7 @@ from cli._user_errors import user_errors
 @click.option("--seed", default=10, show_default=True, type=click.IntRange(min=0))
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--checkpoints", default=None, type=click.Path(file_okay=False),
-              help="Folder of <model>.safetensors checkpoints to evaluate as well.")
+              help="Folder of <model>.safetensors checkpoints (used instead of the shipped ones).")
 @click.option("--max-windows", default=None, type=click.IntRange(min=1),
               help="Evaluate only this many test windows per model.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
@@ -31,6 +31,8 @@ def demo(out, scenes, seconds, seed, workers, checkpoints, max_windows, progress
                                      max_windows=max_windows, progress=progress))
     click.echo("")
     click.echo(result.leaderboard_md.read_text())
+    for note in result.notes:
+        click.echo(f"note: {note}")
     click.echo(f"raw data (nuScenes format): {result.dataroot}")
     click.echo(f"grids: {result.store}")
     for path in result.results:

@@ -17,7 +17,8 @@ from cli._user_errors import user_errors
               help="Zarr store built by build-grids.")
 @click.option("--split", default="test", show_default=True, help="Scene split to evaluate on.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None,
-              help="Weights (.safetensors or .pt) written by ogmbench.forecaster.save_checkpoint.")
+              help="Weights (.safetensors or .pt) written by ogmbench.forecaster.save_checkpoint "
+                   "(default: the checkpoint shipped with the model, see `ogmbench models`).")
 @click.option("--samples", "-k", type=click.IntRange(min=1), default=10, show_default=True,
               help="Samples K from a stochastic model (best-of-K); deterministic models use 1.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=16, show_default=True)
@@ -38,6 +39,7 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
              seed, device, label, model_options, out, no_progress):
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
     from ogmbench.evaluate import EvalConfig, evaluate_model, load_results
+    from ogmbench.forecaster import resolve_checkpoint
 
     import torch
     try:
@@ -52,6 +54,12 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
                         max_windows=max_windows, stride=stride, seed=seed, device=device,
                         label=label)
     with user_errors():
+        if checkpoint is None:
+            _, shipped = resolve_checkpoint(model_name, None)
+            if shipped is not None:
+                click.echo(f"{model_name}: shipped checkpoint {shipped.path.name} "
+                           f"(sha256 {shipped.sha256[:12]}, {shipped.record.get('steps', '?')} "
+                           f"training steps; pass --checkpoint to use other weights)")
         path = evaluate_model(model_name, store, config, checkpoint=checkpoint, out=out,
                               model_config=model_config, progress=not no_progress,
                               command=sys.argv)

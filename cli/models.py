@@ -6,7 +6,8 @@ import click
 
 @click.command("models")
 def models():
-    """List installed forecasters: name, stochastic or deterministic, inputs, parameters."""
+    """List installed forecasters: name, stochastic or deterministic, inputs, shipped
+    checkpoint, parameters."""
     from ogmbench.forecaster import describe_forecasters
 
     infos = describe_forecasters()
@@ -22,4 +23,7 @@ def models():
         params = "params unknown" if i.parameters is None else f"{i.parameters:,} params"
         if i.parameter_groups:
             params += " (" + ", ".join(f"{k} {v:,}" for k, v in i.parameter_groups.items()) + ")"
-        click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(i.inputs):<14}  {params}")
+        weights = (f"shipped: {i.shipped}" if i.shipped
+                   else "no shipped checkpoint" if i.learned else "no weights")
+        click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(i.inputs):<14}  "
+                   f"{weights:<32}  {params}")

@@ -1,8 +1,8 @@
 """``ogmbench demo``: the whole main job on the built-in simulated data, in one folder.
 
-simulate (nuScenes format) -> build-grids -> evaluate every forecaster that needs no training
-(``TRAINING_FREE``: last-frame and cv-warp) and every trained checkpoint found in ``checkpoints`` -> leaderboard CSV and
-Markdown -> figures (IS against horizon, prediction strips, a scene GIF). Every step calls the
+simulate (nuScenes format) -> build-grids -> evaluate every installed forecaster (training-free
+ones as they are, learned ones from their shipped checkpoint or one found in ``checkpoints``;
+see :func:`demo_models`) -> leaderboard CSV and Markdown -> figures (IS against horizon, prediction strips, a scene GIF). Every step calls the
 same library function as its own CLI command.
 """
 from __future__ import annotations
@@ -13,13 +13,14 @@ from pathlib import Path
 
 from ogmbench.build import BuildConfig, build_store
 from ogmbench.evaluate import EvalConfig, evaluate_model
+from ogmbench.forecaster import (available_forecasters, create_forecaster, is_learned,
+                                 shipped_checkpoint)
 from ogmbench.figures import plot_is_vs_horizon, visualize_results, visualize_scene
 from ogmbench.leaderboard import write_leaderboard
 from ogmbench.sources.nuscenes import NuScenesSource
 from ogmbench.store import OgmStore
 
 DEMO_VERSION = "v1.0-mini"
-TRAINING_FREE = ("last-frame", "cv-warp")  # 0-parameter forecasters: evaluated without weights
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,9 @@ class DemoConfig:
     :param seed: simulator seed; the default puts 2 of the 8 scenes in the test split
         (splits of simulated scenes follow ``hash_split`` of their names).
     :param checkpoints: folder searched for ``<model>.safetensors`` forecaster checkpoints
-        (e.g. from ``ogmbench train``); each one found is evaluated too.
+        (e.g. from ``ogmbench train``); they replace the shipped checkpoints.
+    :param learned_stride: window stride for models with parameters (their evaluation is the
+        costly part); training-free models are scored on every window.
     """
 
     out: str = "ogmbench-demo"
@@ -40,6 +43,7 @@ class DemoConfig:
     samples: int = 10
     max_windows: int | None = None
     checkpoints: str | None = None
+    learned_stride: int = 5
     progress: bool = True
 
 
@@ -53,6 +57,7 @@ class DemoResult:
     leaderboard_md: Path | None = None
     figures: list[Path] = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
 
 def find_checkpoints(folder: str | Path | None) -> dict[str, Path]:
@@ -60,6 +65,35 @@ def find_checkpoints(folder: str | Path | None) -> dict[str, Path]:
     if folder is None or not Path(folder).is_dir():
         return {}
     return {p.stem: p for p in sorted(Path(folder).glob("*.safetensors"))}
+
+
+def demo_models(config: DemoConfig, result: "DemoResult") -> list[tuple[str, Path | None, int]]:
+    """(model, checkpoint, window stride) for every installed forecaster the demo can score.
+
+    Weights come from ``config.checkpoints/<model>.safetensors`` if there, else from the
+    checkpoint shipped with the model; a learned model with neither is skipped with a note
+    (it is never scored on random weights). Learned models are scored on every
+    ``config.learned_stride``-th window to keep the demo short; training-free ones on all.
+    """
+    given = find_checkpoints(config.checkpoints)
+    chosen = []
+    # last-frame first: the reference row every other row is read against
+    for name in sorted(available_forecasters(), key=lambda n: (n != "last-frame", n)):
+        if name in given:
+            checkpoint = given[name]
+        else:
+            shipped = shipped_checkpoint(name)
+            checkpoint = shipped.path if shipped is not None else None
+        learned = is_learned(create_forecaster(name))
+        if learned and checkpoint is None:
+            result.notes.append(f"{name}: skipped (no shipped checkpoint; pass --checkpoints)")
+            continue
+        stride = config.learned_stride if learned else 1
+        if stride > 1:
+            result.notes.append(f"{name}: scored on every {stride}th test window (stride "
+                                f"{stride}) to keep the demo short")
+        chosen.append((name, checkpoint, stride))
+    return chosen
 
 
 def run_demo(config: DemoConfig = DemoConfig()) -> DemoResult:
@@ -81,11 +115,10 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoResult:
     result.seconds["build_grids"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    eval_config = EvalConfig(samples=config.samples, max_windows=config.max_windows)
-    models: list[tuple[str, Path | None]] = [(name, None) for name in TRAINING_FREE]
-    models += sorted(find_checkpoints(config.checkpoints).items())
     results_dir = out / "results"
-    for name, checkpoint in models:
+    for name, checkpoint, stride in demo_models(config, result):
+        eval_config = EvalConfig(samples=config.samples, max_windows=config.max_windows,
+                                 stride=stride)
         result.results.append(evaluate_model(name, result.store, eval_config, checkpoint=checkpoint,
                                               out=results_dir / f"{name}.json",
                                               progress=config.progress,

@@ -44,7 +44,7 @@ from tqdm import tqdm
 import ogmbench
 from ogmbench import metrics
 from ogmbench.forecaster import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
-                                 count_parameters, load_forecaster)
+                                 count_parameters, load_forecaster, resolve_checkpoint)
 from ogmbench.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION, AccStat, Curve, Latency,
                               Metrics, ModelInfo, Protocol, Results, ResultsFormatError, Stat,
                               StoreInfo, Summary, Timing, WindowsInfo)
@@ -526,12 +526,15 @@ def evaluate_model(name: str, store: str | Path, config: EvalConfig | None = Non
                    checkpoint: str | Path | None = None, out: str | Path = "results.json",
                    model_config: dict | None = None, progress: bool = True,
                    command: list[str] | None = None) -> Path:
-    """Evaluate the installed forecaster ``name`` (optionally from ``checkpoint``) on ``store``.
+    """Evaluate the installed forecaster ``name`` on ``store``: from ``checkpoint`` if given,
+    else from the checkpoint shipped with the model; a learned model with neither is refused
+    (``CheckpointError``, see ``ogmbench.forecaster.resolve_checkpoint``).
 
     :return: Path of the results JSON written.
     """
     config = config or EvalConfig()
     store_obj = OgmStore.open(store)
+    checkpoint, _ = resolve_checkpoint(name, checkpoint)
     model, ckpt = load_forecaster(name, grid=store_obj.grid, checkpoint=checkpoint,
                                   **(model_config or {}))
     recorded = {**(ckpt.config if ckpt else {}), **(model_config or {})}

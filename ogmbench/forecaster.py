@@ -163,6 +163,8 @@ class ForecasterInfo:
     parameters: int | None = None
     error: str | None = None
     parameter_groups: dict[str, int] | None = None  # from an optional model.parameter_groups()
+    shipped: str | None = None  # file name of the shipped checkpoint, if any
+    learned: bool = False
 
 
 def describe_forecasters() -> list[ForecasterInfo]:
@@ -179,10 +181,17 @@ def describe_forecasters() -> list[ForecasterInfo]:
             infos.append(ForecasterInfo(name, ep.value, bool(model.stochastic),
                                         tuple(model.inputs), count_parameters(model),
                                         parameter_groups=dict(groups()) if callable(groups)
-                                        else None))
+                                        else None,
+                                        shipped=_shipped_name(name),
+                                        learned=is_learned(model)))
         except Exception as exc:  # listing must survive one broken plug-in
             infos.append(ForecasterInfo(name, ep.value, error=f"{type(exc).__name__}: {exc}"))
     return infos
+
+
+def _shipped_name(name: str) -> str | None:
+    shipped = shipped_checkpoint(name)
+    return shipped.path.name if shipped is not None else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -284,6 +293,79 @@ def load_checkpoint(path: str | Path, *, model: str | None = None,
         raise CheckpointError(f"{path}: checkpoint was trained on a {_grid_text(ckpt.grid)} grid; "
                               f"the store has a {_grid_text(grid)} grid")
     return ckpt
+
+
+# --------------------------------------------------------------------------------------------
+# Shipped checkpoints: <package>/weights/manifest.json beside the model's package
+# --------------------------------------------------------------------------------------------
+
+SHIPPED_DIR = "weights"
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class ShippedCheckpoint:
+    """A checkpoint installed with the package that holds the model.
+
+    The package of a forecaster's entry point (``lopr``, ``baselines``, or a plug-in's own)
+    lists its trained weights in ``weights/manifest.json``: ``{"checkpoints": {name: {"file",
+    "sha256", "command", "store_recipe", "steps", "train_wall_s", "machine", ...}}}``.
+    """
+
+    model: str
+    path: Path
+    sha256: str
+    record: dict
+
+
+def _manifest(package: str) -> dict:
+    from importlib.resources import files
+    try:
+        entry = files(package) / SHIPPED_DIR / MANIFEST
+        return json.loads(entry.read_text()) if entry.is_file() else {}
+    except (ModuleNotFoundError, json.JSONDecodeError, OSError):
+        return {}
+
+
+def shipped_checkpoint(name: str) -> ShippedCheckpoint | None:
+    """The checkpoint shipped for forecaster ``name``, or None if its package ships none."""
+    from importlib.resources import as_file, files
+
+    ep = _entry_points().get(name)
+    if ep is None:
+        return None
+    package = ep.module.split(".")[0]
+    record = _manifest(package).get("checkpoints", {}).get(name)
+    if not record:
+        return None
+    with as_file(files(package) / SHIPPED_DIR / record["file"]) as path:
+        return ShippedCheckpoint(name, Path(path), str(record["sha256"]), dict(record))
+
+
+def is_learned(model: Any) -> bool:
+    """True for a forecaster with parameters: scoring it needs trained weights."""
+    return bool(count_parameters(model))
+
+
+def resolve_checkpoint(name: str, checkpoint: str | Path | None
+                       ) -> tuple[Path | None, ShippedCheckpoint | None]:
+    """(checkpoint to load, the shipped record if that is what it is).
+
+    A given ``checkpoint`` wins; else the shipped one of a learned model; a learned model with
+    neither is refused (``CheckpointError``): random weights are never scored.
+    """
+    if checkpoint is not None:
+        return Path(checkpoint), None
+    shipped = shipped_checkpoint(name)
+    if shipped is not None:
+        if not shipped.path.is_file():
+            raise CheckpointError(f"{name}: shipped checkpoint {shipped.path} is missing from "
+                                  "the installation")
+        return shipped.path, shipped
+    if is_learned(create_forecaster(name)):
+        raise CheckpointError(f"{name}: a learned model and no checkpoint is shipped for it; "
+                              f"pass --checkpoint (train one: ogmbench train --model {name})")
+    return None, None
 
 
 def _grid_text(grid: GridSpec) -> str:

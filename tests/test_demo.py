@@ -62,3 +62,9 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     for path in (out / "figures").iterdir():
         assert path.stat().st_size > 1000
     assert "leaderboard:" in r.output and "done in" in r.output
+    # learned models without a shipped or given checkpoint are skipped and said so, never
+    # scored on random weights
+    from ogmbench.forecaster import available_forecasters, shipped_checkpoint
+    for name in available_forecasters():
+        if name not in ("last-frame", "cv-warp") and shipped_checkpoint(name) is None:
+            assert f"note: {name}: skipped (no shipped checkpoint" in r.output
