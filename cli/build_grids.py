@@ -35,9 +35,12 @@ def _names(value: str) -> tuple[str, ...]:
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True)
 @click.option("--address", default=None, help="Ray cluster address (with --executor ray).")
-@click.option("--overwrite", is_flag=True, help="Delete the store and rebuild every scene.")
-@click.option("--strict", is_flag=True, help="Fail a scene on the first unreadable sweep or image.")
-@click.option("--scene", "scenes", multiple=True, help="Build only this scene (repeatable).")
+@click.option("--overwrite", is_flag=True, help="Delete the store and rebuild every scene (only "
+              "an ogmbench store is ever deleted).")
+@click.option("--strict", is_flag=True, help="Fail a scene on the first unreadable or implausible "
+              "sweep or image; refuse unknown --scene names.")
+@click.option("--scene", "scenes", multiple=True, help="Build only this scene (repeatable; an "
+              "unknown name is skipped and reported, exit 3).")
 @click.option("--cameras", default="CAM_FRONT", show_default=True,
               help="Comma-separated camera channels to keep, or 'none'.")
 @click.option("--map-layers", default="drivable_area,ped_crossing,stop_line", show_default=True,
@@ -62,7 +65,9 @@ def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_
     """Turn raw driving logs into a Zarr store of L-OGMs, camera frames and map rasters.
 
     Exit status: 0 built (per-frame faults are skipped and counted), 1 a fatal error (bad
-    dataroot, store of other options), 2 bad arguments, 3 some scenes failed under --strict.
+    dataroot, an --out that is not a store or overlaps the dataroot, a store of other options
+    or locked by another build, a full or read-only disk), 2 bad arguments, 3 some scenes
+    failed (under --strict, or an unknown --scene name).
     """
     from ogmbench.build import BuildConfig, build_store
     from ogmbench.fusion import FusionParams

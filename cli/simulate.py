@@ -4,6 +4,20 @@ from __future__ import annotations
 import click
 
 
+WAYMO_PROTOS_INSTALL = "pip install --no-deps waymo-open-dataset-tf-2-12-0==1.6.7"
+
+
+def _check_waymo_protos() -> None:
+    """One line naming the install command when the Waymo protos cannot be imported."""
+    try:
+        from waymo_open_dataset import dataset_pb2, label_pb2  # noqa: F401
+        from waymo_open_dataset.protos import map_pb2  # noqa: F401
+    except ImportError as exc:
+        raise click.ClickException(f"--format waymo needs the Waymo Open Dataset protos "
+                                   f"({exc.name or 'waymo_open_dataset'} cannot be imported): "
+                                   f"{WAYMO_PROTOS_INSTALL}") from None
+
+
 class _BadRequest(click.ClickException):
     """A bad argument or an unusable --out: one line on stderr, exit status 2 (as click's usage errors)."""
 
@@ -26,7 +40,8 @@ def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, c
     """Simulate driving scenes (procedural world, IDM traffic, ray-cast lidar and cameras) and
     write them in the real nuScenes or Waymo Open Dataset format.
 
-    Exit status: 0 written, 2 bad arguments or an unusable --out.
+    Exit status: 0 written, 1 a missing dependency (the Waymo protos), 2 bad arguments or an
+    unusable --out.
     """
     from ogmbench.sim.run import SimConfig, SimulationError, simulate as run
 
@@ -39,6 +54,11 @@ def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, c
                     version=version)
     try:
         cfg.validate()
+    except SimulationError as exc:
+        raise _BadRequest(str(exc).splitlines()[0]) from None
+    if fmt == "waymo":
+        _check_waymo_protos()  # before anything is written to --out
+    try:
         summary = run(cfg, progress=progress)
     except SimulationError as exc:
         raise _BadRequest(str(exc).splitlines()[0]) from None

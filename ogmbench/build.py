@@ -15,6 +15,8 @@ missing is dropped, which leaves a timestamp gap that window datasets do not cro
 """
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -25,8 +27,9 @@ import numpy as np
 from ogmbench.fusion import FusionParams, OccupancyFilter
 from ogmbench.grid import GridSpec
 from ogmbench.occupancy import OccupancyParams, sweep_measurement
-from ogmbench.sources.base import FrameError, SceneInfo, Source, SourceError
-from ogmbench.store import OgmStore, probability_to_uint8
+from ogmbench.errors import BuildError, FrameError, SourceError, StoreError
+from ogmbench.sources.base import SceneInfo, Source
+from ogmbench.store import OgmStore, StoreLock, is_store, probability_to_uint8, remove_store
 
 DEFAULT_MAP_LAYERS = ("drivable_area", "ped_crossing", "stop_line")
 MAX_FAULT_MESSAGES = 20
@@ -57,10 +60,6 @@ def _jsonable(value):
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
     return value
-
-
-class BuildError(RuntimeError):
-    """A scene could not be built (only raised for per-frame faults under ``strict``)."""
 
 
 @dataclass
@@ -124,13 +123,13 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
         try:
             points = sweep.load_points()
             state, stats = sweep_measurement(points, sweep.ego_from_sensor, grid, config.occupancy)
-        except (FrameError, ValueError) as exc:
+        except FrameError as exc:  # bad data only: a bug elsewhere keeps its traceback
             message = str(exc) if sweep.path in str(exc) else f"{sweep.path}: {exc}"
             if config.strict:
                 raise BuildError(message) from None
-            report.fault("unreadable sweep", message)
+            report.fault(f"{getattr(exc, 'reason', 'unreadable')} sweep", message)
             if i in emit:
-                report.skipped["frame dropped (its sweep unreadable)"] += 1
+                report.skipped[f"frame dropped (its sweep {getattr(exc, 'reason', 'unreadable')})"] += 1
             continue
         report.dropped_points["non-finite"] += stats.n_nonfinite
         report.dropped_points["within min_range of the sensor"] += stats.n_close
@@ -142,6 +141,12 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
             poses.append(sweep.global_from_ego)
             frame_sweeps.append(i)
     t = len(ogm)
+    need = t * frame_bytes(config)
+    available = available_memory()
+    if need > available:
+        raise BuildError(f"scene {info.name}: {t} frames of {grid.height}x{grid.width} cells "
+                         f"need {need / 2**30:.1f} GiB, {available / 2**30:.1f} GiB available; "
+                         "use a smaller --grid-size or fewer --cameras/--map-layers")
     camera = None
     if config.cameras:
         camera = np.zeros((t, len(config.cameras), 3, grid.height, grid.width), dtype=np.uint8)
@@ -169,13 +174,18 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
             maps = np.stack([rasterize(p) for p in poses]) if t else np.zeros(
                 (0, len(config.map_layers), grid.height, grid.width), dtype=np.uint8)
     store = OgmStore.open(store_path, mode="r+")
-    store.write_scene(
-        info.name,
-        ogm=np.stack(ogm) if t else np.zeros((0, *grid.shape), np.uint8),
-        timestamp_us=np.array(stamps, dtype=np.int64),
-        ego_pose=np.stack(poses) if t else np.zeros((0, 4, 4)),
-        split=info.split, location=info.location, camera=camera, map=maps,
-        sweeps=len(sweeps), skipped=dict(report.skipped))
+    try:
+        store.write_scene(
+            info.name,
+            ogm=np.stack(ogm) if t else np.zeros((0, *grid.shape), np.uint8),
+            timestamp_us=np.array(stamps, dtype=np.int64),
+            ego_pose=np.stack(poses) if t else np.zeros((0, 4, 4)),
+            split=info.split, location=info.location, camera=camera, map=maps,
+            sweeps=len(sweeps), skipped=dict(report.skipped))
+    except OSError as exc:  # a full disk, a read-only file system: fatal for the whole run
+        raise StoreError(f"{store_path}: cannot write scene {info.name}: "
+                         f"{exc.strerror or exc} (the scene stays incomplete; complete scenes "
+                         "are kept and a rerun resumes)") from None
     report.frames = t
     report.seconds = time.perf_counter() - start
     return report
@@ -215,27 +225,148 @@ class BuildSummary:
         return total
 
 
-def prepare_store(source: Source, out: str | Path, config: BuildConfig, overwrite: bool
-                  ) -> OgmStore:
-    """Create the store (or reopen it for resuming), refusing one built with other options."""
-    import shutil
+def frame_bytes(config: BuildConfig) -> int:
+    """Bytes one frame of a scene takes in memory before it is written (ogm, cameras, maps)."""
+    cells = config.grid.height * config.grid.width
+    return cells * (1 + 3 * len(config.cameras) + len(config.map_layers))
 
+
+def available_memory() -> int:
+    """MemAvailable of /proc/meminfo in bytes (physical memory where that is unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+# A fused grid keeps a few float64 planes per cell (masses or log odds, the warped copy, ...).
+_FILTER_BYTES_PER_CELL = 64
+
+
+def source_root(source: Source) -> str | None:
+    """The dataroot a source reads (``dataroot`` or ``root``), if it has one."""
+    root = getattr(source, "dataroot", None) or getattr(source, "root", None)
+    if isinstance(root, (list, tuple)):
+        return None
+    return os.fspath(root) if root else None
+
+
+def check_out_path(out: str | os.PathLike, dataroot: str | None) -> None:
+    """Refuse an ``--out`` that must not become (or be replaced by) a store, before anything is
+    created or deleted: a file; a folder holding anything that is not a store; a path inside,
+    equal to, or containing the dataroot."""
     out = Path(out)
-    if overwrite and out.exists():
-        shutil.rmtree(out)
-    attrs = {"build": config.to_attrs(), "source_config": _jsonable(
-        {k: v for k, v in asdict(source).items() if k != "name"}),
-        "split_rule": "official nuScenes split where listed, else sha256(name) -> "
-                      "train < 0.7 <= val < 0.85 <= test"}
-    if (out / "zarr.json").exists():
-        store = OgmStore.open(out, mode="r+")
-        if store.attrs.get("build") != attrs["build"] or store.attrs.get("source") != source.name:
-            from ogmbench.store import StoreError
+    if dataroot:
+        o, d = Path(os.path.realpath(out)), Path(os.path.realpath(dataroot))
+        if o == d or o.is_relative_to(d) or d.is_relative_to(o):
+            where = "is" if o == d else ("is inside" if o.is_relative_to(d) else "contains")
+            raise StoreError(f"--out {out} {where} the dataroot {dataroot}; choose an --out "
+                             "outside the raw data")
+    if out.is_symlink() and not out.exists():
+        raise StoreError(f"--out {out}: a dangling symbolic link")
+    if out.exists():
+        if not out.is_dir():
+            raise StoreError(f"--out {out} is an existing file, not a store; choose another --out")
+        if not is_store(out) and any(out.iterdir()):
+            raise StoreError(f"--out {out} is a folder that is not an ogmbench store (it holds "
+                             "other files); nothing was changed, choose another --out")
 
-            raise StoreError(f"{out}: existing store was built with other options or source; "
-                             "use --overwrite to rebuild it or choose another --out")
-        return store
-    return OgmStore.create(out, source=source.name, grid=config.grid, **attrs)
+
+def check_sizes(config: BuildConfig, workers: int) -> None:
+    """Refuse a grid whose per-frame arrays and fusion state cannot fit in memory, before the
+    store is created (each worker holds one such grid; a scene's frames are checked again, when
+    their number is known, in :func:`build_scene`)."""
+    cells = config.grid.height * config.grid.width
+    need = max(workers, 1) * (frame_bytes(config) + _FILTER_BYTES_PER_CELL * cells)
+    available = available_memory()
+    if need > available:
+        raise StoreError(f"--grid-size {config.grid.height}: one frame and its fusion state need "
+                         f"{need / 2**30:.1f} GiB (x {workers} workers), "
+                         f"{available / 2**30:.1f} GiB available; use a smaller --grid-size")
+
+
+def _flatten(d, prefix: str = "") -> dict:
+    if isinstance(d, dict):
+        out = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: d}
+
+
+def _json_round_trip(value):
+    return json.loads(json.dumps(_jsonable(value)))
+
+
+def recorded_options(source: Source, config: BuildConfig) -> dict:
+    """The store attributes that decide its content: checked on every resume."""
+    source_config = {k: v for k, v in asdict(source).items() if k != "name"}
+    for key in ("dataroot", "root"):
+        if isinstance(source_config.get(key), (str, os.PathLike)):
+            source_config[key] = os.path.abspath(source_config[key])
+    return _json_round_trip({"source": source.name, "build": config.to_attrs(),
+                             "source_config": source_config})
+
+
+def option_differences(store_attrs: dict, wanted: dict) -> list[str]:
+    """``key: stored -> wanted`` for every recorded option that differs."""
+    have = _flatten({k: store_attrs.get(k) for k in wanted})
+    want = _flatten(wanted)
+    return [f"{k}: {have.get(k)!r} -> {want.get(k)!r}"
+            for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
+
+
+def prepare_store(source: Source, out: str | Path, config: BuildConfig, overwrite: bool, *,
+                  locked: bool = False) -> tuple[OgmStore, bool]:
+    """Create the store (or reopen it for resuming), refusing one built with other options.
+
+    Race-free: runs under the store's writer lock (taken here unless the caller holds it,
+    ``locked=True``), so two processes never both create, delete or re-attribute one store.
+    Only a store (:func:`ogmbench.store.is_store`) is ever deleted by ``overwrite``.
+
+    :return: (the store, whether this call created it).
+    """
+    out = Path(out)
+    check_out_path(out, source_root(source))
+    lock = None if locked else StoreLock(out).acquire()
+    try:
+        wanted = recorded_options(source, config)
+        if overwrite and is_store(out):
+            remove_store(out)
+        if is_store(out):
+            store = OgmStore.open(out, mode="r+")
+            diff = option_differences(store.attrs, wanted)
+            if diff:
+                raise StoreError(f"{out}: the store was built with other options "
+                                 f"(store -> this run: {'; '.join(diff)}); use --overwrite to "
+                                 "rebuild it or choose another --out")
+            return store, False
+        check_out_path(out, source_root(source))  # nothing appeared meanwhile
+        attrs = {"build": wanted["build"], "source_config": wanted["source_config"],
+                 "split_rule": "official nuScenes split where listed, else sha256(name) -> "
+                               "train < 0.7 <= val < 0.85 <= test"}
+        try:
+            return OgmStore.create(out, source=source.name, grid=config.grid, **attrs), True
+        except OSError as exc:
+            raise StoreError(f"{out}: cannot create the store: {exc.strerror or exc}") from None
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def select_scenes(infos: list[SceneInfo], scenes: list[str] | None
+                  ) -> tuple[list[SceneInfo], list[str]]:
+    """(the scenes to build, the requested names the source does not have)."""
+    if scenes is None:
+        return infos, []
+    known = {i.name for i in infos}
+    unknown = sorted(set(scenes) - known)
+    wanted = set(scenes)
+    return [i for i in infos if i.name in wanted], unknown
 
 
 def _run_scene(args):
@@ -260,15 +391,36 @@ def build_store(source: Source, out: str | Path, config: BuildConfig = BuildConf
     from tqdm import tqdm
 
     start = time.perf_counter()
-    store = prepare_store(source, out, config, overwrite)
-    infos = source.scenes()
-    if scenes is not None:
-        wanted = set(scenes)
-        unknown = wanted - {i.name for i in infos}
-        if unknown:
-            raise SourceError(f"--scene: unknown scene(s) {', '.join(sorted(unknown))}")
-        infos = [i for i in infos if i.name in wanted]
+    out = Path(out)
+    # Everything that can be checked is checked before the store is created or touched.
+    check_out_path(out, source_root(source))
+    check_sizes(config, workers if executor == "process" else 1)
+    infos, unknown = select_scenes(source.scenes(), scenes)
+    if unknown:
+        names = [i.name for i in source.scenes()]
+        known = ", ".join(names[:8]) + (f", ... ({len(names)} in all)" if len(names) > 8 else "")
+        message = f"--scene: unknown scene(s) {', '.join(unknown)} (this dataroot has: {known})"
+        if config.strict or not infos:
+            raise SourceError(message)
     summary = BuildSummary(str(out))
+    for name in unknown:
+        summary.failed.append(SceneReport(name, "", error="not in the dataroot (skipped)"))
+    with StoreLock(out):
+        store, created = prepare_store(source, out, config, overwrite, locked=True)
+        try:
+            _build_scenes(store, source, out, config, infos, summary, workers, executor,
+                          address, progress, tqdm, start)
+        except BaseException:
+            # A fatal error before any scene completed leaves no empty store behind.
+            if created and is_store(out) and not OgmStore.open(out).scene_names():
+                remove_store(out)
+            raise
+    summary.seconds = time.perf_counter() - start
+    return summary
+
+
+def _build_scenes(store, source, out, config, infos, summary, workers, executor, address,
+                  progress, tqdm, start) -> None:
     todo = []
     for info in infos:
         if store.is_complete(info.name):
@@ -300,8 +452,6 @@ def build_store(source: Source, out: str | Path, config: BuildConfig = BuildConf
                     record(report)
     finally:
         bar.close()
-    summary.seconds = time.perf_counter() - start
-    return summary
 
 
 def _run_ray(jobs, record, workers: int, address: str | None) -> None:

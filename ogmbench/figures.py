@@ -20,6 +20,7 @@ from PIL import Image  # noqa: E402
 
 from ogmbench.evaluate import EvalConfig, frame_scores, load_results  # noqa: E402
 from ogmbench.forecaster import load_forecaster  # noqa: E402
+from ogmbench.errors import OgmbenchError  # noqa: E402
 from ogmbench.results import Results  # noqa: E402
 from ogmbench.store import OgmStore, StoreError  # noqa: E402
 from ogmbench.windows import WindowConfig, WindowDataset  # noqa: E402
@@ -29,7 +30,7 @@ _LAYER_COLOURS = np.array([[150, 150, 150], [60, 120, 220], [220, 50, 50], [60, 
                            [240, 170, 30], [145, 30, 180]], dtype=np.float32)
 
 
-class FigureError(ValueError):
+class FigureError(OgmbenchError, ValueError):
     """A figure that cannot be drawn from what was given."""
 
 

@@ -42,6 +42,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import torch
 
+from ogmbench.errors import OgmbenchError
 from ogmbench.grid import GridSpec
 
 ENTRY_POINT_GROUP = "ogmbench.forecasters"
@@ -49,7 +50,7 @@ CHECKPOINT_FORMAT = 1
 MODALITIES = ("ogm", "camera", "map", "ego_pose")
 
 
-class ForecasterError(ValueError):
+class ForecasterError(OgmbenchError, ValueError):
     """A forecaster that cannot be found, built, or that broke the protocol."""
 
 

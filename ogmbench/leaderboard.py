@@ -23,6 +23,7 @@ import re
 from pathlib import Path
 from typing import Callable, Iterable
 
+from ogmbench.errors import OgmbenchError
 from ogmbench.evaluate import load_results
 from ogmbench.results import IS_CLASSES, Results
 
@@ -42,7 +43,7 @@ _COMPARABLE: tuple[tuple[str, Callable[[Results], object]], ...] = (
 _HORIZONS = (15, 30)  # the paper's two IS columns
 
 
-class LeaderboardError(ValueError):
+class LeaderboardError(OgmbenchError, ValueError):
     """Results that cannot share one table."""
 
 

@@ -19,12 +19,14 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from ogmbench.errors import OgmbenchError
+
 RESULTS_FORMAT = "ogmbench-results"
 RESULTS_FORMAT_VERSION = 2
 IS_CLASSES = ("occupied", "occluded", "free")  # = ogmbench.metrics.CLASS_NAMES
 
 
-class ResultsFormatError(ValueError):
+class ResultsFormatError(OgmbenchError, ValueError):
     """A results file that is not ogmbench results of the format this version reads."""
 
 

@@ -1,6 +1,6 @@
 """The Zarr (v3) store of built grids: one group per scene, complete-or-absent.
 
-Layout (DESIGN.md §3)::
+Layout (see docs/build.md)::
 
     <store>/                       attrs: ogmbench_version, source, grid, fusion, created, ...
       scenes/<scene>/ogm           uint8 (T, H, W), chunked along T
@@ -17,6 +17,10 @@ leaves a scene that readers ignore and the next build rebuilds.
 from __future__ import annotations
 
 import datetime as _dt
+import errno
+import fcntl
+import json
+import os
 import re
 import shutil
 from dataclasses import dataclass
@@ -33,8 +37,110 @@ _SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
 _FRAME_CHUNK = 16
 
 
-class StoreError(ValueError):
-    """A store that is missing, of another format, or asked for something it does not hold."""
+from ogmbench.errors import StoreError  # noqa: E402,F401  (re-exported)
+
+
+def is_store(path: str | os.PathLike) -> bool:
+    """True when ``path`` is an ogmbench store: a directory whose ``zarr.json`` is a Zarr v3 group
+    carrying the ``ogmbench_store_format`` attribute that :meth:`OgmStore.create` writes. Nothing
+    else is ever deleted or overwritten as a store."""
+    meta = Path(path) / "zarr.json"
+    try:
+        doc = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return False
+    return (isinstance(doc, dict) and doc.get("node_type") == "group"
+            and isinstance(doc.get("attributes"), dict)
+            and "ogmbench_store_format" in doc["attributes"])
+
+
+def remove_store(path: str | os.PathLike) -> None:
+    """Delete a store, refusing (``StoreError``) anything :func:`is_store` does not recognise."""
+    path = Path(path)
+    if not is_store(path):
+        raise StoreError(f"{path}: not an ogmbench store; refusing to delete it")
+    shutil.rmtree(path)
+
+
+def lock_path(store: str | os.PathLike) -> Path:
+    """The writer lock of a store: ``<store>.lock`` beside it (so deleting or re-creating the
+    store never deletes the lock someone holds)."""
+    p = Path(store)
+    return p.with_name(p.name + ".lock")
+
+
+class StoreLock:
+    """Exclusive writer lock on a store (``fcntl.flock`` on :func:`lock_path`).
+
+    The operating system releases it when the holder exits, however it exits (kill -9
+    included), so a stale lock file never blocks anyone. A second writer fails at once with one
+    line naming the holder's PID. Use as a context manager, or :meth:`acquire` / :meth:`release`.
+    """
+
+    def __init__(self, store: str | os.PathLike):
+        self.store = Path(store)
+        self.path = lock_path(store)
+        self._fd: int | None = None
+
+    def acquire(self) -> "StoreLock":
+        while True:
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise StoreError(f"{self.store}: cannot create the lock file {self.path}: "
+                                 f"{exc.strerror}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as exc:
+                holder = _read_pid(fd)
+                os.close(fd)
+                if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    raise StoreError(f"{self.store}: another build is writing this store (PID "
+                                     f"{holder or 'unknown'}, lock {self.path}); wait for it to "
+                                     "finish or choose another --out") from None
+                raise StoreError(f"{self.path}: cannot lock: {exc.strerror}") from None
+            # The holder before us may have unlinked the file between our open and flock: then
+            # we locked an orphan inode. Only a lock on the file the path names counts.
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.path)  # while still holding it: see acquire()
+        except OSError:
+            pass
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> "StoreLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _read_pid(fd: int) -> str:
+    """The PID a lock holder wrote (empty if it has not written it yet)."""
+    import time
+
+    for _ in range(20):  # the holder writes its PID right after locking
+        text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        if text:
+            return text
+        time.sleep(0.01)
+    return ""
 
 
 def validate_scene_name(name: str) -> str:

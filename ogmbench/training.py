@@ -21,8 +21,7 @@ from typing import Any, Callable
 TRAINER_GROUP = "ogmbench.trainers"
 
 
-class TrainingError(ValueError):
-    """A training request that cannot be served (unknown model, bad config, missing store)."""
+from ogmbench.errors import TrainingError  # noqa: E402,F401  (re-exported)
 
 
 @dataclass(frozen=True)
@@ -108,7 +107,7 @@ def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
     if isinstance(devices, str) and devices.isdigit():
         devices = int(devices)
     many = (isinstance(devices, int) and devices > 1) or request.num_nodes > 1
-    return pl.Trainer(
+    return _safe_resume_trainer_class()(
         default_root_dir=str(out_dir),
         max_steps=max_steps,
         accelerator=request.accelerator,
@@ -126,6 +125,20 @@ def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
         enable_model_summary=False,
         deterministic=False,
     )
+
+
+def _safe_resume_trainer_class():
+    """``pl.Trainer`` whose ``fit`` always resumes with ``weights_only=True``: Lightning's
+    default (None) lets ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD=1`` turn unpickling of arbitrary
+    objects back on, and a ``last.ckpt`` is a file anyone with write access to the run folder
+    can replace. torch honours an explicit ``weights_only=True`` whatever that variable says."""
+    import pytorch_lightning as pl
+
+    class SafeResumeTrainer(pl.Trainer):
+        def fit(self, *args, weights_only=None, **kwargs):  # noqa: ARG002 (always True)
+            return super().fit(*args, weights_only=True, **kwargs)
+
+    return SafeResumeTrainer
 
 
 def window_batch_loader(dataset, batch_size: int, *, shuffle: bool, seed: int = 0,
@@ -146,10 +159,33 @@ def window_batch_loader(dataset, batch_size: int, *, shuffle: bool, seed: int = 
 
 
 def resume_path(request: TrainRequest, out_dir: Path) -> str | None:
-    """``out_dir/checkpoints/last.ckpt`` when resuming (an error if there is none)."""
+    """``out_dir/checkpoints/last.ckpt`` when resuming (an error if there is none).
+
+    The file is first read with ``torch.load(weights_only=True)``, which unpickles nothing but
+    tensors and plain containers (whatever ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD`` says), so a
+    crafted or foreign file is refused with one line before Lightning sees it; Lightning then
+    reads it the same way (see :func:`lightning_trainer`).
+    """
     if not request.resume:
         return None
     last = out_dir / "checkpoints" / "last.ckpt"
     if not last.is_file():
         raise TrainingError(f"--resume: no {last} to resume from")
+    check_resume_checkpoint(last)
     return str(last)
+
+
+def check_resume_checkpoint(path: Path) -> None:
+    """``TrainingError`` unless ``path`` loads as tensors and plain containers only."""
+    import pickle
+
+    import torch
+
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError) as exc:
+        raise TrainingError(f"--resume: {path} is not a Lightning checkpoint of plain tensors "
+                            f"and containers; refusing to unpickle it ({type(exc).__name__})"
+                            ) from None
+    if not isinstance(state, dict) or "state_dict" not in state:
+        raise TrainingError(f"--resume: {path} is not a Lightning checkpoint (no state_dict)")

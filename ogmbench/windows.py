@@ -38,12 +38,13 @@ from pathlib import Path
 import numpy as np
 from torch.utils.data import Dataset
 
+from ogmbench.errors import OgmbenchError
 from ogmbench.store import OgmStore, StoreError
 
 FRAME_PERIOD_US = 100_000  # 10 Hz
 
 
-class WindowError(ValueError):
+class WindowError(OgmbenchError, ValueError):
     """Windows that cannot be made: no scene of the split, no gap-free run long enough, ..."""
 
 

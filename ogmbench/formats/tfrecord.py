@@ -25,13 +25,15 @@ import os
 import struct
 from typing import BinaryIO, Iterator
 
+from ogmbench.errors import OgmbenchError
+
 __all__ = ["TFRecordError", "crc32c", "masked_crc32c", "iter_records", "read_records",
            "TFRecordWriter", "write_records"]
 
 _MASK_DELTA = 0xA282EAD8
 
 
-class TFRecordError(ValueError):
+class TFRecordError(OgmbenchError, ValueError):
     """A TFRecord file is truncated or a CRC does not match. The message names file and offset."""
 
 

@@ -7,13 +7,14 @@ import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 
+from ogmbench.errors import OgmbenchError
 from ogmbench.sim.scene import make_scene
 
 FORMATS = ("nuscenes", "waymo")
 MARKER = ".ogmbench_sim.json"
 
 
-class SimulationError(ValueError):
+class SimulationError(OgmbenchError, ValueError):
     """A bad request (arguments, output directory); the message is one line for the user."""
 
 

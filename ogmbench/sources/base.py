@@ -17,13 +17,7 @@ import numpy as np
 
 from ogmbench.grid import GridSpec
 
-
-class SourceError(ValueError):
-    """The dataset as a whole cannot be read (wrong dataroot, version, missing tables...)."""
-
-
-class FrameError(ValueError):
-    """One sweep or image cannot be read; the pipeline skips and counts it unless --strict."""
+from ogmbench.errors import FrameError, SourceError  # noqa: F401  (re-exported: the sources raise them)
 
 
 @dataclass(frozen=True)
@@ -122,3 +116,65 @@ def hash_split(scene_name: str, fractions: tuple[float, float] = (0.7, 0.85)) ->
     if u < fractions[1]:
         return "val"
     return "test"
+
+
+@dataclass(frozen=True)
+class SweepLimits:
+    """What a sweep of one format can hold; anything else means a damaged or foreign file.
+
+    :param max_range_m: largest plausible |x|, |y|, |z| of a return in the sensor frame (well
+        beyond the sensor's rated range: a return further away cannot come from it).
+    :param intensity: (low, high) of the format's intensity values (row 3).
+    :param rings: beam count where the format stores a ring index (row ``ring_row``), else None.
+    :param ring_row: the row holding the ring index.
+    """
+
+    max_range_m: float
+    intensity: tuple[float, float]
+    rings: int | None = None
+    ring_row: int = 4
+
+
+def check_sweep(points: np.ndarray, path: str, limits: SweepLimits) -> None:
+    """Raise :class:`FrameError` (reason ``"implausible"``, the message naming ``path`` and the
+    first failed check) unless the sweep could have come from the sensor.
+
+    :param points: <np.float32: k, n> rows x, y, z, intensity[, ...] in the sensor frame.
+
+    Checks: intensity (and ring) values are finite, and x, y, z are finite for at least one
+    return (single non-finite returns are dropped and counted later; a sweep with none left is
+    damaged); every finite |x|, |y|, |z| <= ``max_range_m``; intensity within the format's range;
+    the ring index a whole number in [0, rings). A file of random bytes fails them with
+    overwhelming probability (half of all random float32 values exceed 1e19).
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[0] < 4:
+        raise FrameError(f"{path}: implausible sweep: expected rows x, y, z, intensity, got "
+                         f"shape {pts.shape}", reason="implausible")
+    n = pts.shape[1]
+    if n == 0:
+        return
+    xyz = pts[:3]
+    finite = np.isfinite(xyz)
+    if not finite.any():
+        raise FrameError(f"{path}: implausible sweep: no finite coordinate in {n} points",
+                         reason="implausible")
+    far = np.abs(np.where(finite, xyz, 0)).max()
+    if far > limits.max_range_m:
+        raise FrameError(f"{path}: implausible sweep: a return {float(far):.3g} m from the "
+                         f"sensor (this format's limit is {limits.max_range_m:g} m)",
+                         reason="implausible")
+    inten = pts[3]
+    lo, hi = limits.intensity
+    bad = ~np.isfinite(inten) | (inten < lo) | (inten > hi)
+    if bad.any():
+        raise FrameError(f"{path}: implausible sweep: {int(bad.sum())} of {n} intensities "
+                         f"outside [{lo:g}, {hi:g}] (e.g. {float(inten[bad][0]):.3g})",
+                         reason="implausible")
+    if limits.rings is not None and pts.shape[0] > limits.ring_row:
+        ring = pts[limits.ring_row]
+        bad = ~np.isfinite(ring) | (ring < 0) | (ring >= limits.rings) | (ring != np.round(ring))
+        if bad.any():
+            raise FrameError(f"{path}: implausible sweep: {int(bad.sum())} of {n} ring indices "
+                             f"are not whole numbers in [0, {limits.rings}) "
+                             f"(e.g. {float(ring[bad][0]):.3g})", reason="implausible")

@@ -24,11 +24,39 @@ import numpy as np
 
 from ogmbench.grid import GridSpec, transform_matrix
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   hash_split, jpeg_reduction)
+                                   SweepLimits, check_sweep, hash_split, jpeg_reduction)
 
 NUSCENES_MAPS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
 _LIDAR = "LIDAR_TOP"
+# LIDAR_TOP is a Velodyne HDL-32E: 32 beams (ring 0..31), intensity 0..255, rated to 100 m; a
+# return beyond 300 m cannot come from it.
+LIDAR_TOP_LIMITS = SweepLimits(max_range_m=300.0, intensity=(0.0, 255.0), rings=32, ring_row=4)
+
+
+class _MapMaskNotLoaded:
+    """Stands in for the devkit's ``MapMask`` (the ``maps/*.png`` semantic prior), which
+    ogmbench never uses: map layers come from the map expansion. So a dataroot without those
+    PNGs still loads, and building with ``--map-layers none`` needs no ``maps/`` at all."""
+
+    def __init__(self, img_file: str, resolution: float = 0.1):
+        self.img_file = img_file
+
+    def __getattr__(self, name):
+        raise SourceError(f"{self.img_file}: nuScenes map masks are not loaded by ogmbench")
+
+
+def _first_bad_table(folder: Path) -> str | None:
+    """'<file>: <problem>' for the first table JSON of a version folder that does not parse."""
+    import json
+
+    for path in sorted(folder.glob("*.json")):
+        try:
+            with open(path) as f:
+                json.load(f)
+        except (OSError, ValueError) as exc:
+            return f"{path}: not a readable JSON table ({str(exc).splitlines()[0]})"
+    return None
 
 
 @functools.lru_cache(maxsize=2)
@@ -41,11 +69,17 @@ def load_nuscenes(dataroot: str, version: str):
         found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
         hint = f" (versions here: {', '.join(found)})" if found else " (no version folder with scene.json here)"
         raise SourceError(f"{dataroot}: no nuScenes version {version!r}{hint}")
+    from unittest import mock
+
     from nuscenes.nuscenes import NuScenes
 
     try:
-        return NuScenes(version=version, dataroot=str(root), verbose=False)
+        with mock.patch("nuscenes.nuscenes.MapMask", _MapMaskNotLoaded):
+            return NuScenes(version=version, dataroot=str(root), verbose=False)
     except Exception as exc:  # the devkit raises bare AssertionError/KeyError/JSON errors
+        bad = _first_bad_table(root / version)
+        if bad:
+            raise SourceError(bad) from None
         raise SourceError(f"{root / version}: not a readable nuScenes dataroot "
                           f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
 
@@ -65,12 +99,13 @@ def official_splits() -> dict[str, str]:
 
 
 def read_lidar_points(path: str) -> np.ndarray:
-    """Points of a ``.pcd.bin`` through the devkit, with the checks it does not make.
+    """Points of a ``.pcd.bin`` (float32 x, y, z, intensity, ring per point), read as the
+    devkit's ``LidarPointCloud.from_file`` reads them, with the checks it does not make: the
+    size, and :func:`~ogmbench.sources.base.check_sweep` against :data:`LIDAR_TOP_LIMITS` (the
+    ring column, which the devkit drops, is checked before it is dropped).
 
     :return: <np.float32: 4, n> x, y, z, intensity in the sensor frame.
     """
-    from nuscenes.utils.data_classes import LidarPointCloud
-
     try:
         size = os.path.getsize(path)
     except OSError:
@@ -79,9 +114,11 @@ def read_lidar_points(path: str) -> np.ndarray:
         raise FrameError(f"{path}: size {size} bytes is not a whole number of 5-float points "
                          "(truncated or not a nuScenes .pcd.bin)")
     try:
-        return LidarPointCloud.from_file(path).points
-    except Exception as exc:
-        raise FrameError(f"{path}: cannot read lidar points ({exc})") from None
+        scan = np.fromfile(path, dtype=np.float32).reshape((-1, 5))
+    except OSError as exc:
+        raise FrameError(f"{path}: cannot read lidar points ({exc.strerror or exc})") from None
+    check_sweep(scan.T, path, LIDAR_TOP_LIMITS)
+    return scan[:, :4].T  # what LidarPointCloud.from_file(path).points returns
 
 
 

@@ -53,7 +53,7 @@ import numpy as np
 
 from ogmbench.grid import GridSpec, transform_matrix
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   hash_split)
+                                   SweepLimits, check_sweep, hash_split)
 from ogmbench.store import safe_scene_name
 
 __all__ = ["PointCloudSource", "PointCloudSceneReader", "parse_extrinsic", "read_poses_csv",
@@ -63,6 +63,9 @@ SCAN_SUFFIXES = (".bin", ".pcd", ".ply")
 POSE_COLUMNS = ("timestamp", "x", "y", "z", "qw", "qx", "qy", "qz")
 _UNITS_TO_US = {"us": Decimal(1), "ns": Decimal("0.001"), "ms": Decimal(1000),
                 "s": Decimal(1_000_000)}
+# Any robot's sensor: no return beyond 1 km; intensities as 8- or 16-bit counts or reflectance in
+# [0, 1]; the ring of a 5-field .bin below 128 (the most beams a spinning LiDAR has).
+SCAN_LIMITS = SweepLimits(max_range_m=1000.0, intensity=(0.0, 65535.0), rings=128, ring_row=4)
 _NUMBER = re.compile(r"^[0-9]+(\.[0-9]+)?$")
 _OPEN3D_HINT = 'reading .pcd/.ply scans needs open3d: pip install -e ".[open3d]"'
 _LIBUSB_HINT = ("open3d is installed but cannot load libusb-1.0: apt-get install -y libusb-1.0-0 "
@@ -203,7 +206,8 @@ def read_scan(path: str | os.PathLike, bin_fields: int = 4) -> np.ndarray:
 
     :return: <np.float32: k, n>: rows x, y, z, intensity (and ring for 5-field ``.bin``); a
         ``.pcd``/``.ply`` without intensity gets intensity 0.
-    :raises FrameError: unreadable, wrong size or empty (the message names the file).
+    :raises FrameError: unreadable, wrong size, empty or implausible (see :data:`SCAN_LIMITS`
+        and :func:`~ogmbench.sources.base.check_sweep`; the message names the file).
     """
     path = os.fspath(path)
     low = path.lower()
@@ -219,7 +223,9 @@ def read_scan(path: str | os.PathLike, bin_fields: int = 4) -> np.ndarray:
             raise FrameError(f"{path}: {len(data)} bytes is not a whole number of points of "
                              f"{bin_fields} float32 values ({bin_fields * 4} bytes each)")
         raw = np.frombuffer(data, dtype="<f4").reshape(-1, bin_fields)
-        return np.ascontiguousarray(raw.T, dtype=np.float32)
+        points = np.ascontiguousarray(raw.T, dtype=np.float32)
+        check_sweep(points, path, SCAN_LIMITS)
+        return points
     if low.endswith((".pcd", ".ply")):
         try:
             o3d = _open3d()
@@ -237,6 +243,7 @@ def read_scan(path: str | os.PathLike, bin_fields: int = 4) -> np.ndarray:
             inten = pc.point.intensity.numpy().reshape(-1)
             if inten.size == xyz.shape[0]:
                 out[3] = inten
+        check_sweep(out, path, SCAN_LIMITS)
         return out
     raise FrameError(f"{path}: not a scan file (expected {', '.join(SCAN_SUFFIXES)})")
 

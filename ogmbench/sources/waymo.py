@@ -57,6 +57,7 @@ import numpy as np
 
 from ogmbench.formats.tfrecord import masked_crc32c
 from ogmbench.grid import GridSpec, invert_transform, se2_from_se3
+from ogmbench.sources.base import SweepLimits, check_sweep
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
                                    hash_split, jpeg_reduction)
 from ogmbench.store import safe_scene_name
@@ -867,7 +868,14 @@ class _PointLoader:
         except Exception as ex:  # noqa: BLE001
             raise FrameError(f"{where} (byte offset {e.offset}): not a Waymo Frame ({ex})"
                              ) from None
-        return frame_points(frame, self.source.lasers, self.source.returns, where)
+        points = frame_points(frame, self.source.lasers, self.source.returns, where)
+        check_sweep(points, where, WAYMO_LIMITS)
+        return points
+
+
+# Waymo stores intensity as an unbounded non-negative float and no ring per point (the range
+# image row is the beam); its lasers are rated to 75 m, so a return beyond 300 m is damage.
+WAYMO_LIMITS = SweepLimits(max_range_m=300.0, intensity=(0.0, float("inf")))
 
 
 def frame_points(frame, lasers: tuple[str, ...] = ("TOP",), returns: tuple[int, ...] = (1,),
