@@ -255,17 +255,22 @@ def source_root(source: Source) -> str | None:
     return os.fspath(root) if root else None
 
 
-def check_out_path(out: str | os.PathLike, dataroot: str | None) -> None:
-    """Refuse an ``--out`` that must not become (or be replaced by) a store, before anything is
-    created or deleted: a file; a folder holding anything that is not a store; a path inside,
-    equal to, or containing the dataroot."""
+def check_out_overlap(out: str | os.PathLike, dataroot: str | None) -> None:
+    """Refuse an ``--out`` inside, equal to, or containing the dataroot (path logic only, so it
+    runs before anything is created, locked or deleted)."""
+    if not dataroot:
+        return
+    o, d = Path(os.path.realpath(out)), Path(os.path.realpath(dataroot))
+    if o == d or o.is_relative_to(d) or d.is_relative_to(o):
+        where = "is" if o == d else ("is inside" if o.is_relative_to(d) else "contains")
+        raise StoreError(f"--out {out} {where} the dataroot {dataroot}; choose an --out "
+                         "outside the raw data")
+
+
+def check_out_target(out: str | os.PathLike) -> None:
+    """Refuse an ``--out`` that is a file or a folder holding anything but a store (checked under
+    the writer lock, so a store another build is creating is never mistaken for such a folder)."""
     out = Path(out)
-    if dataroot:
-        o, d = Path(os.path.realpath(out)), Path(os.path.realpath(dataroot))
-        if o == d or o.is_relative_to(d) or d.is_relative_to(o):
-            where = "is" if o == d else ("is inside" if o.is_relative_to(d) else "contains")
-            raise StoreError(f"--out {out} {where} the dataroot {dataroot}; choose an --out "
-                             "outside the raw data")
     if out.is_symlink() and not out.exists():
         raise StoreError(f"--out {out}: a dangling symbolic link")
     if out.exists():
@@ -331,9 +336,10 @@ def prepare_store(source: Source, out: str | Path, config: BuildConfig, overwrit
     :return: (the store, whether this call created it).
     """
     out = Path(out)
-    check_out_path(out, source_root(source))
+    check_out_overlap(out, source_root(source))
     lock = None if locked else StoreLock(out).acquire()
     try:
+        check_out_target(out)
         wanted = recorded_options(source, config)
         if overwrite and is_store(out):
             remove_store(out)
@@ -345,7 +351,6 @@ def prepare_store(source: Source, out: str | Path, config: BuildConfig, overwrit
                                  f"(store -> this run: {'; '.join(diff)}); use --overwrite to "
                                  "rebuild it or choose another --out")
             return store, False
-        check_out_path(out, source_root(source))  # nothing appeared meanwhile
         attrs = {"build": wanted["build"], "source_config": wanted["source_config"],
                  "split_rule": "official nuScenes split where listed, else sha256(name) -> "
                                "train < 0.7 <= val < 0.85 <= test"}
@@ -393,7 +398,7 @@ def build_store(source: Source, out: str | Path, config: BuildConfig = BuildConf
     start = time.perf_counter()
     out = Path(out)
     # Everything that can be checked is checked before the store is created or touched.
-    check_out_path(out, source_root(source))
+    check_out_overlap(out, source_root(source))
     check_sizes(config, workers if executor == "process" else 1)
     infos, unknown = select_scenes(source.scenes(), scenes)
     if unknown:
@@ -406,6 +411,7 @@ def build_store(source: Source, out: str | Path, config: BuildConfig = BuildConf
     for name in unknown:
         summary.failed.append(SceneReport(name, "", error="not in the dataroot (skipped)"))
     with StoreLock(out):
+        check_out_target(out)
         store, created = prepare_store(source, out, config, overwrite, locked=True)
         try:
             _build_scenes(store, source, out, config, infos, summary, workers, executor,

@@ -89,9 +89,10 @@ def test_bad_arguments_give_one_line_errors(sim_nuscenes_root, tmp_path, args, m
 
 
 def test_not_a_nuscenes_dataroot(tmp_path):
-    (tmp_path / "v1.0-mini").mkdir()
-    (tmp_path / "v1.0-mini" / "scene.json").write_text("[]")
-    out = build_cli(tmp_path, tmp_path / "s.zarr")
+    root = tmp_path / "root"  # --out beside it: an --out inside the dataroot is refused
+    (root / "v1.0-mini").mkdir(parents=True)
+    (root / "v1.0-mini" / "scene.json").write_text("[]")
+    out = build_cli(root, tmp_path / "s.zarr")
     assert out.exit_code == 1 and "not a readable nuScenes dataroot" in out.output
     out = build_cli(tmp_path / "nowhere", tmp_path / "s.zarr")
     assert out.exit_code == 1 and "dataroot is not a directory" in out.output
@@ -99,7 +100,7 @@ def test_not_a_nuscenes_dataroot(tmp_path):
 
 def test_rerun_skips_complete_scenes_and_never_touches_them(sim_nuscenes_root, dataroot_copy, tmp_path):
     out = tmp_path / "s.zarr"
-    assert build_cli(sim_nuscenes_root, out).exit_code == 0
+    assert build_cli(dataroot_copy, out).exit_code == 0
     before = store_arrays(out)
     mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     # Damage the raw data; a rerun must not rebuild (or corrupt) complete scenes.
@@ -111,7 +112,7 @@ def test_rerun_skips_complete_scenes_and_never_touches_them(sim_nuscenes_root, d
     after = store_arrays(out)
     assert before.keys() == after.keys() and all(np.array_equal(before[k], after[k]) for k in before)
     other = CliRunner().invoke(main, ["build-grids", "--dataset", "nuscenes", "--dataroot",
-                                      str(sim_nuscenes_root), "--version", "v1.0-mini", "--out",
+                                      str(dataroot_copy), "--version", "v1.0-mini", "--out",
                                       str(out), "--decay", "0.8", "--no-progress"])
     assert other.exit_code == 1 and "other options" in other.output
 
