@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
@@ -354,9 +355,12 @@ def prepare_store(source: Source, out: str | Path, config: BuildConfig, overwrit
         attrs = {"build": wanted["build"], "source_config": wanted["source_config"],
                  "split_rule": "official nuScenes split where listed, else sha256(name) -> "
                                "train < 0.7 <= val < 0.85 <= test"}
+        existed = out.exists()
         try:
             return OgmStore.create(out, source=source.name, grid=config.grid, **attrs), True
         except OSError as exc:
+            if not existed:  # our own half-made folder: leave nothing behind
+                shutil.rmtree(out, ignore_errors=True)
             raise StoreError(f"{out}: cannot create the store: {exc.strerror or exc}") from None
     finally:
         if lock is not None:

@@ -260,7 +260,7 @@ def _prepare(args):
     """One process of the race: prepare_store with its own fusion mode, at the barrier."""
     scans, out, mode, barrier = args
     from ogmbench.build import BuildConfig, prepare_store
-    from ogmbench.errors import StoreError
+    from ogmbench.store import StoreError
     from ogmbench.fusion import FusionParams
     from ogmbench.sources.pointclouds import PointCloudSource
 
@@ -409,7 +409,7 @@ def test_a_random_bytes_sweep_is_skipped_counted_and_named(dataroot, tmp_path):
     (lambda p: p[5].__setitem__(4, 3.5), "ring indices"),
 ])
 def test_each_plausibility_check_names_the_file(dataroot, damage, reason):
-    from ogmbench.errors import FrameError
+    from ogmbench.sources.base import FrameError
     from ogmbench.sources.nuscenes import read_lidar_points
 
     victim = lidar_files(dataroot)[3]
