@@ -85,7 +85,10 @@ def resolve_config(config_cls: type, presets: dict[str, Any], choice: str):
     unknown = set(data) - known
     if unknown:
         raise TrainingError(f"{path}: unknown config field(s) {', '.join(sorted(unknown))}")
-    return config_cls(**data)
+    try:
+        return config_cls(**data)
+    except (TypeError, ValueError) as exc:  # a config class refusing a value: the user's file
+        raise TrainingError(f"{path}: {exc}") from None
 
 
 def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,

@@ -28,6 +28,8 @@ def write_bin(path, pts: np.ndarray) -> None:
 def random_scan(rng, n=50, fields=4) -> np.ndarray:
     pts = rng.uniform(-20, 20, size=(n, fields)).astype(np.float32)
     pts[:, 2] = rng.uniform(0, 2, n)
+    if fields == 5:  # the ring index of a 5-field scan is a whole beam number
+        pts[:, 4] = rng.integers(0, 32, n)
     return pts
 
 

@@ -63,9 +63,10 @@ SCAN_SUFFIXES = (".bin", ".pcd", ".ply")
 POSE_COLUMNS = ("timestamp", "x", "y", "z", "qw", "qx", "qy", "qz")
 _UNITS_TO_US = {"us": Decimal(1), "ns": Decimal("0.001"), "ms": Decimal(1000),
                 "s": Decimal(1_000_000)}
-# Any robot's sensor: no return beyond 1 km; intensities as 8- or 16-bit counts or reflectance in
-# [0, 1]; the ring of a 5-field .bin below 128 (the most beams a spinning LiDAR has).
-SCAN_LIMITS = SweepLimits(max_range_m=1000.0, intensity=(0.0, 65535.0), rings=128, ring_row=4)
+# Any robot's sensor: no return beyond 1 km; intensity in whatever scale the driver wrote (some
+# write calibrated, signed values), so only finite; the ring of a 5-field .bin a whole number
+# below 128 (the most beams a spinning LiDAR has).
+SCAN_LIMITS = SweepLimits(max_range_m=1000.0, intensity=(-np.inf, np.inf), rings=128, ring_row=4)
 _NUMBER = re.compile(r"^[0-9]+(\.[0-9]+)?$")
 _OPEN3D_HINT = 'reading .pcd/.ply scans needs open3d: pip install -e ".[open3d]"'
 _LIBUSB_HINT = ("open3d is installed but cannot load libusb-1.0: apt-get install -y libusb-1.0-0 "
