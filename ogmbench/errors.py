@@ -35,6 +35,9 @@ class FrameError(OgmbenchError, ValueError):
         super().__init__(message)
         self.reason = reason
 
+    def __reduce__(self):  # keep ``reason`` across processes (pool workers, Ray tasks)
+        return (type(self), (str(self), self.reason))
+
 
 class BuildError(OgmbenchError):
     """A scene could not be built (per-frame faults under ``strict``, a scene too large)."""
