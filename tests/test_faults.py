@@ -377,10 +377,10 @@ def test_a_real_lightning_checkpoint_still_resumes(make_store, tmp_path, monkeyp
     first = CliRunner().invoke(main, args)
     assert first.exit_code == 0, first.output
     monkeypatch.setenv("TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD", "1")
-    again = CliRunner().invoke(main, args + ["--resume", "--max-steps", "4"])
+    again = CliRunner().invoke(main, args + ["--resume"])  # the same config, as resume asks
     assert again.exit_code == 0, again.output
     summary = json.loads((run / "train_summary.json").read_text())
-    assert summary["steps"] == 4
+    assert summary["resumed_from_step"] == 2 and summary["steps"] == 2
 
 
 # ---------------------------------------------------------------------------------------------
