@@ -1,8 +1,12 @@
 """Representation learning models: a ResNet-style VAE per modality and a multi-scale patch
 discriminator (paper section 3.1, appendix "Representation Learning Hyperparameters").
 
-Shapes for the OGM (1 x 128 x 128 -> 64 x 4 x 4); camera and map are the same with 3 input
-channels and a 16 x 4 x 4 latent. Losses live in ``lopr.losses`` and ``lopr.train``.
+The VAE has the topology of the authors' autoencoder (code/configs/autoencoder/
+autoencoder_4x4x64.yaml: per level ``blocks`` residual blocks, attention at the
+``attn_resolutions``, a stride-2 3x3 conv down; a middle of residual-attention-residual; the
+decoder mirrors it with ``blocks + 1`` blocks per level and nearest-neighbour upsampling).
+Shapes for the OGM: 1 x 128 x 128 -> 64 x 4 x 4; one camera image 3 x S x S and one map layer
+1 x S x S -> 16 x 4 x 4. Losses live in ``lopr.losses`` and ``lopr.modules``.
 """
 from __future__ import annotations
 
@@ -34,50 +38,89 @@ class ResBlock(nn.Module):
         return self.skip(x) + h
 
 
+class AttnBlock(nn.Module):
+    """Single-head self-attention over the h*w positions of a feature map, with a residual
+    (the authors' autoencoder has these at 16 x 16 and 8 x 8 and in the middle)."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.norm = nn.GroupNorm(_groups(c), c)
+        self.qkv = nn.Conv2d(c, 3 * c, 1)
+        self.proj = nn.Conv2d(c, c, 1)
+
+    def forward(self, x):  # (B, c, h, w) -> (B, c, h, w)
+        b, c, h, w = x.shape
+        q, k, v = self.qkv(self.norm(x)).flatten(2).transpose(1, 2).chunk(3, dim=-1)
+        out = F.scaled_dot_product_attention(q, k, v)           # (B, h*w, c)
+        return x + self.proj(out.transpose(1, 2).reshape(b, c, h, w))
+
+
 def _widths(cfg: AutoencoderConfig) -> list[int]:
-    """Channels at each of the num_down + 1 resolutions (128, 64, ..., 4)."""
-    return [min(cfg.base_channels * cfg.channel_mult ** i, cfg.max_channels)
-            for i in range(cfg.num_down + 1)]
+    """Channels at each of the num_down + 1 resolution levels, full resolution first."""
+    return [cfg.base_channels * m for m in cfg.channel_mults]
+
+
+def _level(cfg: AutoencoderConfig, c_in: int, c_out: int, res: int, n: int) -> list[nn.Module]:
+    """n residual blocks (c_in -> c_out), each followed by attention at attn_resolutions."""
+    layers, c = [], c_in
+    for _ in range(n):
+        layers.append(ResBlock(c, c_out))
+        if res in cfg.attn_resolutions:
+            layers.append(AttnBlock(c_out))
+        c = c_out
+    return layers
+
+
+def _middle(cfg: AutoencoderConfig, c: int) -> list[nn.Module]:
+    return [ResBlock(c, c), *([AttnBlock(c)] if cfg.mid_attention else []), ResBlock(c, c)]
 
 
 class Encoder(nn.Module):
-    """x (B, C_in, 128, 128) -> mean, logvar (B, c, 4, 4)."""
+    """x (B, C_in, S, S) -> mean, logvar (B, c, s, s), S = s * 2**num_down."""
 
     def __init__(self, cfg: AutoencoderConfig):
         super().__init__()
         w = _widths(cfg)
         self.conv_in = nn.Conv2d(cfg.in_channels, w[0], 3, padding=1)
-        layers = []
-        for i in range(cfg.num_down):  # no residual blocks at full resolution (CPU cost)
-            layers += [ResBlock(w[i], w[i]) for _ in range(cfg.blocks if i else 0)]
-            layers.append(nn.Conv2d(w[i], w[i + 1], 4, stride=2, padding=1))  # /2
-        layers += [ResBlock(w[-1], w[-1]) for _ in range(cfg.blocks)]
+        layers, c, res = [], w[0], cfg.input_size
+        for i in range(cfg.num_down + 1):
+            n = cfg.blocks if (i or cfg.full_res_blocks) else 0
+            layers += _level(cfg, c, w[i], res, n)
+            c = w[i] if n else c
+            if i < cfg.num_down:
+                layers.append(nn.Conv2d(c, c, 3, stride=2, padding=1))       # /2
+                res //= 2
+        layers += _middle(cfg, c)
         self.body = nn.Sequential(*layers)
-        self.norm_out = nn.GroupNorm(_groups(w[-1]), w[-1])
-        self.conv_out = nn.Conv2d(w[-1], 2 * cfg.latent_channels, 3, padding=1)
+        self.norm_out = nn.GroupNorm(_groups(c), c)
+        self.conv_out = nn.Conv2d(c, 2 * cfg.latent_channels, 3, padding=1)
 
     def forward(self, x):
-        h = self.body(self.conv_in(x))                      # (B, w[-1], 4, 4)
+        h = self.body(self.conv_in(x))                      # (B, w[-1], s, s)
         mean, logvar = self.conv_out(F.silu(self.norm_out(h))).chunk(2, dim=1)
-        return mean, logvar.clamp(-30.0, 20.0)              # (B, c, 4, 4) each
+        return mean, logvar.clamp(-30.0, 20.0)              # (B, c, s, s) each
 
 
 class Decoder(nn.Module):
-    """z (B, c, 4, 4) -> logits (B, C_in, 128, 128); sigmoid gives probabilities / pixels."""
+    """z (B, c, s, s) -> logits (B, C_in, S, S); sigmoid gives probabilities / pixels."""
 
     def __init__(self, cfg: AutoencoderConfig):
         super().__init__()
-        w = _widths(cfg)[::-1]
-        self.conv_in = nn.Conv2d(cfg.latent_channels, w[0], 3, padding=1)
-        layers = [ResBlock(w[0], w[0]) for _ in range(cfg.blocks)]
-        for i in range(cfg.num_down):
-            layers += [nn.Upsample(scale_factor=2, mode="nearest"),
-                       nn.Conv2d(w[i], w[i + 1], 3, padding=1)]         # x2
-            last = i == cfg.num_down - 1
-            layers += [ResBlock(w[i + 1], w[i + 1]) for _ in range(0 if last else cfg.blocks)]
+        w = _widths(cfg)
+        c, res = w[-1], cfg.latent_size
+        self.conv_in = nn.Conv2d(cfg.latent_channels, c, 3, padding=1)
+        layers = _middle(cfg, c)
+        for i in reversed(range(cfg.num_down + 1)):
+            n = cfg.blocks + 1 if (i or cfg.full_res_blocks) else 0
+            layers += _level(cfg, c, w[i], res, n)
+            c = w[i] if n else c
+            if i > 0:
+                layers += [nn.Upsample(scale_factor=2, mode="nearest"),
+                           nn.Conv2d(c, c, 3, padding=1)]                    # x2
+                res *= 2
         self.body = nn.Sequential(*layers)
-        self.norm_out = nn.GroupNorm(_groups(w[-1]), w[-1])
-        self.conv_out = nn.Conv2d(w[-1], cfg.in_channels, 3, padding=1)
+        self.norm_out = nn.GroupNorm(_groups(c), c)
+        self.conv_out = nn.Conv2d(c, cfg.in_channels, 3, padding=1)
 
     def forward(self, z):
         return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))

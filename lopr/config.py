@@ -5,9 +5,14 @@ a JSON file holds its fields (nested dicts for the sub-configs). The forecaster 
 record the sub-configs they were built with, so a checkpoint rebuilds its own model.
 
 Values of the ``paper`` preset come from the paper's appendix tables ("Representation Learning
-Hyperparameters", "Stochastic Prediction Hyperparameters") and section 4.2; where the paper is
-silent the choice is marked "(ours)". The ``cpu`` preset is sized for a shared 2-core machine:
-a 15-20 min autoencoder run and a 10-15 min predictor run (see docs/lopr.md).
+Hyperparameters", "Stochastic Prediction Hyperparameters"), section 4.2, and, where the paper is
+silent, from the authors' public code (github.com/BenQLange/lopr_corl_submission, cited as
+``authors: <file>:<line>`` below and in docs/lopr.md). Choices of our own are marked "(ours)".
+The ``cpu`` preset is small enough for a shared 2-core machine (see docs/lopr.md).
+
+Derived values are defined once: an autoencoder's number of downsamplings is
+``len(channel_mults) - 1``, its input size ``latent_size * 2 ** num_down``, and the predictor
+takes each modality's latent shape from the autoencoder configs (:func:`latent_shapes`).
 """
 from __future__ import annotations
 
@@ -19,13 +24,19 @@ from dataclasses import dataclass, fields
 class AutoencoderConfig:
     """One modality's VAE-GAN (architecture only; training weights are in AutoencoderTraining).
 
-    :param in_channels: 1 for OGM, 3 for RGB camera, n_layers (3) for map rasters.
-    :param latent_channels: c of the c x 4 x 4 latent (64 OGM, 16 camera, 16 map).
-    :param base_channels: channels at full resolution (ours; the paper gives none).
-    :param channel_mult: channel multiplier per downsampling level (paper: 2).
-    :param max_channels: cap on channels (ours).
-    :param num_down: downsamplings, 128 / 2**5 = 4.
-    :param blocks: residual blocks per level.
+    :param in_channels: channels of one input image: 1 for an OGM, 3 for one RGB camera,
+        1 for one map layer (each layer is encoded on its own, as the authors do).
+    :param latent_channels: c of the c x latent_size x latent_size latent (64 OGM, 16 camera
+        and map).
+    :param latent_size: spatial size of the latent (4).
+    :param base_channels: channels at full resolution (authors: ``ch: 128``).
+    :param channel_mults: channel multiplier per resolution level, full resolution first
+        (authors: ``ch_mult: [1,1,2,2,4,4]``); ``len - 1`` downsamplings.
+    :param blocks: residual blocks per level (authors: ``num_res_blocks: 2``).
+    :param full_res_blocks: residual blocks at full resolution too (False: skipped, CPU cost).
+    :param attn_resolutions: resolutions that get a self-attention block after each residual
+        block (authors: ``[16, 8]``).
+    :param mid_attention: self-attention between the two middle residual blocks (authors: yes).
     :param disc_channels: discriminator channels of its first layer.
     :param disc_layers: stride-2 layers of each patch discriminator.
     :param disc_scales: scales of the multi-scale discriminator (input, /2, /4, ...).
@@ -33,25 +44,47 @@ class AutoencoderConfig:
 
     in_channels: int = 1
     latent_channels: int = 64
-    base_channels: int = 32
-    channel_mult: int = 2
-    max_channels: int = 256
-    num_down: int = 5
-    blocks: int = 1
-    disc_channels: int = 32
+    latent_size: int = 4
+    base_channels: int = 128
+    channel_mults: tuple[int, ...] = (1, 1, 2, 2, 4, 4)
+    blocks: int = 2
+    full_res_blocks: bool = True
+    attn_resolutions: tuple[int, ...] = (16, 8)
+    mid_attention: bool = True
+    disc_channels: int = 64
     disc_layers: int = 3
-    disc_scales: int = 2
+    disc_scales: int = 1
+
+    @property
+    def num_down(self) -> int:
+        return len(self.channel_mults) - 1
+
+    @property
+    def input_size(self) -> int:
+        """Side of the square image the autoencoder takes (inputs are area-resized to it)."""
+        return self.latent_size * 2 ** self.num_down
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        return (self.latent_channels, self.latent_size, self.latent_size)
 
 
 @dataclass(frozen=True)
 class AutoencoderTraining:
-    """Losses and optimiser of the representation-learning stage.
+    """Losses and optimiser of the representation-learning stage (a VAE-GAN).
 
-    Loss of the encoder/decoder: ``rec_weight * L1 + fm_weight * feature matching``
-    (the weight-free perceptual term that replaces LPIPS) ``+ kl_beta * KL``
-    ``+ adv_weight * non-saturating adversarial`` ``+ path_reg * path-length penalty``.
-    KL is summed over latent elements and divided by the number of input pixels (ours: the paper
-    does not say how its beta = 50 is normalised). Discriminator: non-saturating loss plus
+    Encoder/decoder loss per image, mean over the batch (the authors' normalisation,
+    authors: code/src/modules/losses/contperceptual.py:50-61)::
+
+        NLL = sum_pixels (|x - x_hat| + fm_weight * FM) / exp(logvar) + logvar
+        loss = NLL + kl_beta * sum_latent KL(q(z|x) || N(0, I))
+               + adv_weight * w_adapt * L_adv(G) + path_reg * path-length penalty
+
+    ``logvar`` is one learned scalar per modality (Laplace NLL with a learned scale); FM is
+    discriminator feature matching, our weight-free stand-in for LPIPS (its ImageNet weights
+    cannot be downloaded here). ``w_adapt`` (``adaptive_adv``) is the authors' adaptive weight,
+    ||grad NLL|| / ||grad L_adv|| at the decoder's last layer, so the adversarial term stays in
+    scale with reconstruction for the whole run. Discriminator: non-saturating loss plus
     ``r1_weight / 2 * ||grad_x D(x)||^2`` on real inputs, lazily every ``r1_every`` steps.
     """
 
@@ -60,15 +93,17 @@ class AutoencoderTraining:
     max_steps: int = 80_000
     kl_beta: float = 50.0
     adv_weight: float = 1.0
-    adv_start: int = 0          # steps before the adversarial term switches on (ours)
-    rec_weight: float = 1.0
+    adaptive_adv: bool = True
+    adv_start: int = 0          # iterations before the adversarial term switches on
     fm_weight: float = 1.0
+    logvar_init: float = 0.0
+    learn_logvar: bool = True
     path_reg: float = 2.0
     path_every: int = 4         # lazy regularisation, as StyleGAN2
     r1_weight: float = 10.0
     r1_every: int = 16
-    val_frames: int = 256       # held-out frames scored by reconstruction IS at the end
-    val_every: int = 1000
+    val_frames: int = 256       # held-out frames scored by reconstruction IS
+    val_every: int = 1000       # iterations between reconstruction-IS checks during training
     num_workers: int = 0
 
 
@@ -76,11 +111,11 @@ class AutoencoderTraining:
 class PredictorConfig:
     """The transformer of section 3.2 (appendix table "Stochastic Prediction Hyperparameters").
 
+    Latent shapes are not part of it: they come from the autoencoders (:func:`latent_shapes`).
+
     :param quadrants: k, each c x 4 x 4 latent is cut into k x k spatial quadrants -> k*k tokens
         of c * (4/k)**2 values (OGM: 4 tokens of 256).
     :param inputs: modalities of the scene encoder; ("ogm",) for lopr/lopr-det, all for lopr-all.
-    :param max_frames: positions precomputed for the sinusoidal encoding (rollouts may go beyond
-        training length; 30 + 5 is the evaluation's need).
     """
 
     d_embed: int = 256
@@ -91,20 +126,26 @@ class PredictorConfig:
     dropout: float = 0.01
     z_stoch: int = 64
     quadrants: int = 2
-    ogm_channels: int = 64
-    camera_channels: int = 16
-    map_channels: int = 16
-    latent_size: int = 4
     inputs: tuple[str, ...] = ("ogm",)
-    max_frames: int = 64
 
 
 @dataclass(frozen=True)
 class PredictorTraining:
-    """The three predictor stages: deterministic, low KL (beta_low), KL ramped to beta_high.
+    """The three predictor stages (deterministic, low KL, KL ramped to beta_high), trained on
+    the model's own free-running rollouts from ``past`` ground-truth frames.
 
     Steps per stage replace the paper's epochs (10 deterministic, 10 low-reg) so that a run's
     length does not depend on the store's size.
+
+    :param teacher_forcing: probability, at step 0, of feeding the ground-truth frame instead
+        of the model's own prediction (a scheduled-sampling warm-up, ours); it falls linearly to
+        0 at ``teacher_forcing_steps``. The authors train fully free-running (0).
+    :param mask_start, mask_end, mask_steps: drop probability of each conditioning (camera,
+        map) token, annealed linearly from ``mask_start`` to ``mask_end`` over ``mask_steps``,
+        then 0 (authors: code/src/models/prediction/latent_prediction.py:205-214, over 20 of
+        their 40 epochs).
+    :param val_windows: val windows decoded for IS during training (prior sample, best of
+        ``val_samples``); the written checkpoints are the best on them.
     """
 
     lr: float = 4e-4
@@ -117,9 +158,15 @@ class PredictorTraining:
     ramp_steps: int = 5_000
     beta_low: float = 1e-4
     beta_high: float = 1e-3
-    scheduled_sampling: float = 0.0  # prob. of feeding back the model's own prediction (ours)
+    teacher_forcing: float = 0.0
+    teacher_forcing_steps: int = 0
+    mask_start: float = 1.0
+    mask_end: float = 0.1
+    mask_steps: int = 30_000
     weight_decay: float = 0.01
     val_every: int = 2_000
+    val_windows: int = 16
+    val_samples: int = 10
     conditioned: bool = True   # also train lopr-all (camera + map) when the store has them
 
 
@@ -129,7 +176,7 @@ class LoprConfig:
 
     ogm: AutoencoderConfig = AutoencoderConfig()
     camera: AutoencoderConfig = AutoencoderConfig(in_channels=3, latent_channels=16)
-    map: AutoencoderConfig = AutoencoderConfig(in_channels=3, latent_channels=16)
+    map: AutoencoderConfig = AutoencoderConfig(in_channels=1, latent_channels=16)
     autoencoder: AutoencoderTraining = AutoencoderTraining()
     predictor: PredictorConfig = PredictorConfig()
     predictor_training: PredictorTraining = PredictorTraining()
@@ -138,25 +185,33 @@ class LoprConfig:
     @classmethod
     def from_dict(cls, data: dict) -> "LoprConfig":
         """Nested dicts (a JSON config file) -> LoprConfig; unknown fields raise TypeError."""
-        types = {f.name: f.type for f in fields(cls)}
         sub = {"ogm": AutoencoderConfig, "camera": AutoencoderConfig, "map": AutoencoderConfig,
                "autoencoder": AutoencoderTraining, "predictor": PredictorConfig,
                "predictor_training": PredictorTraining}
-        unknown = set(data) - set(types)
+        unknown = set(data) - {f.name for f in fields(cls)}
         if unknown:
             raise TypeError(f"unknown LoprConfig field(s): {sorted(unknown)}")
-        out = {}
-        for key, value in data.items():
-            if isinstance(value, dict):
-                value = dict(value)
-                if "inputs" in value:
-                    value["inputs"] = tuple(value["inputs"])
-                value = sub[key](**value)
-            out[key] = value
-        return cls(**out)
+        return cls(**{k: sub_config(sub[k], v) if k in sub else v for k, v in data.items()})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def sub_config(cls, value):
+    """A config dataclass from an instance or a dict of its fields (JSON lists -> tuples);
+    unknown fields raise TypeError naming them."""
+    if isinstance(value, cls):
+        return value
+    value = dict(value)
+    unknown = set(value) - {f.name for f in fields(cls)}
+    if unknown:
+        raise TypeError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+
+
+def latent_shapes(autoencoders: dict[str, AutoencoderConfig]) -> dict[str, tuple[int, int, int]]:
+    """{modality: (c, h, w)} of the latents the predictor works on, from the autoencoders."""
+    return {m: cfg.latent_shape for m, cfg in autoencoders.items()}
 
 
 def replace(config, **changes):
@@ -171,25 +226,26 @@ def replace(config, **changes):
 
 PAPER = LoprConfig()
 
-# Sized for 2 CPU cores shared with other training jobs (measured ~8-12 s per autoencoder
-# iteration of all three modalities at batch 8): narrow convolutions at 128 x 128 (8 channels),
-# 120 autoencoder iterations in ~20 min; the predictor keeps the paper's shape
-# (d_embed 256, 2+1 layers) with short stages.
+# Small enough for 2 CPU cores shared with other jobs: narrow convolutions at 128 x 128
+# (8 channels, no full-resolution blocks, no attention), a short run; the predictor keeps the
+# paper's shape (d_embed 256, 2+1 layers) with short stages. Its coordinator-owned redesign
+# lives in the "Trained models that predict" issue; kl_beta is discussed in docs/lopr.md.
+_CPU_AE = dict(base_channels=8, blocks=1, full_res_blocks=False, attn_resolutions=(),
+               mid_attention=False, disc_channels=8, disc_layers=3)
 CPU = LoprConfig(
-    ogm=AutoencoderConfig(base_channels=8, max_channels=128, disc_channels=8, disc_layers=3,
-                          disc_scales=2),
+    ogm=AutoencoderConfig(channel_mults=(1, 2, 4, 8, 16, 16), disc_scales=2, **_CPU_AE),
     # camera and map (conditioning only, never decoded at test) are encoded at 64 x 64
-    camera=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=8, max_channels=64,
-                             num_down=4, disc_channels=8, disc_scales=1),
-    map=AutoencoderConfig(in_channels=3, latent_channels=16, base_channels=8, max_channels=64,
-                          num_down=4, disc_channels=8, disc_scales=1),
+    camera=AutoencoderConfig(in_channels=3, latent_channels=16, channel_mults=(1, 2, 4, 8, 8),
+                             disc_scales=1, **_CPU_AE),
+    map=AutoencoderConfig(in_channels=1, latent_channels=16, channel_mults=(1, 2, 4, 8, 8),
+                          disc_scales=1, **_CPU_AE),
     autoencoder=AutoencoderTraining(lr=5e-4, batch_size=8, max_steps=120, kl_beta=0.01,
                                     adv_weight=0.1, adv_start=60, fm_weight=1.0, path_reg=2.0,
                                     path_every=16, r1_weight=10.0, r1_every=16, val_frames=256,
                                     val_every=60),
     predictor_training=PredictorTraining(lr=4e-4, batch_size=16, det_steps=80, low_steps=25,
-                                         high_steps=25, ramp_steps=15,
-                                         scheduled_sampling=0.0, val_every=65),
+                                         high_steps=25, ramp_steps=15, mask_steps=65,
+                                         val_every=65, val_windows=8, val_samples=4),
 )
 
 PRESETS = {"paper": PAPER, "cpu": CPU}

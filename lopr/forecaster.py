@@ -1,8 +1,8 @@
 """LOPR forecasters: ``lopr-det``, ``lopr`` (stochastic, OGM only), ``lopr-all`` (stochastic,
 OGM + camera + map of the past frames).
 
-predict: encode the past frames with the pretrained VAE encoders (posterior means) -> normalise
--> predictor rollout in latent space (z_stoch = 0 for lopr-det, K draws from N(0, I) otherwise,
+predict: encode the past frames with the pretrained VAE encoders (posterior means, inputs made
+by ``lopr.preprocess``: every camera, one image per map layer) -> normalise -> predictor rollout in latent space (z_stoch = 0 for lopr-det, K draws from N(0, I) otherwise,
 the K samples batched as B*K sequences) -> pretrained OGM decoder -> occupancy probabilities.
 
 A forecaster checkpoint holds every weight it needs (autoencoders + predictor + latent
@@ -17,19 +17,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from lopr.autoencoder import VAE
-from lopr.config import PAPER, AutoencoderConfig, PredictorConfig
+from lopr.config import PAPER, AutoencoderConfig, PredictorConfig, latent_shapes, sub_config
 from lopr.predictor import LoprPredictor
+from lopr.preprocess import encode_means
 
 
 def _cfg(cls, value, default):
-    if value is None:
-        return default
-    if isinstance(value, cls):
-        return value
-    value = dict(value)
-    if "inputs" in value:
-        value["inputs"] = tuple(value["inputs"])
-    return cls(**value)
+    return default if value is None else sub_config(cls, value)
 
 
 class _LoprBase(nn.Module):
@@ -59,7 +53,8 @@ class _LoprBase(nn.Module):
         given = {"ogm": ogm_autoencoder, "camera": camera_autoencoder, "map": map_autoencoder}
         for m in self.inputs:
             self.autoencoders[m] = VAE(_cfg(AutoencoderConfig, given[m], defaults[m]))
-        self.predictor = LoprPredictor(pcfg)
+        self.predictor = LoprPredictor(
+            pcfg, latent_shapes({m: ae.cfg for m, ae in self.autoencoders.items()}))
 
     def parameter_groups(self) -> dict[str, int]:
         """Parameters of the predictor and of each autoencoder (encoder + decoder)."""
@@ -69,23 +64,14 @@ class _LoprBase(nn.Module):
         return out
 
     def encode_past(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Past frames -> normalised latent means, each (B, P, c, 4, 4)."""
+        """Past frames -> normalised latent means: ogm (B, P, c, 4, 4), camera / map
+        (B, P, items, c, 4, 4) (every camera; one latent per map layer)."""
         out = {}
         for m in self.inputs:
-            x = batch[m]
-            if m == "ogm":
-                x = x.to(torch.float32)[:, :, None]                  # (B, P, 1, H, W)
-            elif m == "camera":
-                x = x[:, :, 0].to(torch.float32) / 255.0             # first camera (B, P, 3, H, W)
-            else:
-                x = x.to(torch.float32) / 255.0                      # (B, P, L, H, W)
-            b, p = x.shape[:2]
-            flat = x.flatten(0, 1)
-            size = 4 * 2 ** self.autoencoders[m].cfg.num_down
-            if flat.shape[-2:] != (size, size):
-                flat = F.interpolate(flat, size=(size, size), mode="area")
-            mean, _ = self.autoencoders[m].encode(flat)
-            out[m] = self.predictor.normalize(m, mean.reshape(b, p, *mean.shape[1:]))
+            b, p = batch[m].shape[:2]
+            means = encode_means(self.autoencoders[m], m, batch[m].flatten(0, 1))
+            means = means.reshape(b, p, *means.shape[1:])             # (B, P, items, c, 4, 4)
+            out[m] = self.predictor.normalize(m, means[:, :, 0] if m == "ogm" else means)
         return out
 
     def decode_ogm(self, z: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:

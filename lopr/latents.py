@@ -1,8 +1,9 @@
 """Latent dataset: a store's frames encoded once into VAE posterior means.
 
 Written beside the store as ``<store>.lopr-latents/<autoencoder sha256[:16]>/`` (a Zarr group
-per scene with ``ogm`` <float32: T, 64, 4, 4> and, when encoded, ``camera`` / ``map``
-<float32: T, 16, 4, 4>, plus ``timestamp_us``), so predictor training never re-runs the encoder
+per scene with ``ogm`` <float32: T, 64, 4, 4> and, when encoded, ``camera``
+<float32: T, n_cam, 16, 4, 4> (every camera) and ``map`` <float32: T, n_layers, 16, 4, 4> (one
+latent per layer), plus ``timestamp_us``; inputs made by ``lopr.preprocess``), so predictor training never re-runs the encoder
 and a new autoencoder never reuses stale latents. A scene is marked complete last.
 """
 from __future__ import annotations
@@ -11,27 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import zarr
 
+from lopr.preprocess import encode_means
 from ogmbench.store import OgmStore
 
 
 def latents_path(store_path: str | Path, ae_sha256: str) -> Path:
     store_path = Path(store_path).resolve()
     return store_path.parent / f"{store_path.name}.lopr-latents" / ae_sha256[:16]
-
-
-def _frames_to_input(m: str, frames: np.ndarray, size: int) -> torch.Tensor:
-    if m == "ogm":
-        x = torch.from_numpy(frames).float()[:, None] / 255.0     # (n, 1, H, W)
-    elif m == "camera":
-        x = torch.from_numpy(frames[:, 0]).float() / 255.0         # first camera (n, 3, H, W)
-    else:
-        x = torch.from_numpy(frames).float() / 255.0               # (n, L, H, W)
-    if x.shape[-2:] != (size, size):
-        x = F.interpolate(x, size=(size, size), mode="area")
-    return x
 
 
 @torch.no_grad()
@@ -52,10 +41,9 @@ def encode_store(store: OgmStore | str | Path, autoencoders: dict, ae_sha256: st
             if arr is None:
                 continue
             data = np.asarray(arr[:])
-            size = 4 * 2 ** vae.cfg.num_down
-            means = [vae.encode(_frames_to_input(m, data[i:i + batch], size))[0]
-                     for i in range(0, len(data), batch)]
-            out[m] = torch.cat(means).numpy().astype(np.float32)
+            means = torch.cat([encode_means(vae, m, data[i:i + batch], batch)
+                               for i in range(0, len(data), batch)]).numpy().astype(np.float32)
+            out[m] = means[:, 0] if m == "ogm" else means       # (T, [items,] c, 4, 4)
         g = group.require_group(name)
         g.attrs.update({"complete": False, "split": str(scene.split)})
         for key, value in out.items():
@@ -66,6 +54,7 @@ def encode_store(store: OgmStore | str | Path, autoencoders: dict, ae_sha256: st
 
 
 def load_latents(root: str | Path, scenes: list[str]) -> dict[str, dict[str, np.ndarray]]:
-    """{scene: {"ogm": (T, 64, 4, 4), "camera"?, "map"?, "timestamp_us": (T,)}} in memory."""
+    """{scene: {"ogm": (T, c, 4, 4), "camera"?: (T, n_cam, c, 4, 4), "map"?: (T, L, c, 4, 4),
+    "timestamp_us": (T,)}} in memory."""
     group = zarr.open_group(str(root), mode="r")
     return {s: {k: np.asarray(group[s][k][:]) for k in group[s].array_keys()} for s in scenes}

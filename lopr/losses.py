@@ -1,10 +1,12 @@
 """LOPR losses, kept out of the models' ``forward``.
 
-Autoencoder (section 3.1): reconstruction L1, a weight-free perceptual term (discriminator
+Autoencoder (section 3.1), in the authors' normalisation (per image sums, mean over the batch):
+a Laplace NLL with a learned log-scale on L1 + a weight-free perceptual term (discriminator
 feature matching, replacing LPIPS whose ImageNet weights cannot be downloaded here), KL to
-N(0, I), a non-saturating adversarial loss, R1 on the discriminator and StyleGAN2's path-length
-penalty on the decoder. Predictor (section 3.2): MSE in latent space plus beta * KL of the
-posterior over z_stoch to N(0, I).
+N(0, I) summed over latent elements, a non-saturating adversarial loss with the authors'
+adaptive weight, R1 on the discriminator and StyleGAN2's path-length penalty on the decoder.
+Predictor (section 3.2): MSE in latent space plus beta * KL of the posterior over z_stoch to
+N(0, I), averaged over z_stoch's dimensions (authors: variational_split_transformer_prediction.py:203).
 """
 from __future__ import annotations
 
@@ -27,10 +29,28 @@ def kl_normal(mean, logvar, mean2=None, logvar2=None):
                   * torch.exp(-logvar2) - 1.0)
 
 
-def vae_kl(mean, logvar, pixels: int):
-    """KL of q(z|x) to N(0, I) summed over latent elements, divided by the input's pixel count
-    (so its weight is comparable to a per-pixel reconstruction loss); mean over the batch."""
-    return kl_normal(mean, logvar).flatten(1).sum(1).mean() / pixels
+def vae_kl(mean, logvar):
+    """KL of q(z|x) to N(0, I), summed over the latent elements of an image, mean over the batch
+    (mean, logvar <B, c, h, w>) -> scalar."""
+    return kl_normal(mean, logvar).flatten(1).sum(1).mean()
+
+
+def reconstruction_nll(rec, x, logvar, perceptual=None):
+    """Laplace NLL with one learned log-scale: per image ``sum_pixels (|x - rec| + perceptual)
+    / exp(logvar) + logvar``, mean over the batch (rec, x <B, C, H, W>; perceptual a scalar or
+    <B> added to every pixel's error, as LPIPS is in the authors' loss)."""
+    err = (rec - x).abs().flatten(1)                                  # (B, C*H*W)
+    if perceptual is not None:
+        err = err + torch.as_tensor(perceptual).reshape(-1, 1)
+    return (err / torch.exp(logvar) + logvar).sum(1).mean()
+
+
+def adaptive_weight(nll, adv, last_layer: torch.Tensor, max_weight: float = 1e4):
+    """||d nll / d last_layer|| / ||d adv / d last_layer|| (detached), the authors' balance of
+    the adversarial against the reconstruction gradient at the decoder's last layer."""
+    (g_nll,) = torch.autograd.grad(nll, last_layer, retain_graph=True)
+    (g_adv,) = torch.autograd.grad(adv, last_layer, retain_graph=True)
+    return (g_nll.norm() / (g_adv.norm() + 1e-4)).clamp(0.0, max_weight).detach()
 
 
 def generator_adversarial(fake_outputs):
@@ -82,5 +102,7 @@ def latent_mse(pred, target):
 
 
 def posterior_kl(mean, logvar):
-    """KL of q(z_stoch | z_0:T) to N(0, I), summed over z_stoch dims, mean over the batch."""
-    return kl_normal(mean, logvar).sum(-1).mean()
+    """KL of q(z_stoch | z_0:T) to N(0, I), averaged over z_stoch's dimensions and the batch
+    (mean, logvar <B, z_stoch>) -> scalar (the authors' reduction; a sum would weigh it
+    z_stoch times more at the same beta)."""
+    return kl_normal(mean, logvar).mean()

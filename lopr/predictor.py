@@ -4,13 +4,19 @@ Notation: B batch, P past frames, T frames in a sequence, Q = k*k quadrant token
 D token length of a modality (OGM: 64 x 2 x 2 = 256), d = d_embed.
 
 - each latent (c, 4, 4) is cut into k x k spatial quadrants -> Q tokens of c * (4/k)**2;
+  camera and map latents come as ``items`` per frame (one per camera, one per map layer),
+  <B, P, items, c, 4, 4>, and give P * items * Q tokens;
 - scene encoder: a full-attention transformer over the past tokens of every input modality
-  -> scene_emb, (B, P*Q*M, d);
+  -> scene_emb, (B, S, d); conditioning tokens can be masked out (a key-padding mask, also
+  applied where the decoder reads scene_emb, so a masked token changes nothing downstream);
 - posterior q(z_stoch | z_0:T): a full-attention transformer over all OGM tokens (past and
   future) with a summary token -> mean, logvar (B, z_stoch);
 - decoder: a causal transformer over OGM tokens with memory [scene_emb, z_stoch]; the outputs
   at frame t predict frame t + 1 (a token sees its own and earlier frames only), as a residual
   on frame t's latent (ours: starts as the last-frame predictor);
+- rollout: autoregressive and differentiable; a ``feed`` function picks the frame fed back at
+  each step (the prediction for free-running training, or a mix with the ground truth for a
+  scheduled-sampling warm-up);
 - positions: sinusoidal encoding of the token index t*Q + q, computed for any length, so a
   model trained on 15 future frames rolls out to 30.
 
@@ -24,7 +30,9 @@ import math
 import torch
 import torch.nn as nn
 
-from lopr.config import PredictorConfig
+from lopr.config import PAPER, PredictorConfig, latent_shapes as _latent_shapes
+
+CONDITIONING = ("camera", "map")
 
 
 def split_tokens(z: torch.Tensor, k: int) -> torch.Tensor:
@@ -65,15 +73,26 @@ def _encoder(cfg: PredictorConfig, layers: int) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
 
+def _paper_shapes() -> dict[str, tuple[int, int, int]]:
+    return _latent_shapes({"ogm": PAPER.ogm, "camera": PAPER.camera, "map": PAPER.map})
+
+
 class LoprPredictor(nn.Module):
-    def __init__(self, cfg: PredictorConfig = PredictorConfig()):
+    """:param latent_shapes: {modality: (c, h, w)} of the autoencoders' latents (default: the
+        paper preset's); see ``lopr.config.latent_shapes``."""
+
+    def __init__(self, cfg: PredictorConfig = PredictorConfig(),
+                 latent_shapes: dict[str, tuple[int, int, int]] | None = None):
         super().__init__()
         self.cfg = cfg
-        k, s = cfg.quadrants, cfg.latent_size // cfg.quadrants
+        shapes = dict(latent_shapes or _paper_shapes())
+        if "ogm" not in shapes or any(m not in shapes for m in cfg.inputs):
+            raise ValueError(f"latent shapes {sorted(shapes)} do not cover ogm and {cfg.inputs}")
+        self.latent_shapes = {m: tuple(v) for m, v in shapes.items()}
+        k = cfg.quadrants
         self.q = k * k
-        self.channels = {"ogm": cfg.ogm_channels, "camera": cfg.camera_channels,
-                         "map": cfg.map_channels}
-        dims = {m: c * s * s for m, c in self.channels.items()}  # token length per modality
+        self.channels = {m: v[0] for m, v in self.latent_shapes.items()}
+        dims = {m: c * (h // k) * (w // k) for m, (c, h, w) in self.latent_shapes.items()}
         d = cfg.d_embed
         # scene encoder: past tokens of each modality -> scene_emb
         self.scene_embed = nn.ModuleDict({m: nn.Linear(dims[m], d) for m in cfg.inputs})
@@ -99,33 +118,67 @@ class LoprPredictor(nn.Module):
             self.register_buffer(f"scale_{m}", torch.ones(c))
 
     # -- latents <-> tokens -------------------------------------------------------------------
-    def normalize(self, m: str, z):  # (B, T, c, h, w) raw -> normalised
+    def normalize(self, m: str, z):  # (..., c, h, w) raw -> normalised per channel
         return (z - getattr(self, f"shift_{m}")[:, None, None]) / getattr(self, f"scale_{m}")[:, None, None]
 
     def denormalize(self, m: str, z):
         return z * getattr(self, f"scale_{m}")[:, None, None] + getattr(self, f"shift_{m}")[:, None, None]
 
-    def tokens(self, z):  # (B, T, c, 4, 4) -> (B, T*Q, D)
-        t = split_tokens(z, self.cfg.quadrants)
-        return t.flatten(1, 2)
+    def tokens(self, z):  # (B, T, c, h, w) or (B, T, items, c, h, w) -> (B, T*items*Q, D)
+        if z.dim() == 6:
+            z = z.flatten(1, 2)
+        return split_tokens(z, self.cfg.quadrants).flatten(1, 2)
 
-    def latents(self, tokens, frames: int):  # (B, T*Q, D) -> (B, T, c, 4, 4)
-        b = tokens.shape[0]
-        s = self.cfg.latent_size
-        return merge_tokens(tokens.reshape(b, frames, self.q, -1), self.cfg.ogm_channels, s, s,
+    def latents(self, tokens, frames: int):  # (B, T*Q, D) -> (B, T, c, h, w) of the OGM
+        c, h, w = self.latent_shapes["ogm"]
+        return merge_tokens(tokens.reshape(tokens.shape[0], frames, self.q, -1), c, h, w,
                             self.cfg.quadrants)
+
+    # -- modality masking ---------------------------------------------------------------------
+    def _token_counts(self, past: dict[str, torch.Tensor]) -> list[int]:
+        return [self.tokens(past[m][:1]).shape[1] for m in self.cfg.inputs]
+
+    def scene_padding(self, past: dict[str, torch.Tensor], drop_prob: float = 0.0,
+                      masked=(), generator: torch.Generator | None = None):
+        """Key-padding mask of the scene tokens, <bool: B, S> (True = masked), or None.
+
+        Each conditioning (camera, map) token is dropped with ``drop_prob`` on its own (as the
+        authors do); every token of the modalities in ``masked`` is dropped. OGM tokens never
+        are, so no query is left without keys.
+        """
+        if drop_prob <= 0 and not masked:
+            return None
+        b, device = len(past["ogm"]), past["ogm"].device
+        parts = []
+        for m, n in zip(self.cfg.inputs, self._token_counts(past)):
+            if m == "ogm":
+                parts.append(torch.zeros(b, n, dtype=torch.bool, device=device))
+            elif m in masked:
+                parts.append(torch.ones(b, n, dtype=torch.bool, device=device))
+            else:
+                u = torch.rand(b, n, generator=generator, device=None if generator else device)
+                parts.append(u.to(device) < drop_prob)
+        return torch.cat(parts, dim=1)
+
+    @staticmethod
+    def _memory_padding(padding, b: int, device):
+        """Scene padding plus the (never masked) z_stoch token, <bool: B, S+1>, or None."""
+        if padding is None:
+            return None
+        return torch.cat([padding, torch.zeros(b, 1, dtype=torch.bool, device=device)], dim=1)
 
     def _pe(self, n: int, like):
         return sinusoidal_encoding(n, self.cfg.d_embed, like.device).to(like.dtype)
 
     # -- the three networks -------------------------------------------------------------------
-    def encode_scene(self, past: dict[str, torch.Tensor]) -> torch.Tensor:
-        """past[m] (B, P, c_m, 4, 4) normalised latents -> scene_emb (B, P*Q*M, d)."""
+    def encode_scene(self, past: dict[str, torch.Tensor], padding=None) -> torch.Tensor:
+        """past["ogm"] (B, P, c, 4, 4), past[camera|map] (B, P, items, c_m, 4, 4) normalised
+        latents -> scene_emb (B, S, d); ``padding`` <bool: B, S> from :meth:`scene_padding`."""
         parts = []
         for i, m in enumerate(self.cfg.inputs):
-            x = self.scene_embed[m](self.tokens(past[m]))            # (B, P*Q, d)
+            x = self.scene_embed[m](self.tokens(past[m]))            # (B, P*items*Q, d)
             parts.append(x + self._pe(x.shape[1], x) + self.modality[i])
-        return self.scene_encoder(torch.cat(parts, dim=1))
+        return self.scene_encoder(torch.cat(parts, dim=1), src_key_padding_mask=padding)
 
     def posterior_params(self, ogm: torch.Tensor):
         """ogm (B, T, c, 4, 4), past and future -> mean, logvar (B, z_stoch)."""
@@ -135,42 +188,51 @@ class LoprPredictor(nn.Module):
         mean, logvar = self.post_head(self.posterior(x)[:, 0]).chunk(2, dim=-1)
         return mean, logvar.clamp(-10.0, 10.0)
 
-    def decode(self, ogm: torch.Tensor, scene_emb: torch.Tensor, z: torch.Tensor):
+    def decode(self, ogm: torch.Tensor, scene_emb: torch.Tensor, z: torch.Tensor,
+               padding=None):
         """ogm (B, T, c, 4, 4) frames 0..T-1 -> predictions of frames 1..T, (B, T, c, 4, 4)."""
         frames = ogm.shape[1]
         x = self.dec_embed(self.tokens(ogm))                          # (B, T*Q, d)
         x = x + self._pe(x.shape[1], x)
         memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)  # (B, S+1, d)
         mask = frame_causal_mask(frames, self.q, x.device)
-        h = self.decoder(x, memory, tgt_mask=mask)
+        h = self.decoder(x, memory, tgt_mask=mask,
+                         memory_key_padding_mask=self._memory_padding(padding, len(x), x.device))
         # residual: each token predicts its change from the same quadrant one frame earlier
         # (the head starts at zero, so an untrained model repeats the last frame)
         return ogm + self.latents(self.head(self.norm_out(h)), frames)
 
     # -- use ----------------------------------------------------------------------------------
-    def forward(self, past: dict[str, torch.Tensor], future: torch.Tensor, z: torch.Tensor):
-        """Teacher-forced: past[m] (B, P, c, 4, 4), future (B, F, c, 4, 4) normalised, z
+    def forward(self, past: dict[str, torch.Tensor], future: torch.Tensor, z: torch.Tensor,
+                padding=None):
+        """Teacher-forced: past["ogm"] (B, P, c, 4, 4), future (B, F, c, 4, 4) normalised, z
         (B, z_stoch) -> predicted future (B, F, c, 4, 4)."""
         p, f = past["ogm"].shape[1], future.shape[1]
         seq = torch.cat([past["ogm"], future[:, :-1]], dim=1)         # frames 0..P+F-2
-        return self.decode(seq, self.encode_scene(past), z)[:, p - 1:p - 1 + f]
+        return self.decode(seq, self.encode_scene(past, padding), z, padding)[:, p - 1:p - 1 + f]
 
     def rollout(self, past: dict[str, torch.Tensor], horizon: int, z: torch.Tensor,
-                scene_emb: torch.Tensor | None = None):
-        """Autoregressive: past[m] (B, P, c, 4, 4), z (B, z_stoch) -> (B, horizon, c, 4, 4).
+                scene_emb: torch.Tensor | None = None, padding=None, feed=None):
+        """Autoregressive: past (see :meth:`encode_scene`), z (B, z_stoch) -> predicted
+        frames (B, horizon, c, 4, 4), differentiable through every step.
+
+        :param feed: ``feed(step, prediction)`` -> the frame fed back as input for step + 1
+            (default: the prediction itself, free-running); scheduled sampling mixes in the
+            ground truth here. The next prediction is a residual on the frame fed back.
 
         Incremental: each new frame's Q tokens attend to the cached layer inputs of the earlier
         frames (equal to re-running :meth:`decode` on the whole sequence, since earlier tokens
         never see later ones; see ``rollout_reference``), so a step costs O(T), not O(T^2).
         """
-        scene_emb = self.encode_scene(past) if scene_emb is None else scene_emb
+        scene_emb = self.encode_scene(past, padding) if scene_emb is None else scene_emb
         memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)
+        mem_pad = self._memory_padding(padding, len(memory), memory.device)
         seq = past["ogm"]
         p, q = seq.shape[1], self.q
         x = self.dec_embed(self.tokens(seq))
         x = x + self._pe(x.shape[1], x)
         cache = [None] * len(self.decoder.layers)
-        h = self._decode_cached(x, memory, cache, frames=p)       # (B, P*Q, d)
+        h = self._decode_cached(x, memory, cache, frames=p, memory_padding=mem_pad)
         last = seq[:, -1:]
         outs = []
         for step in range(horizon):
@@ -178,13 +240,13 @@ class LoprPredictor(nn.Module):
             outs.append(nxt)
             if step == horizon - 1:
                 break
-            x = self.dec_embed(self.tokens(nxt))
+            last = nxt if feed is None else feed(step, nxt)
+            x = self.dec_embed(self.tokens(last))
             x = x + self._pe((p + step + 1) * q, x)[-q:]
-            h = self._decode_cached(x, memory, cache, frames=1)
-            last = nxt
+            h = self._decode_cached(x, memory, cache, frames=1, memory_padding=mem_pad)
         return torch.cat(outs, dim=1)
 
-    def _decode_cached(self, x, memory, cache: list, frames: int):
+    def _decode_cached(self, x, memory, cache: list, frames: int, memory_padding=None):
         """Decoder layers (norm_first) on new tokens x (B, n, d) of ``frames`` frames, keys and
         values from ``cache`` (per layer, the inputs of all earlier tokens) plus x itself."""
         new_mask = frame_causal_mask(frames, self.q, x.device)
@@ -198,15 +260,16 @@ class LoprPredictor(nn.Module):
             kv = layer.norm1(full)
             x = x + layer.dropout1(layer.self_attn(layer.norm1(x), kv, kv, attn_mask=mask,
                                                    need_weights=False)[0])
-            x = x + layer._mha_block(layer.norm2(x), memory, None, None)
+            x = x + layer._mha_block(layer.norm2(x), memory, None, memory_padding)
             x = x + layer._ff_block(layer.norm3(x))
         return x
 
-    def rollout_reference(self, past: dict[str, torch.Tensor], horizon: int, z: torch.Tensor):
+    def rollout_reference(self, past: dict[str, torch.Tensor], horizon: int, z: torch.Tensor,
+                          padding=None):
         """Rollout by re-running the full causal decoder each step (slow; for tests)."""
-        scene_emb = self.encode_scene(past)
+        scene_emb = self.encode_scene(past, padding)
         seq = past["ogm"]
         for _ in range(horizon):
-            nxt = self.decode(seq, scene_emb, z)[:, -1:]
+            nxt = self.decode(seq, scene_emb, z, padding)[:, -1:]
             seq = torch.cat([seq, nxt], dim=1)
         return seq[:, past["ogm"].shape[1]:]

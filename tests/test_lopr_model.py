@@ -11,12 +11,15 @@ from lopr.autoencoder import VAE, MultiScaleDiscriminator
 from lopr.config import CPU, PAPER, PRESETS, AutoencoderConfig, LoprConfig, PredictorConfig
 from lopr.forecaster import Lopr, LoprDeterministic
 from lopr.losses import kl_normal, posterior_kl, vae_kl
+from lopr.modules import beta_schedule
 from lopr.predictor import LoprPredictor, frame_causal_mask, merge_tokens, split_tokens
-from lopr.train import beta_schedule, load_config
+from lopr.train import load_config
 from ogmbench.forecaster import create_forecaster, load_forecaster, save_checkpoint
 from ogmbench.grid import GridSpec
 
 SMALL = PredictorConfig(d_embed=32, d_ff=32, z_stoch=8, dropout=0.0)
+TINY_AE = AutoencoderConfig(base_channels=4, channel_mults=(1, 2, 2, 2), blocks=1,
+                            attn_resolutions=(8,), disc_channels=4)
 
 
 def _model(cfg=SMALL):
@@ -27,11 +30,13 @@ def _model(cfg=SMALL):
     return model.eval()
 
 
-def _past(b=2, p=5, cfg=SMALL, seed=0):
+def _past(b=2, p=5, cameras=1, layers=3, seed=0):
+    """Normalised past latents in the paper's shapes: ogm (B, P, 64, 4, 4), camera
+    (B, P, cameras, 16, 4, 4), map (B, P, layers, 16, 4, 4)."""
     g = torch.Generator().manual_seed(seed)
-    return {"ogm": torch.randn(b, p, cfg.ogm_channels, 4, 4, generator=g),
-            "camera": torch.randn(b, p, cfg.camera_channels, 4, 4, generator=g),
-            "map": torch.randn(b, p, cfg.map_channels, 4, 4, generator=g)}
+    return {"ogm": torch.randn(b, p, 64, 4, 4, generator=g),
+            "camera": torch.randn(b, p, cameras, 16, 4, 4, generator=g),
+            "map": torch.randn(b, p, layers, 16, 4, 4, generator=g)}
 
 
 def test_token_split_merge_exact_inverse():
@@ -84,7 +89,7 @@ def test_z_stoch_changes_rollouts_and_seed_reproduces():
 
 def test_forecaster_samples_differ_and_seed_reproduces():
     grid = GridSpec(32, 32, 1.0)
-    ae = dataclasses.asdict(AutoencoderConfig(base_channels=4, max_channels=8, num_down=3))
+    ae = dataclasses.asdict(TINY_AE)
     model = Lopr(grid=grid, ogm_autoencoder=ae, predictor=dataclasses.asdict(SMALL)).eval()
     torch.nn.init.normal_(model.predictor.head.weight, std=0.1)
     batch = {"ogm": torch.rand(2, 5, 32, 32)}
@@ -103,7 +108,7 @@ def test_kl_zero_for_identical_distributions():
     mean, logvar = torch.randn(4, 64), torch.randn(4, 64)
     assert torch.allclose(kl_normal(mean, logvar, mean, logvar), torch.zeros(4, 64), atol=1e-6)
     assert float(posterior_kl(torch.zeros(3, 8), torch.zeros(3, 8))) == 0.0
-    assert float(vae_kl(torch.zeros(2, 4, 4, 4), torch.zeros(2, 4, 4, 4), 100)) == 0.0
+    assert float(vae_kl(torch.zeros(2, 4, 4, 4), torch.zeros(2, 4, 4, 4))) == 0.0
     assert float(posterior_kl(mean, logvar)) > 0.0
 
 
@@ -132,7 +137,7 @@ def test_incremental_rollout_equals_full_recompute():
     torch.manual_seed(0)
     for cfg in (SMALL, dataclasses.replace(SMALL, n_dec=2, inputs=("ogm", "camera", "map"))):
         model = _model(cfg)
-        past, z = _past(cfg=cfg), torch.randn(2, cfg.z_stoch)
+        past, z = _past(), torch.randn(2, cfg.z_stoch)
         with torch.no_grad():
             fast, slow = model.rollout(past, 12, z), model.rollout_reference(past, 12, z)
         assert torch.allclose(fast, slow, atol=1e-4), (fast - slow).abs().max()
@@ -160,7 +165,7 @@ def test_conditioned_scene_uses_camera_and_map():
     torch.manual_seed(0)
     cfg = dataclasses.replace(SMALL, inputs=("ogm", "camera", "map"))
     model = _model(cfg)
-    past = _past(cfg=cfg)
+    past = _past()
     z = torch.zeros(2, cfg.z_stoch)
     with torch.no_grad():
         a = model.rollout(past, 3, z)
@@ -172,7 +177,7 @@ def test_conditioned_scene_uses_camera_and_map():
 def test_autoencoder_shapes_paper_and_cpu():
     for cfg in (CPU.ogm, CPU.camera, CPU.map):
         vae = VAE(cfg)
-        size = 4 * 2 ** cfg.num_down              # OGM 128; cpu camera/map 64
+        size = cfg.input_size                     # OGM 128; cpu camera/map 64
         x = torch.rand(2, cfg.in_channels, size, size)
         logits, mean, logvar = vae(x)
         assert logits.shape == x.shape and mean.shape == (2, cfg.latent_channels, 4, 4)
@@ -195,7 +200,7 @@ def test_registered_default_buildable_predictor_under_4m():
 
 def test_checkpoint_roundtrip(tmp_path):
     grid = GridSpec(32, 32, 1.0)
-    ae = dataclasses.asdict(AutoencoderConfig(base_channels=4, max_channels=8, num_down=3))
+    ae = dataclasses.asdict(TINY_AE)
     config = {"ogm_autoencoder": ae, "predictor": dataclasses.asdict(SMALL)}
     model = Lopr(grid=grid, **config)
     save_checkpoint(tmp_path / "m.safetensors", model, grid, config=json.loads(json.dumps(config)))

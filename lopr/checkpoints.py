@@ -1,0 +1,59 @@
+"""LOPR's files: the autoencoders of the first stage (one safetensors file, configs as
+metadata) and the forecaster checkpoints the predictor stage writes (through
+``ogmbench.forecaster.save_checkpoint``). No pickles."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from lopr.autoencoder import VAE
+from lopr.config import AutoencoderConfig, LoprConfig, sub_config
+from lopr.predictor import LoprPredictor
+from ogmbench.forecaster import file_sha256, save_checkpoint
+from ogmbench.training import TrainingError
+
+AE_FILE = "autoencoder.safetensors"
+
+
+def save_autoencoders(path: Path, vaes: dict, cfg: LoprConfig, extra: dict | None = None) -> str:
+    """{modality: VAE} -> one safetensors file; :return: its sha256."""
+    from safetensors.torch import save_file
+    state = {f"{m}.{k}": v.detach().cpu().contiguous()
+             for m, vae in vaes.items() for k, v in vae.state_dict().items()}
+    meta = {"configs": {m: dataclasses.asdict(getattr(cfg, m)) for m in vaes}, **(extra or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file(state, str(path), metadata={"lopr_autoencoder": json.dumps(meta)})
+    return file_sha256(path)
+
+
+def load_autoencoders(path: str | Path) -> tuple[dict[str, VAE], dict, str]:
+    """Autoencoders written by :func:`save_autoencoders`.
+
+    :return: ({modality: VAE in eval mode}, {modality: AutoencoderConfig dict}, sha256)."""
+    from safetensors import safe_open
+    path = Path(path)
+    if not path.is_file():
+        raise TrainingError(f"{path}: no autoencoder checkpoint (run --stage autoencoder first)")
+    with safe_open(str(path), framework="pt") as f:
+        meta = json.loads((f.metadata() or {})["lopr_autoencoder"])
+        state = {k: f.get_tensor(k) for k in f.keys()}
+    vaes = {}
+    for m, c in meta["configs"].items():
+        vae = VAE(sub_config(AutoencoderConfig, c))
+        vae.load_state_dict({k[len(m) + 1:]: v for k, v in state.items() if k.startswith(m + ".")})
+        vaes[m] = vae.eval()
+    return vaes, meta["configs"], file_sha256(path)
+
+
+def write_forecaster(path: Path, cls, predictor: LoprPredictor, vaes: dict, ae_configs: dict,
+                     grid, extra: dict) -> Path:
+    """A forecaster checkpoint of class ``cls`` (its autoencoders + ``predictor``)."""
+    config = {f"{m}_autoencoder": ae_configs[m] for m in cls.inputs}
+    config["predictor"] = dataclasses.asdict(predictor.cfg)
+    model = cls(grid=grid, **config)
+    for m in cls.inputs:
+        model.autoencoders[m].load_state_dict(vaes[m].state_dict())
+    model.predictor.load_state_dict(predictor.state_dict())
+    save_checkpoint(path, model, grid, config=json.loads(json.dumps(config)), extra=extra)
+    return path
