@@ -120,7 +120,9 @@ def train_autoencoder(request: TrainRequest, cfg: LoprConfig) -> Path:
     (out / "reconstruction.json").write_text(json.dumps(report, indent=1))
     write_train_report(out, {
         "model": "lopr", "stage": "autoencoder", "config": request.config,
-        "iterations": steps, "optimizer_steps": int(trainer.global_step), "wall_s": wall,
+        "iterations": steps, "optimizer_steps": int(trainer.global_step),
+        "optimizer_steps_this_attempt": int(trainer.global_step) - module.start_step,
+        "wall_s": wall,
         "batch_size": t.batch_size, "modalities": module.modalities,
         "images_per_s_this_attempt": t.batch_size * len(module.modalities)
         * (trainer.global_step - module.start_step) / 2 / wall, "resumed": request.resume,
@@ -213,7 +215,9 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                           "stage": beta_schedule(chosen[path.stem]["step"] - 1, t)[0]})
         written.append(path)
     summary = {"model": name, "stage": "predictor", "config": request.config,
-               "steps": int(trainer.global_step), "wall_s": wall, "batch_size": t.batch_size,
+               "steps": int(trainer.global_step),
+               "steps_this_attempt": int(trainer.global_step) - module.start_step,
+               "wall_s": wall, "batch_size": t.batch_size,
                "windows_per_s_this_attempt": t.batch_size * (trainer.global_step
                                                              - module.start_step) / wall,
                "resumed": resume, "selected": chosen, "last_val": module.last_scores}
