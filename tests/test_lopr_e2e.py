@@ -56,7 +56,17 @@ def test_train_evaluate_leaderboard(tiny_store):
     rec = json.loads((runs / "lopr-autoencoder" / "reconstruction.json").read_text())
     assert set(rec["held_out"]) == {"val", "test"}
     assert rec["modalities"] == ["ogm", "camera", "map"]
-    assert rec["held_out"]["val"]["IS_mean"] > 0
+    # the reported IS is the written autoencoder's: recomputing it from the file agrees
+    from lopr.checkpoints import load_autoencoders
+    from lopr.data import FrameData
+    from lopr.modules import reconstruction_scores
+    from ogmbench.store import OgmStore
+    vaes, _, _ = load_autoencoders(runs / "lopr-autoencoder" / "autoencoder.safetensors")
+    frames = FrameData(OgmStore.open(store), "val", ("ogm",),
+                       {"ogm": vaes["ogm"].cfg.input_size}, max_frames=8)
+    again = reconstruction_scores(vaes["ogm"], frames)
+    assert again["IS_mean"] == pytest.approx(rec["held_out"]["val"]["IS_mean"], rel=1e-5)
+    assert again["frames"] == rec["held_out"]["val"]["frames"] == 8
     _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
           config, "--out", str(runs / "lopr-predictor"), "--no-progress"])
     pred_dir = runs / "lopr-predictor"

@@ -1,0 +1,1 @@
+"""Small, reproducible LOPR experiments (each a ``python -m`` script; results in docs/lopr.md)."""
