@@ -283,9 +283,10 @@ class PredictorModule(pl.LightningModule):
         past, future = batch["past"], batch["future"]
         step = self.global_step
         stage, beta = beta_schedule(step, self.tcfg)
-        tf, drop = teacher_forcing_prob(step, self.tcfg), mask_prob(step, self.tcfg)
         b, z_dim = len(future), self.predictor.cfg.z_stoch
         conditioned = len(self.predictor.cfg.inputs) > 1
+        tf = teacher_forcing_prob(step, self.tcfg)
+        drop = mask_prob(step, self.tcfg) if conditioned else 0.0   # nothing to mask otherwise
         padding = self.predictor.scene_padding(past, drop) if conditioned else None
         if stage == "deterministic":  # z from the prior, no posterior (authors and paper)
             z = torch.randn(b, z_dim, device=future.device)
