@@ -11,18 +11,21 @@ from cli.main import main
 from ogmbench.grid import GridSpec
 from tests.conftest import SceneSpec, write_synthetic_store
 
-TINY_AE = {"base_channels": 4, "max_channels": 16, "num_down": 3, "disc_channels": 4,
-           "disc_layers": 2, "disc_scales": 1}
+TINY_AE = {"base_channels": 4, "channel_mults": [1, 2, 4, 4], "blocks": 1,
+           "full_res_blocks": False, "attn_resolutions": [8], "mid_attention": True,
+           "disc_channels": 4, "disc_layers": 2, "disc_scales": 1}
 TINY = {
     "preset": "cpu",
     "ogm": TINY_AE,
     "camera": {**TINY_AE, "in_channels": 3, "latent_channels": 16},
-    "map": {**TINY_AE, "in_channels": 3, "latent_channels": 16},
+    "map": {**TINY_AE, "in_channels": 1, "latent_channels": 16},
     "autoencoder": {"batch_size": 4, "adv_start": 1, "path_every": 2, "r1_every": 2,
                     "val_frames": 8, "val_every": 2},
     "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8},
     "predictor_training": {"batch_size": 4, "det_steps": 2, "low_steps": 1, "high_steps": 1,
-                           "ramp_steps": 1, "val_every": 2, "scheduled_sampling": 0.5},
+                           "ramp_steps": 1, "val_every": 2, "teacher_forcing": 0.5,
+                           "teacher_forcing_steps": 2, "mask_steps": 3, "val_windows": 2,
+                           "val_samples": 2},
 }
 
 
@@ -53,7 +56,17 @@ def test_train_evaluate_leaderboard(tiny_store):
     rec = json.loads((runs / "lopr-autoencoder" / "reconstruction.json").read_text())
     assert set(rec["held_out"]) == {"val", "test"}
     assert rec["modalities"] == ["ogm", "camera", "map"]
-    assert rec["held_out"]["val"]["IS_mean"] > 0
+    # the reported IS is the written autoencoder's: recomputing it from the file agrees
+    from lopr.checkpoints import load_autoencoders
+    from lopr.data import FrameData
+    from lopr.modules import reconstruction_scores
+    from ogmbench.store import OgmStore
+    vaes, _, _ = load_autoencoders(runs / "lopr-autoencoder" / "autoencoder.safetensors")
+    frames = FrameData(OgmStore.open(store), "val", ("ogm",),
+                       {"ogm": vaes["ogm"].cfg.input_size}, max_frames=8)
+    again = reconstruction_scores(vaes["ogm"], frames)
+    assert again["IS_mean"] == pytest.approx(rec["held_out"]["val"]["IS_mean"], rel=1e-5)
+    assert again["frames"] == rec["held_out"]["val"]["frames"] == 8
     _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
           config, "--out", str(runs / "lopr-predictor"), "--no-progress"])
     pred_dir = runs / "lopr-predictor"
