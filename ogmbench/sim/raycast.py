@@ -81,6 +81,26 @@ def build_bins(ox, oy, centre, half, cos_y, sin_y, max_range, n_bins):
     return start, items, dmin
 
 
+@nb.njit(cache=True, inline="always")
+def _slab(p, d, h, tn, tf, ax, sg, a):
+    """One axis of the slab test: the ray p + t d against |x| <= h, narrowing (tn, tf) and
+    recording the entering axis ``a`` and its normal's sign. :return: (tn, tf, ax, sg, ok); ok is
+    False when the ray runs parallel outside the slab."""
+    if abs(d) < 1e-12:
+        return tn, tf, ax, sg, not (p < -h or p > h)
+    t1 = (-h - p) / d
+    t2 = (h - p) / d
+    if t1 > t2:
+        t1, t2 = t2, t1
+    if t1 > tn:
+        tn = t1
+        ax = a
+        sg = -1.0 if d > 0 else 1.0
+    if t2 < tf:
+        tf = t2
+    return tn, tf, ax, sg, True
+
+
 @nb.njit(cache=True)
 def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bins,
               ground, g_x0, g_y0, g_res, max_range, exclude):
@@ -93,20 +113,41 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
         camera that sits inside it), or -1 for none.
     :return: (t <np.float64: n> hit distance, inf for none; hit <np.int64: n> box index, -1 ground,
         -2 nothing; normal <np.float64: n, 3> world unit normal at the hit; code <np.uint8: n>
-        ground code of ground hits).
+        ground code of ground hits; face <np.int64: n> the face hit, 6 * box + 2 * axis +
+        (1 if its normal points along +axis in the box frame), see :func:`face_normals`; -1 for
+        ground and nothing).
     """
     n = dirs.shape[0]
     t_out = np.full(n, np.inf)
     hit = np.full(n, -2, np.int64)
     normal = np.zeros((n, 3))
     code = np.zeros(n, np.uint8)
+    face = np.full(n, -1, np.int64)
     two_pi = 2.0 * math.pi
     bw = two_pi / n_bins
     H, W = ground.shape
+    # the origin in every box's frame: per box, not per ray (the same arithmetic as per ray)
+    m = centre.shape[0]
+    lp = np.empty((m, 3))
+    for i in range(m):
+        c, s = cos_y[i], sin_y[i]
+        px = origin[0] - centre[i, 0]
+        py = origin[1] - centre[i, 1]
+        lp[i, 0] = c * px + s * py
+        lp[i, 1] = -s * px + c * py
+        lp[i, 2] = origin[2] - centre[i, 2]
+    edge_c = np.empty(n_bins + 1)  # unit vectors of the bin edges: bin b spans edges b, b + 1
+    edge_s = np.empty(n_bins + 1)
+    for k in range(n_bins + 1):
+        edge_c[k] = math.cos(k * bw - math.pi)
+        edge_s[k] = math.sin(k * bw - math.pi)
+    b = -1
     for r in range(n):
         dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
         best = max_range
         best_i = -2
+        best_ax = 0
+        best_sg = 0.0
         nx = 0.0
         ny = 0.0
         nz = 0.0
@@ -117,7 +158,13 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
                 best_i = -1
                 nz = 1.0
         hxy = math.sqrt(dx * dx + dy * dy)
-        b = int(math.floor((math.atan2(dy, dx) + math.pi) / bw)) % n_bins
+        # neighbouring rays mostly share a bin: reuse the last one when the ray lies inside it
+        # by a margin (1e-9 rad) far beyond atan2's rounding, so the bin is the one atan2 gives
+        if (b >= 0 and edge_c[b] * dy - edge_s[b] * dx > 1e-9 * hxy
+                and dx * edge_s[b + 1] - dy * edge_c[b + 1] > 1e-9 * hxy):
+            pass
+        else:
+            b = int(math.floor((math.atan2(dy, dx) + math.pi) / bw)) % n_bins
         for k in range(start[b], start[b + 1]):
             i = items[k]
             if dmin[i] > best * hxy + 1e-9:
@@ -125,43 +172,22 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
             if exclude >= 0 and i >= exclude:
                 continue
             c, s = cos_y[i], sin_y[i]
-            px = origin[0] - centre[i, 0]
-            py = origin[1] - centre[i, 1]
-            pz = origin[2] - centre[i, 2]
-            lpx = c * px + s * py
-            lpy = -s * px + c * py
             ldx = c * dx + s * dy
             ldy = -s * dx + c * dy
-            tn = -np.inf
-            tf = np.inf
-            ax = -1
-            sg = 0.0
-            # slab test, remembering which face the ray enters through
-            for a in range(3):
-                if a == 0:
-                    p, d, h = lpx, ldx, half[i, 0]
-                elif a == 1:
-                    p, d, h = lpy, ldy, half[i, 1]
-                else:
-                    p, d, h = pz, dz, half[i, 2]
-                if abs(d) < 1e-12:
-                    if p < -h or p > h:
-                        tn = np.inf
-                        break
-                    continue
-                t1 = (-h - p) / d
-                t2 = (h - p) / d
-                if t1 > t2:
-                    t1, t2 = t2, t1
-                if t1 > tn:
-                    tn = t1
-                    ax = a
-                    sg = -1.0 if d > 0 else 1.0
-                if t2 < tf:
-                    tf = t2
-            if tn <= tf and tn > 1e-6 and tn < best:
+            # slab test, remembering which face the ray enters through; tn only grows and tf
+            # only shrinks, so a miss is certain as soon as tn > tf, tf <= 1e-6 or tn >= best
+            tn, tf, ax, sg, ok = _slab(lp[i, 0], ldx, half[i, 0], -np.inf, np.inf, -1, 0.0, 0)
+            if not ok or tn > tf or tf <= 1e-6 or tn >= best:
+                continue
+            tn, tf, ax, sg, ok = _slab(lp[i, 1], ldy, half[i, 1], tn, tf, ax, sg, 1)
+            if not ok or tn > tf or tf <= 1e-6 or tn >= best:
+                continue
+            tn, tf, ax, sg, ok = _slab(lp[i, 2], dz, half[i, 2], tn, tf, ax, sg, 2)
+            if ok and tn <= tf and tn > 1e-6 and tn < best:
                 best = tn
                 best_i = i
+                best_ax = ax
+                best_sg = sg
                 if ax == 0:
                     nx, ny, nz = sg * c, sg * s, 0.0
                 elif ax == 1:
@@ -175,6 +201,8 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
         normal[r, 0] = nx
         normal[r, 1] = ny
         normal[r, 2] = nz
+        if best_i >= 0:
+            face[r] = 6 * best_i + 2 * best_ax + (1 if best_sg > 0 else 0)
         if best_i == -1:
             gx = origin[0] + best * dx
             gy = origin[1] + best * dy
@@ -182,7 +210,22 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
             ri = int(math.floor((gy - g_y0) / g_res))
             if 0 <= ri < H and 0 <= ci < W:
                 code[r] = ground[ri, ci]
-    return t_out, hit, normal, code
+    return t_out, hit, normal, code, face
+
+
+def face_normals(cos_y: np.ndarray, sin_y: np.ndarray) -> np.ndarray:
+    """World unit normals of every box face, indexed as ``cast_rays``'s ``face``.
+
+    The same values the kernel writes into ``normal`` (products with +-1 are exact).
+    :return: <np.float64: 6 m, 3>.
+    """
+    m = len(cos_y)
+    out = np.zeros((m, 6, 3))
+    for sg, k in ((-1.0, 0), (1.0, 1)):
+        out[:, 0 + k, 0], out[:, 0 + k, 1] = sg * cos_y, sg * sin_y
+        out[:, 2 + k, 0], out[:, 2 + k, 1] = -sg * sin_y, sg * cos_y
+        out[:, 4 + k, 2] = sg
+    return out.reshape(-1, 3)
 
 
 class BoxScene:
@@ -205,7 +248,12 @@ class BoxScene:
         self.instance = np.asarray(instance, dtype=np.int64)
 
     def cast(self, origin, dirs, world, max_range: float, exclude: int = -1):
-        """Cast ``dirs`` (<n, 3> world unit vectors) from ``origin``; see :func:`cast_rays`."""
+        """Cast ``dirs`` (<n, 3> world unit vectors) from ``origin``; see :func:`cast_rays`
+        (returns its first four outputs; :meth:`cast_faces` all five)."""
+        return self.cast_faces(origin, dirs, world, max_range, exclude)[:4]
+
+    def cast_faces(self, origin, dirs, world, max_range: float, exclude: int = -1):
+        """As :meth:`cast`, plus the face index of every box hit."""
         origin = np.asarray(origin, dtype=np.float64)
         start, items, dmin = build_bins(origin[0], origin[1], self.centre, self.half, self.cos, self.sin,
                                         max_range, N_BINS)

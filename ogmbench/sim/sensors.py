@@ -7,14 +7,16 @@ Frames: ``ego_from_sensor`` and ``global_from_ego`` are 4x4 matrices (ogmbench.g
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from ogmbench.grid import transform_matrix
 from ogmbench.sim import labels as L
-from ogmbench.sim.raycast import BoxScene
+from ogmbench.sim.raycast import BoxScene, face_normals
 
 
 def yaw_quaternion(yaw: float) -> list[float]:
@@ -91,11 +93,18 @@ class CameraSpec:
         return transform_matrix(self.translation, self.rotation)
 
     def pixel_rays(self) -> np.ndarray:
-        """<np.float64: H*W, 3> unit rays in the camera frame through pixel centres, row-major."""
-        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
-        d = np.stack([(u - self.width / 2) / self.focal, (v - self.height / 2) / self.focal,
-                      np.ones_like(u)], axis=-1).reshape(-1, 3)
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
+        """<np.float64: H*W, 3> unit rays in the camera frame through pixel centres, row-major
+        (computed once per camera; read-only)."""
+        return _pixel_rays(self.width, self.height, self.focal)
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_rays(width: int, height: int, focal: float) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = np.stack([(u - width / 2) / focal, (v - height / 2) / focal, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    rays = d / np.linalg.norm(d, axis=1, keepdims=True)
+    rays.setflags(write=False)  # shared by every image of this camera
+    return rays
 
 
 def _quat_from_matrix(m: np.ndarray) -> list[float]:
@@ -252,6 +261,30 @@ def shade(base_rgb: np.ndarray, normal: np.ndarray) -> np.ndarray:
     return base_rgb * (0.45 + 0.55 * lam)[:, None]
 
 
+@nb.njit(cache=True)
+def _compose(hit, face, code, dirs, table, ground_row, sky_horizon, sky_zenith):
+    """Pixel colours: the face's or ground code's row of ``table``; sky pixels the gradient
+    sky_horizon * (1 - e) + sky_zenith * e with e = sqrt(clip(dir_z, 0, 1)), rounded half to
+    even and clipped to 0..255 (the same operations, in the same order, as numpy's
+    ``np.clip(np.round(...))``). :return: <np.uint8: n, 3>."""
+    n = hit.shape[0]
+    rgb = np.empty((n, 3), np.uint8)
+    for r in range(n):
+        if hit[r] >= 0:
+            row = face[r]
+        elif hit[r] == -1:
+            row = ground_row + code[r]
+        else:
+            e = math.sqrt(min(max(dirs[r, 2], 0.0), 1.0))
+            for ch in range(3):
+                v = np.rint(sky_horizon[ch] * (1 - e) + sky_zenith[ch] * e)
+                rgb[r, ch] = np.uint8(min(max(v, 0.0), 255.0))
+            continue
+        for ch in range(3):
+            rgb[r, ch] = table[row, ch]
+    return rgb
+
+
 def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world, exclude: int = -1,
            max_range: float = 150.0):
     """Render one image by casting a ray per pixel.
@@ -261,14 +294,14 @@ def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
     """
     g_from_c = global_from_ego @ cam.ego_from_sensor
     dirs = cam.pixel_rays() @ g_from_c[:3, :3].T
-    t, hit, normal, code = boxes.cast(g_from_c[:3, 3], dirs, world, max_range, exclude)
-    col = np.empty((len(t), 3))
-    b = hit >= 0
-    col[b] = shade(boxes.rgb[hit[b]].astype(np.float64), normal[b])
-    g = hit == -1
-    col[g] = shade(np.asarray(L.GROUND_RGB, np.float64)[code[g]], normal[g])
-    sky = hit == -2
-    elev = np.clip(dirs[sky, 2], 0.0, 1.0)[:, None] ** 0.5
-    col[sky] = SKY_HORIZON * (1 - elev) + SKY_ZENITH * elev
-    rgb = np.clip(np.round(col), 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
+    t, hit, normal, code, face = boxes.cast_faces(g_from_c[:3, 3], dirs, world, max_range, exclude)
+    # A pixel's colour depends only on the face it hits (boxes) or its ground code, so shade
+    # every face and ground code once, exactly as per pixel, and look the colours up.
+    m = len(boxes.yaw)
+    face_rgb = np.repeat(boxes.rgb.astype(np.float64), 6, axis=0)                   # <6 m, 3>
+    face_col = shade(face_rgb, face_normals(boxes.cos, boxes.sin)) if m else np.zeros((0, 3))
+    ground_rgb = np.asarray(L.GROUND_RGB, np.float64)
+    ground_col = shade(ground_rgb, np.tile([0.0, 0.0, 1.0], (len(ground_rgb), 1)))
+    table = np.clip(np.round(np.concatenate([face_col, ground_col])), 0, 255).astype(np.uint8)
+    rgb = _compose(hit, face, code, dirs, table, 6 * m, SKY_HORIZON, SKY_ZENITH).reshape(cam.height, cam.width, 3)
     return rgb, hit.reshape(cam.height, cam.width), t.reshape(cam.height, cam.width), dirs
