@@ -506,3 +506,12 @@ def test_close_gaps_fills_a_junction_between_lane_ends():
     assert not plain.contains(Point(0, 0)) and closed.contains(Point(0, 0))
     assert plain.contains(Point(-10, 1.7)) and not plain.contains(Point(-10, 1.9))
     assert not closed.contains(Point(0, 2.5)) and not closed.contains(Point(-10, 1.9))
+
+
+
+def test_inclination_list_is_reversed_not_sorted():
+    # the official reader reverses the stored list (row i <- entry H - 1 - i); for an unsorted
+    # list that differs from sorting it
+    stored = np.array([-0.3, -0.1, -0.2, 0.05])
+    np.testing.assert_array_equal(row_inclinations(stored, 0, 0, 4), [0.05, -0.2, -0.1, -0.3])
+    assert not np.array_equal(row_inclinations(stored, 0, 0, 4), np.sort(stored)[::-1])

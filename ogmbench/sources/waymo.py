@@ -178,16 +178,19 @@ def row_inclinations(beam_inclinations: Sequence[float], inclination_min: float,
                      inclination_max: float, height: int) -> np.ndarray:
     """Inclination of every range-image row, row 0 the highest beam.
 
-    :param beam_inclinations: per-beam inclinations (radians, any order) or empty.
-    :return: <np.float64: H>, decreasing. Empty ``beam_inclinations``: the centres of ``H``
-        uniform bins between min and max, ``max - (i + 0.5) (max - min) / H`` for row ``i``.
+    :param beam_inclinations: per-beam inclinations (radians) as stored, row H - 1 first (Waymo
+        stores them lowest first), or empty.
+    :return: <np.float64: H>: the given list reversed, as the official Waymo code reads it (row
+        ``i`` gets entry ``H - 1 - i``; an unsorted list stays unsorted, as there). Empty
+        ``beam_inclinations``: the centres of ``H`` uniform bins between min and max,
+        ``max - (i + 0.5) (max - min) / H`` for row ``i``, decreasing.
     :raises ValueError: if a given list does not have H entries.
     """
     incl = np.asarray(beam_inclinations, dtype=np.float64).reshape(-1)
     if incl.size:
         if incl.size != height:
             raise ValueError(f"{incl.size} beam inclinations for a range image of {height} rows")
-        return np.sort(incl)[::-1].copy()
+        return incl[::-1].copy()
     lo, hi = float(inclination_min), float(inclination_max)
     if hi < lo:
         lo, hi = hi, lo
