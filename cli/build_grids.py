@@ -31,6 +31,8 @@ def _names(value: str) -> tuple[str, ...]:
 @click.option("--lasers", default="TOP", show_default=True,
               help="waymo: comma-separated lasers of a sweep (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, "
                    "REAR) or 'all'.")
+@click.option("--returns", default="1", show_default=True, type=click.Choice(["1", "2", "1,2"]),
+              help="waymo: range-image returns of a sweep (first, second, or both).")
 @click.option("--out", required=True, type=click.Path(), help="Store to create or resume (.zarr).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--executor", type=click.Choice(["process", "ray"]), default="process", show_default=True)
@@ -57,7 +59,7 @@ def _names(value: str) -> tuple[str, ...]:
                    "are dropped), or 'none'.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_height, lasers,
-                out, workers, executor, address, overwrite, strict, scenes, cameras, map_layers,
+                returns, out, workers, executor, address, overwrite, strict, scenes, cameras, map_layers,
                 grid_size, resolution, fusion, decay, conflict_reset, ego_body, progress):
     """Turn raw driving logs into a Zarr store of L-OGMs, camera frames and map rasters.
 
@@ -86,6 +88,7 @@ def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_
         options["version"] = version
     elif dataset == "waymo":
         options["lasers"] = "all" if lasers.strip().lower() == "all" else _names(lasers)
+        options["returns"] = tuple(int(r) for r in returns.split(","))
     elif dataset == "pointclouds":
         if poses_csv:
             options["poses_csv"] = poses_csv

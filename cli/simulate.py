@@ -21,8 +21,10 @@ class _BadRequest(click.ClickException):
 @click.option("--all-cameras", is_flag=True, help="nuScenes: render all six cameras, not only CAM_FRONT.")
 @click.option("--camera-size", default="800x450", show_default=True, help="Image size WIDTHxHEIGHT.")
 @click.option("--version", default="v1.0-mini", show_default=True, help="nuScenes version folder.")
+@click.option("--lasers", type=click.Choice(["top", "all"]), default="top", show_default=True,
+              help="waymo: the TOP laser, or all five (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, camera_size, version, progress):
+def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, camera_size, version, lasers, progress):
     """Simulate driving scenes (procedural world, IDM traffic, ray-cast lidar and cameras) and
     write them in the real nuScenes or Waymo Open Dataset format.
 
@@ -36,7 +38,7 @@ def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, c
         raise _BadRequest(f"--camera-size: expected WIDTHxHEIGHT, got {camera_size!r}") from None
     cfg = SimConfig(out=out, format=fmt, scenes=scenes, seconds=seconds, seed=seed, workers=workers,
                     overwrite=overwrite, all_cameras=all_cameras, camera_width=w, camera_height=h,
-                    version=version)
+                    version=version, lasers=lasers)
     try:
         cfg.validate()
         summary = run(cfg, progress=progress)

@@ -20,7 +20,9 @@ from ogmbench.sim.scene import make_scene
 MADE_WITH = {"numpy": "1.26.4", "cv2": "4.11.0"}
 REFERENCE = {
     "nuscenes": "c2c53115b05c45138530e5b19e2b74acc73aec2dadc6efe4f9259d987028cee7",
-    "waymo": "83a9721ce2074ad182ff0d36a49ee192c1bdf4086cb0c64f05a04c1271ad7dc5",
+    # updated when segments gained second returns, camera projections and "lasers" in the
+    # config record (TOP's first return, poses, FRONT images and labels compared unchanged)
+    "waymo": "c386368be72ebcf513e30d69c908cdcfb5f61768598310c1b29bb06e1ca283ec",
     "traffic": "03edfbebec40d2c737fdca3d032430058a2cfc87851c413bfe5420d8365b70fb",
 }
 

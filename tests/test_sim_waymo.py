@@ -89,3 +89,93 @@ def test_reader_checks_crc(segment, tmp_path):
     bad.write_bytes(bytes(raw))
     with pytest.raises(TFRecordError, match=r"bad\.tfrecord: data CRC mismatch in record at byte offset 0"):
         list(iter_records(bad))
+
+
+@pytest.fixture(scope="module")
+def segment_all(tmp_path_factory):
+    out = tmp_path_factory.mktemp("waymo_all")
+    simulate(SimConfig(out=str(out), format="waymo", scenes=1, seconds=1.0, seed=2, workers=1,
+                       camera_width=192, camera_height=108, lasers="all"), progress=False)
+    files = sorted(out.glob("*.tfrecord"))
+    return out, [dataset_pb2.Frame.FromString(r) for r in iter_records(files[0])]
+
+
+def _int_matrix(blob):
+    m = dataset_pb2.MatrixInt32.FromString(zlib.decompress(blob))
+    return np.array(m.data, np.int32).reshape(list(m.shape.dims))
+
+
+def test_all_lasers_two_returns_and_camera_projections(segment_all):
+    _, frames = segment_all
+    names = [dataset_pb2.LaserName.TOP, dataset_pb2.LaserName.FRONT, dataset_pb2.LaserName.SIDE_LEFT,
+             dataset_pb2.LaserName.SIDE_RIGHT, dataset_pb2.LaserName.REAR]
+    calib = {c.name: c for c in frames[0].context.laser_calibrations}
+    assert sorted(calib) == names
+    assert len(calib[names[0]].beam_inclinations) == 64
+    for n in names[1:]:  # short-range lasers: uniform rows, -90..+30 deg
+        assert len(calib[n].beam_inclinations) == 0
+        assert math.isclose(math.degrees(calib[n].beam_inclination_min), -90, abs_tol=1e-6)
+        assert math.isclose(math.degrees(calib[n].beam_inclination_max), 30, abs_tol=1e-6)
+    second = 0
+    for f in frames:
+        lasers = {l.name: l for l in f.lasers}
+        assert sorted(lasers) == names
+        for n, l in lasers.items():
+            r1 = _matrix(l.ri_return1.range_image_compressed)
+            r2 = _matrix(l.ri_return2.range_image_compressed)
+            assert r1.shape == r2.shape == ((64, 2650, 4) if n == names[0] else (200, 600, 4))
+            assert (r1[..., 0] > 0).sum() > 100
+            second += int((r2[..., 0] > 0).sum())
+            # a second return lies behind the first one of the same beam
+            both = (r1[..., 0] > 0) & (r2[..., 0] > 0)
+            assert np.all(r2[..., 0][both] > r1[..., 0][both] - 0.1), (r2[..., 0][both] - r1[..., 0][both]).min()
+            for ri, img in ((l.ri_return1, r1), (l.ri_return2, r2)):
+                cp = _int_matrix(ri.camera_projection_compressed)
+                assert cp.shape == img.shape[:2] + (6,)
+                assert np.all(cp[img[..., 0] <= 0] == 0)
+            if n != dataset_pb2.LaserName.REAR:  # REAR looks away from the FRONT camera
+                assert (_int_matrix(l.ri_return1.camera_projection_compressed)[..., 0] == 1).any(), n
+    assert second > 0
+
+
+def test_camera_projection_matches_the_calibration(segment_all):
+    _, frames = segment_all
+    f = frames[3]
+    cam = f.context.camera_calibrations[0]
+    fu, fv, cu, cv_ = cam.intrinsic[:4]
+    cam_from_vehicle = np.linalg.inv(np.array(cam.extrinsic.transform).reshape(4, 4))
+    _, p_vehicle, ri = _points(f)
+    laser = next(l for l in f.lasers if l.name == dataset_pb2.LaserName.TOP)
+    cp = _int_matrix(laser.ri_return1.camera_projection_compressed)[ri[..., 0] > 0]
+    pc = cam_from_vehicle @ np.vstack([p_vehicle, np.ones(p_vehicle.shape[1])])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = cu - fu * pc[1] / pc[0]
+        v = cv_ - fv * pc[2] / pc[0]
+    inside = (pc[0] > 0.1) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    # away from pixel borders (float32 ranges vs the writer's float64 rays)
+    clear = inside & (np.abs(u - np.round(u)) > 1e-3) & (np.abs(v - np.round(v)) > 1e-3)
+    assert clear.sum() > 100
+    assert np.all(cp[clear, 0] == dataset_pb2.CameraName.FRONT)
+    np.testing.assert_array_equal(cp[clear, 1], np.floor(u[clear]).astype(int))
+    np.testing.assert_array_equal(cp[clear, 2], np.floor(v[clear]).astype(int))
+    edge = ~inside & ((u < -1) | (u > cam.width + 1) | (v < -1) | (v > cam.height + 1) | (pc[0] < 0))
+    assert np.all(cp[edge] == 0)
+
+
+def test_reader_gives_five_lasers_times_two_returns(segment_all):
+    from ogmbench.sources.waymo import WaymoSource, frame_points
+
+    out, frames = segment_all
+    src = WaymoSource(str(out), lasers="all", returns=(1, 2))
+    reader = src.open_scene(src.scenes()[0])
+    pts = reader.sweeps()[2].load_points()
+    expect = {}
+    for l in frames[2].lasers:
+        n1 = int((_matrix(l.ri_return1.range_image_compressed)[..., 0] > 0).sum())
+        n2 = int((_matrix(l.ri_return2.range_image_compressed)[..., 0] > 0).sum())
+        expect[l.name] = n1 + n2
+    ids, counts = np.unique(pts[5].astype(int), return_counts=True)
+    assert dict(zip(ids.tolist(), counts.tolist())) == expect and len(expect) == 5
+    only_first = frame_points(frames[2], ("TOP",), (1,))
+    only_second = frame_points(frames[2], ("TOP",), (2,))
+    assert only_first.shape[1] + only_second.shape[1] == int((pts[5] == 1).sum())

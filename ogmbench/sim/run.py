@@ -26,6 +26,7 @@ class SimConfig:
         length of each scene. :param seed: master seed (scene i uses (seed, i)).
     :param camera_width, camera_height: image size of every camera (nuScenes 1600x900 scaled).
     :param version: nuScenes table folder; the devkit loads any name, "v1.0-mini" is its default.
+    :param lasers: Waymo: "top" (the TOP laser) or "all" (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR).
     """
 
     out: str
@@ -39,6 +40,7 @@ class SimConfig:
     camera_width: int = 800
     camera_height: int = 450
     version: str = "v1.0-mini"
+    lasers: str = "top"
 
     def validate(self) -> None:
         if self.format not in FORMATS:
@@ -53,6 +55,8 @@ class SimConfig:
             raise SimulationError(f"--workers must be >= 0 (0 = one per CPU), got {self.workers!r}")
         if self.camera_width < 16 or self.camera_height < 16 or self.camera_width % 2 or self.camera_height % 2:
             raise SimulationError("camera size must be even and at least 16x16")
+        if self.lasers not in ("top", "all"):
+            raise SimulationError(f"--lasers must be 'top' or 'all', got {self.lasers!r}")
         if not self.version or os.sep in self.version or self.version.startswith("."):
             raise SimulationError(f"--version must be a plain folder name, got {self.version!r}")
 
@@ -98,7 +102,7 @@ def _scene_job(args):
         from ogmbench.sim import nuscenes_writer
         return nuscenes_writer.write_scene(sc, cfg.out, cfg.version, cfg.seconds, size, cfg.all_cameras)
     from ogmbench.sim import waymo_writer
-    return waymo_writer.write_scene(sc, cfg.out, cfg.seconds, size)
+    return waymo_writer.write_scene(sc, cfg.out, cfg.seconds, size, lasers=cfg.lasers)
 
 
 def simulate(cfg: SimConfig, progress: bool = True) -> dict:
@@ -124,8 +128,9 @@ def simulate(cfg: SimConfig, progress: bool = True) -> dict:
                 results.append(r)
                 bar.update()
     bar.close()
-    meta = {"generator": "ogmbench.sim", "config": {k: v for k, v in asdict(cfg).items()
-                                                     if k not in ("out", "workers", "overwrite")}}
+    # what made the files (lasers only for Waymo: nuScenes has the one LIDAR_TOP)
+    skip = ("out", "workers", "overwrite") + (("lasers",) if cfg.format == "nuscenes" else ())
+    meta = {"generator": "ogmbench.sim", "config": {k: v for k, v in asdict(cfg).items() if k not in skip}}
     if cfg.format == "nuscenes":
         from ogmbench.sim import nuscenes_writer
         channels = ["LIDAR_TOP"] + [c.channel for c in

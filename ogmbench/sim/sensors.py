@@ -59,6 +59,26 @@ WAYMO_TOP = LidarSpec("TOP", WAYMO_TOP_INCLINATIONS_DEG, 2650, (1.43, 0.0, 2.184
                       tuple(yaw_quaternion(0.0)), max_range=75.0, min_range=1.0)
 
 
+# Waymo's four short-range lasers: 200 x 600 range images, inclinations -90..+30 deg (uniform,
+# calibrations give only min/max), 20 m range; mounted at the bumpers and on the front corners,
+# each looking outwards. Positions follow the Waymo vehicle's layout moved onto this
+# simulator's smaller ego body (front bumper 3.33 m, rear -0.75 m ahead of the rear axle,
+# half width 0.87 m), so they sit at its surface rather than in the air.
+WAYMO_SHORT_INCLINATIONS_DEG = tuple(float(e) for e in np.linspace(30.0, -90.0, 200, endpoint=False)
+                                     - 0.5 * 120.0 / 200)
+WAYMO_FRONT = LidarSpec("FRONT", WAYMO_SHORT_INCLINATIONS_DEG, 600, (3.40, 0.0, 0.69),
+                        tuple(yaw_quaternion(0.0)), max_range=20.0, min_range=0.3)
+WAYMO_REAR = LidarSpec("REAR", WAYMO_SHORT_INCLINATIONS_DEG, 600, (-0.82, 0.0, 0.46),
+                       tuple(yaw_quaternion(math.pi)), max_range=20.0, min_range=0.3)
+WAYMO_SIDE_LEFT = LidarSpec("SIDE_LEFT", WAYMO_SHORT_INCLINATIONS_DEG, 600, (2.60, 0.94, 0.98),
+                            tuple(yaw_quaternion(math.pi / 2)), max_range=20.0, min_range=0.3)
+WAYMO_SIDE_RIGHT = LidarSpec("SIDE_RIGHT", WAYMO_SHORT_INCLINATIONS_DEG, 600, (2.60, -0.94, 0.98),
+                             tuple(yaw_quaternion(-math.pi / 2)), max_range=20.0, min_range=0.3)
+#: every Waymo laser, in LaserName order (TOP = 1 ... REAR = 5)
+WAYMO_LASERS = {"TOP": WAYMO_TOP, "FRONT": WAYMO_FRONT, "SIDE_LEFT": WAYMO_SIDE_LEFT,
+                "SIDE_RIGHT": WAYMO_SIDE_RIGHT, "REAR": WAYMO_REAR}
+
+
 @dataclass(frozen=True)
 class CameraSpec:
     """A pinhole camera. nuScenes camera frame: x right, y down, z forward.
@@ -213,12 +233,20 @@ def nuscenes_sweep(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene
     return LidarReturn(pts, label[valid], inst[valid], ring[valid], col[valid])
 
 
+@functools.lru_cache(maxsize=8)
 def waymo_top_directions(spec: LidarSpec) -> np.ndarray:
-    """<np.float64: H*W, 3> sensor-frame directions of every range-image pixel, row-major.
+    """<np.float64: H*W, 3> sensor-frame directions of every range-image pixel, row-major
+    (computed once per laser; read-only).
 
     Column j's azimuth is ((W - j - 0.5) / W * 2 - 1) * pi minus the extrinsic's yaw, as Waymo's
     range-image convention (formats.md).
     """
+    dirs = _waymo_directions(spec)
+    dirs.setflags(write=False)
+    return dirs
+
+
+def _waymo_directions(spec: LidarSpec) -> np.ndarray:
     H, W = len(spec.elevations_deg), spec.azimuth_steps
     yaw = math.atan2(spec.ego_from_sensor[1, 0], spec.ego_from_sensor[0, 0])
     az = ((W - np.arange(W) - 0.5) / W * 2 - 1) * math.pi - yaw
@@ -245,6 +273,63 @@ def waymo_range_image(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxSc
     label = np.where(valid, label, 0)
     inst = np.where(valid, inst, -1)
     return img.reshape(H, W, 4), label.reshape(H, W).astype(np.uint8), inst.reshape(H, W)
+
+
+def waymo_second_return(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
+                        first_label: np.ndarray, rng: np.random.Generator):
+    """Second returns: where the first return came from foliage (tree crowns, lidarseg
+    vegetation), part of the beam passes through and the next surface behind answers.
+
+    :param first_label: <np.uint8: H, W> labels of the first return (0 where none).
+    :return: (image <np.float32: H, W, 4> as :func:`waymo_range_image`, range -1 where there is
+        no second return, label <np.uint8: H, W>, instance <np.int64: H, W>).
+    """
+    H, W = len(spec.elevations_deg), spec.azimuth_steps
+    img = np.zeros((H * W, 4), np.float32)
+    img[:, 0] = -1.0
+    img[:, 3] = -1.0
+    label = np.zeros(H * W, np.uint8)
+    inst = np.full(H * W, -1, np.int64)
+    through = np.where(first_label.ravel() == L.VEGETATION)[0]
+    if len(through):
+        keep = boxes.label != L.VEGETATION
+        behind = BoxScene(boxes.centre[keep], boxes.size[keep], boxes.yaw[keep], boxes.label[keep],
+                          boxes.rgb[keep], boxes.instance[keep])
+        dirs = waymo_top_directions(spec)[through]
+        rng_m, inten, lab, ins, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, behind,
+                                             world, rng)
+        img[through, 0] = np.where(valid, rng_m, -1.0)
+        img[through, 1] = np.where(valid, 0.5 * inten, 0.0)  # the part that passed is weaker
+        label[through] = np.where(valid, lab, 0)
+        inst[through] = np.where(valid, ins, -1)
+    return img.reshape(H, W, 4), label.reshape(H, W), inst.reshape(H, W)
+
+
+def camera_projection(image: np.ndarray, spec: LidarSpec, cam: "CameraSpec", camera_name: int) -> np.ndarray:
+    """Waymo ``camera_projection`` of a range image: per pixel (camera name, column, row) of the
+    camera its point projects into (geometrically, occlusion ignored, as Waymo), then zeros for
+    a second camera. The camera frame is Waymo's: x forward, y left, z up, at ``cam.translation``
+    with the vehicle's axes; pixel = (c_u - f y / x, c_v - f z / x).
+
+    :param image: <np.float32: H, W, 4> range image (range <= 0: no return).
+    :return: <np.int32: H, W, 6>.
+    """
+    H, W = image.shape[:2]
+    r = image[..., 0].astype(np.float64).ravel()
+    idx = np.where(r > 0)[0]
+    p = waymo_top_directions(spec)[idx] * r[idx, None]
+    e = spec.ego_from_sensor
+    pc = p @ e[:3, :3].T + e[:3, 3] - np.asarray(cam.translation)
+    ahead = pc[:, 0] > 0.1
+    idx, pc = idx[ahead], pc[ahead]
+    u = cam.width / 2 - cam.focal * pc[:, 1] / pc[:, 0]
+    v = cam.height / 2 - cam.focal * pc[:, 2] / pc[:, 0]
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    out = np.zeros((H * W, 6), np.int32)
+    out[idx[ok], 0] = camera_name
+    out[idx[ok], 1] = u[ok].astype(np.int32)
+    out[idx[ok], 2] = v[ok].astype(np.int32)
+    return out.reshape(H, W, 6)
 
 
 SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])

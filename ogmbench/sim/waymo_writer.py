@@ -36,11 +36,46 @@ def segment_filename(sc: SceneSim) -> str:
     return f"segment-{sc.name}_with_camera_labels.tfrecord"
 
 
+def _varint(v: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = v & 0x7F
+        v >>= 7
+        out.append(b | (0x80 if v else 0))
+        if not v:
+            return bytes(out)
+
+
+def _varints(a: np.ndarray) -> bytes:
+    """Protobuf varints of non-negative integers below 2**28, concatenated (vectorised)."""
+    a = np.asarray(a, np.int64).ravel()
+    if a.size and (a.min() < 0 or a.max() >= 1 << 28):
+        raise ValueError("varints here cover 0 <= v < 2**28")
+    n = 1 + (a >= 1 << 7) + (a >= 1 << 14) + (a >= 1 << 21)
+    out = np.zeros((a.size, 4), np.uint8)
+    for k in range(4):
+        byte = (a >> (7 * k)) & 0x7F
+        out[:, k] = byte | np.where(n > k + 1, 0x80, 0)
+    return out[np.arange(4)[None, :] < n[:, None]].tobytes()
+
+
+def _matrix(data_field: bytes, shape) -> bytes:
+    # a Matrix* message on the wire: field 1 packed data, field 2 MatrixShape; the bytes the
+    # protobuf library writes for the same message (tests/test_sim_waymo.py compares them),
+    # built directly because filling 10^6 repeated values through the API is slow
+    dims = dataset_pb2.MatrixShape(dims=[int(d) for d in shape]).SerializeToString()
+    head = b"\x0a" + _varint(len(data_field)) + data_field if data_field else b""  # empty: omitted
+    return head + b"\x12" + _varint(len(dims)) + dims
+
+
 def _matrix_float(a: np.ndarray) -> bytes:
-    m = dataset_pb2.MatrixFloat()
-    m.data.extend(np.asarray(a, np.float32).ravel().tolist())
-    m.shape.dims.extend(list(a.shape))
-    return zlib.compress(m.SerializeToString())
+    """zlib-compressed ``MatrixFloat`` of ``a``."""
+    return zlib.compress(_matrix(np.ascontiguousarray(a, "<f4").tobytes(), np.shape(a)))
+
+
+def _matrix_int32(a: np.ndarray) -> bytes:
+    """zlib-compressed ``MatrixInt32`` of ``a`` (non-negative values)."""
+    return zlib.compress(_matrix(_varints(a), np.shape(a)))
 
 
 def front_camera(width: int, height: int) -> S.CameraSpec:
@@ -90,22 +125,39 @@ def _map_features(sc: SceneSim) -> list:
     return feats
 
 
-def write_scene(sc: SceneSim, out_dir: str, seconds: float, cam_size=(800, 450), progress=None) -> dict:
-    """Render and write one segment; returns a summary record."""
+LASER_SETS = {"top": ("TOP",), "all": tuple(S.WAYMO_LASERS)}
+
+
+def write_scene(sc: SceneSim, out_dir: str, seconds: float, cam_size=(800, 450), progress=None,
+                lasers: str = "top") -> dict:
+    """Render and write one segment; returns a summary record.
+
+    :param lasers: "top" (the TOP laser) or "all" (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR).
+        Every laser gets both returns and camera projections onto FRONT.
+    """
     seed, idx = sc.seed, sc.index
     rng = np.random.default_rng(np.random.SeedSequence([seed, idx, 0x3A7]))
+    # the short-range lasers and second returns draw from their own stream, so TOP's first
+    # return and the camera are the same bytes whatever is added
+    rng_more = np.random.default_rng(np.random.SeedSequence([seed, idx, 0x3A7, 2]))
     t0 = scene_start_us(seed, idx)
     n = int(round(seconds * FRAME_HZ)) + 1
-    spec = S.WAYMO_TOP
+    specs = [S.WAYMO_LASERS[name] for name in LASER_SETS[lasers]]
     cam = front_camera(*cam_size)
     ctx = dataset_pb2.Context(name=sc.name)
-    lc = ctx.laser_calibrations.add()
-    lc.name = dataset_pb2.LaserName.TOP
-    incl = np.radians(np.asarray(spec.elevations_deg))
-    lc.beam_inclinations.extend(sorted(float(v) for v in incl))
-    lc.beam_inclination_min = float(incl.min())
-    lc.beam_inclination_max = float(incl.max())
-    lc.extrinsic.transform.extend(spec.ego_from_sensor.ravel().tolist())
+    for spec in specs:
+        lc = ctx.laser_calibrations.add()
+        lc.name = getattr(dataset_pb2.LaserName, spec.name)
+        incl = np.radians(np.asarray(spec.elevations_deg))
+        if spec.name == "TOP":  # Waymo lists per-beam inclinations for TOP only, lowest first
+            lc.beam_inclinations.extend(sorted(float(v) for v in incl))
+            lc.beam_inclination_min = float(incl.min())
+            lc.beam_inclination_max = float(incl.max())
+        else:  # uniform rows: the bin edges
+            half_bin = 0.5 * (incl[0] - incl[-1]) / (len(incl) - 1)
+            lc.beam_inclination_min = float(incl.min() - half_bin)
+            lc.beam_inclination_max = float(incl.max() + half_bin)
+        lc.extrinsic.transform.extend(spec.ego_from_sensor.ravel().tolist())
     cc = ctx.camera_calibrations.add()
     cc.name = dataset_pb2.CameraName.FRONT
     cc.intrinsic.extend([cam.focal, cam.focal, cam.width / 2, cam.height / 2, 0, 0, 0, 0, 0])
@@ -129,13 +181,22 @@ def write_scene(sc: SceneSim, out_dir: str, seconds: float, cam_size=(800, 450),
             fr.pose.transform.extend(g_map.ravel().tolist())
             boxes, ego_box = sc.boxes_at(t)
             g_local = sc.global_from_ego(t)
-            img, label, inst = S.waymo_range_image(spec, g_local, boxes, sc.world, rng)
-            laser = fr.lasers.add()
-            laser.name = dataset_pb2.LaserName.TOP
-            laser.ri_return1.range_image_compressed = _matrix_float(img)
-            roll_pitch_yaw_xyz = np.array([0.0, 0.0, math.atan2(g_map[1, 0], g_map[0, 0]), g_map[0, 3], g_map[1, 3], 0.0])
-            laser.ri_return1.range_image_pose_compressed = _matrix_float(
-                np.broadcast_to(roll_pitch_yaw_xyz, img.shape[:2] + (6,)))
+            for spec in specs:
+                img, label, img_inst = S.waymo_range_image(spec, g_local, boxes, sc.world,
+                                                           rng if spec.name == "TOP" else rng_more)
+                if spec.name == "TOP":
+                    inst = img_inst
+                img2, _, _ = S.waymo_second_return(spec, g_local, boxes, sc.world, label, rng_more)
+                laser = fr.lasers.add()
+                laser.name = getattr(dataset_pb2.LaserName, spec.name)
+                for ri, im in ((laser.ri_return1, img), (laser.ri_return2, img2)):
+                    ri.range_image_compressed = _matrix_float(im)
+                    ri.camera_projection_compressed = _matrix_int32(
+                        S.camera_projection(im, spec, cam, dataset_pb2.CameraName.FRONT))
+                if spec.name == "TOP":
+                    roll_pitch_yaw_xyz = np.array([0.0, 0.0, math.atan2(g_map[1, 0], g_map[0, 0]), g_map[0, 3], g_map[1, 3], 0.0])
+                    laser.ri_return1.range_image_pose_compressed = _matrix_float(
+                        np.broadcast_to(roll_pitch_yaw_xyz, img.shape[:2] + (6,)))
             rgb, _, _, _ = S.render(cam, g_local, boxes, sc.world, exclude=ego_box)
             ci = fr.images.add()
             ci.name = dataset_pb2.CameraName.FRONT
