@@ -179,3 +179,28 @@ def test_reader_gives_five_lasers_times_two_returns(segment_all):
     only_first = frame_points(frames[2], ("TOP",), (1,))
     only_second = frame_points(frames[2], ("TOP",), (2,))
     assert only_first.shape[1] + only_second.shape[1] == int((pts[5] == 1).sum())
+
+
+def test_build_grids_with_all_lasers_and_both_returns(segment_all, tmp_path):
+    from click.testing import CliRunner
+
+    from cli.main import main
+    from ogmbench.store import OgmStore
+
+    out, _ = segment_all
+    ogm = {}
+    for tag, args in (("top1", ["--lasers", "TOP", "--returns", "1"]),
+                      ("all12", ["--lasers", "all", "--returns", "1,2"])):
+        res = CliRunner().invoke(main, ["build-grids", "--dataset", "waymo", "--dataroot", str(out),
+                                        "--out", str(tmp_path / f"{tag}.zarr"), "--workers", "1",
+                                        "--grid-size", "64", "--cameras", "none", "--map-layers", "none",
+                                        "--no-progress", *args])
+        assert res.exit_code == 0, res.output
+        store = OgmStore.open(tmp_path / f"{tag}.zarr")
+        ogm[tag] = np.asarray(store.scene(store.scene_names()[0]).ogm[:])
+    assert ogm["top1"].shape == ogm["all12"].shape
+    # the short-range lasers see the ground right beside the car, which TOP's lowest beam misses
+    assert not np.array_equal(ogm["top1"], ogm["all12"])
+    res = CliRunner().invoke(main, ["build-grids", "--dataset", "waymo", "--dataroot", str(out),
+                                    "--out", str(tmp_path / "bad.zarr"), "--returns", "3"])
+    assert res.exit_code == 2 and "--returns" in res.output
