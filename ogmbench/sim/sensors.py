@@ -7,14 +7,16 @@ Frames: ``ego_from_sensor`` and ``global_from_ego`` are 4x4 matrices (ogmbench.g
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from ogmbench.grid import transform_matrix
 from ogmbench.sim import labels as L
-from ogmbench.sim.raycast import BoxScene
+from ogmbench.sim.raycast import BoxScene, face_normals
 
 
 def yaw_quaternion(yaw: float) -> list[float]:
@@ -57,6 +59,26 @@ WAYMO_TOP = LidarSpec("TOP", WAYMO_TOP_INCLINATIONS_DEG, 2650, (1.43, 0.0, 2.184
                       tuple(yaw_quaternion(0.0)), max_range=75.0, min_range=1.0)
 
 
+# Waymo's four short-range lasers: 200 x 600 range images, inclinations -90..+30 deg (uniform,
+# calibrations give only min/max), 20 m range; mounted at the bumpers and on the front corners,
+# each looking outwards. Positions follow the Waymo vehicle's layout moved onto this
+# simulator's smaller ego body (front bumper 3.33 m, rear -0.75 m ahead of the rear axle,
+# half width 0.87 m), so they sit at its surface rather than in the air.
+WAYMO_SHORT_INCLINATIONS_DEG = tuple(float(e) for e in np.linspace(30.0, -90.0, 200, endpoint=False)
+                                     - 0.5 * 120.0 / 200)
+WAYMO_FRONT = LidarSpec("FRONT", WAYMO_SHORT_INCLINATIONS_DEG, 600, (3.40, 0.0, 0.69),
+                        tuple(yaw_quaternion(0.0)), max_range=20.0, min_range=0.3)
+WAYMO_REAR = LidarSpec("REAR", WAYMO_SHORT_INCLINATIONS_DEG, 600, (-0.82, 0.0, 0.46),
+                       tuple(yaw_quaternion(math.pi)), max_range=20.0, min_range=0.3)
+WAYMO_SIDE_LEFT = LidarSpec("SIDE_LEFT", WAYMO_SHORT_INCLINATIONS_DEG, 600, (2.60, 0.94, 0.98),
+                            tuple(yaw_quaternion(math.pi / 2)), max_range=20.0, min_range=0.3)
+WAYMO_SIDE_RIGHT = LidarSpec("SIDE_RIGHT", WAYMO_SHORT_INCLINATIONS_DEG, 600, (2.60, -0.94, 0.98),
+                             tuple(yaw_quaternion(-math.pi / 2)), max_range=20.0, min_range=0.3)
+#: every Waymo laser, in LaserName order (TOP = 1 ... REAR = 5)
+WAYMO_LASERS = {"TOP": WAYMO_TOP, "FRONT": WAYMO_FRONT, "SIDE_LEFT": WAYMO_SIDE_LEFT,
+                "SIDE_RIGHT": WAYMO_SIDE_RIGHT, "REAR": WAYMO_REAR}
+
+
 @dataclass(frozen=True)
 class CameraSpec:
     """A pinhole camera. nuScenes camera frame: x right, y down, z forward.
@@ -91,11 +113,18 @@ class CameraSpec:
         return transform_matrix(self.translation, self.rotation)
 
     def pixel_rays(self) -> np.ndarray:
-        """<np.float64: H*W, 3> unit rays in the camera frame through pixel centres, row-major."""
-        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
-        d = np.stack([(u - self.width / 2) / self.focal, (v - self.height / 2) / self.focal,
-                      np.ones_like(u)], axis=-1).reshape(-1, 3)
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
+        """<np.float64: H*W, 3> unit rays in the camera frame through pixel centres, row-major
+        (computed once per camera; read-only)."""
+        return _pixel_rays(self.width, self.height, self.focal)
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_rays(width: int, height: int, focal: float) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    d = np.stack([(u - width / 2) / focal, (v - height / 2) / focal, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    rays = d / np.linalg.norm(d, axis=1, keepdims=True)
+    rays.setflags(write=False)  # shared by every image of this camera
+    return rays
 
 
 def _quat_from_matrix(m: np.ndarray) -> list[float]:
@@ -204,12 +233,20 @@ def nuscenes_sweep(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene
     return LidarReturn(pts, label[valid], inst[valid], ring[valid], col[valid])
 
 
+@functools.lru_cache(maxsize=8)
 def waymo_top_directions(spec: LidarSpec) -> np.ndarray:
-    """<np.float64: H*W, 3> sensor-frame directions of every range-image pixel, row-major.
+    """<np.float64: H*W, 3> sensor-frame directions of every range-image pixel, row-major
+    (computed once per laser; read-only).
 
     Column j's azimuth is ((W - j - 0.5) / W * 2 - 1) * pi minus the extrinsic's yaw, as Waymo's
     range-image convention (formats.md).
     """
+    dirs = _waymo_directions(spec)
+    dirs.setflags(write=False)
+    return dirs
+
+
+def _waymo_directions(spec: LidarSpec) -> np.ndarray:
     H, W = len(spec.elevations_deg), spec.azimuth_steps
     yaw = math.atan2(spec.ego_from_sensor[1, 0], spec.ego_from_sensor[0, 0])
     az = ((W - np.arange(W) - 0.5) / W * 2 - 1) * math.pi - yaw
@@ -238,6 +275,63 @@ def waymo_range_image(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxSc
     return img.reshape(H, W, 4), label.reshape(H, W).astype(np.uint8), inst.reshape(H, W)
 
 
+def waymo_second_return(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
+                        first_label: np.ndarray, rng: np.random.Generator):
+    """Second returns: where the first return came from foliage (tree crowns, lidarseg
+    vegetation), part of the beam passes through and the next surface behind answers.
+
+    :param first_label: <np.uint8: H, W> labels of the first return (0 where none).
+    :return: (image <np.float32: H, W, 4> as :func:`waymo_range_image`, range -1 where there is
+        no second return, label <np.uint8: H, W>, instance <np.int64: H, W>).
+    """
+    H, W = len(spec.elevations_deg), spec.azimuth_steps
+    img = np.zeros((H * W, 4), np.float32)
+    img[:, 0] = -1.0
+    img[:, 3] = -1.0
+    label = np.zeros(H * W, np.uint8)
+    inst = np.full(H * W, -1, np.int64)
+    through = np.where(first_label.ravel() == L.VEGETATION)[0]
+    if len(through):
+        keep = boxes.label != L.VEGETATION
+        behind = BoxScene(boxes.centre[keep], boxes.size[keep], boxes.yaw[keep], boxes.label[keep],
+                          boxes.rgb[keep], boxes.instance[keep])
+        dirs = waymo_top_directions(spec)[through]
+        rng_m, inten, lab, ins, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, behind,
+                                             world, rng)
+        img[through, 0] = np.where(valid, rng_m, -1.0)
+        img[through, 1] = np.where(valid, 0.5 * inten, 0.0)  # the part that passed is weaker
+        label[through] = np.where(valid, lab, 0)
+        inst[through] = np.where(valid, ins, -1)
+    return img.reshape(H, W, 4), label.reshape(H, W), inst.reshape(H, W)
+
+
+def camera_projection(image: np.ndarray, spec: LidarSpec, cam: "CameraSpec", camera_name: int) -> np.ndarray:
+    """Waymo ``camera_projection`` of a range image: per pixel (camera name, column, row) of the
+    camera its point projects into (geometrically, occlusion ignored, as Waymo), then zeros for
+    a second camera. The camera frame is Waymo's: x forward, y left, z up, at ``cam.translation``
+    with the vehicle's axes; pixel = (c_u - f y / x, c_v - f z / x).
+
+    :param image: <np.float32: H, W, 4> range image (range <= 0: no return).
+    :return: <np.int32: H, W, 6>.
+    """
+    H, W = image.shape[:2]
+    r = image[..., 0].astype(np.float64).ravel()
+    idx = np.where(r > 0)[0]
+    p = waymo_top_directions(spec)[idx] * r[idx, None]
+    e = spec.ego_from_sensor
+    pc = p @ e[:3, :3].T + e[:3, 3] - np.asarray(cam.translation)
+    ahead = pc[:, 0] > 0.1
+    idx, pc = idx[ahead], pc[ahead]
+    u = cam.width / 2 - cam.focal * pc[:, 1] / pc[:, 0]
+    v = cam.height / 2 - cam.focal * pc[:, 2] / pc[:, 0]
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    out = np.zeros((H * W, 6), np.int32)
+    out[idx[ok], 0] = camera_name
+    out[idx[ok], 1] = u[ok].astype(np.int32)
+    out[idx[ok], 2] = v[ok].astype(np.int32)
+    return out.reshape(H, W, 6)
+
+
 SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 SKY_HORIZON = np.array([185.0, 205.0, 230.0])
 SKY_ZENITH = np.array([80.0, 130.0, 205.0])
@@ -252,6 +346,30 @@ def shade(base_rgb: np.ndarray, normal: np.ndarray) -> np.ndarray:
     return base_rgb * (0.45 + 0.55 * lam)[:, None]
 
 
+@nb.njit(cache=True)
+def _compose(hit, face, code, dirs, table, ground_row, sky_horizon, sky_zenith):
+    """Pixel colours: the face's or ground code's row of ``table``; sky pixels the gradient
+    sky_horizon * (1 - e) + sky_zenith * e with e = sqrt(clip(dir_z, 0, 1)), rounded half to
+    even and clipped to 0..255 (the same operations, in the same order, as numpy's
+    ``np.clip(np.round(...))``). :return: <np.uint8: n, 3>."""
+    n = hit.shape[0]
+    rgb = np.empty((n, 3), np.uint8)
+    for r in range(n):
+        if hit[r] >= 0:
+            row = face[r]
+        elif hit[r] == -1:
+            row = ground_row + code[r]
+        else:
+            e = math.sqrt(min(max(dirs[r, 2], 0.0), 1.0))
+            for ch in range(3):
+                v = np.rint(sky_horizon[ch] * (1 - e) + sky_zenith[ch] * e)
+                rgb[r, ch] = np.uint8(min(max(v, 0.0), 255.0))
+            continue
+        for ch in range(3):
+            rgb[r, ch] = table[row, ch]
+    return rgb
+
+
 def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world, exclude: int = -1,
            max_range: float = 150.0):
     """Render one image by casting a ray per pixel.
@@ -261,14 +379,14 @@ def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
     """
     g_from_c = global_from_ego @ cam.ego_from_sensor
     dirs = cam.pixel_rays() @ g_from_c[:3, :3].T
-    t, hit, normal, code = boxes.cast(g_from_c[:3, 3], dirs, world, max_range, exclude)
-    col = np.empty((len(t), 3))
-    b = hit >= 0
-    col[b] = shade(boxes.rgb[hit[b]].astype(np.float64), normal[b])
-    g = hit == -1
-    col[g] = shade(np.asarray(L.GROUND_RGB, np.float64)[code[g]], normal[g])
-    sky = hit == -2
-    elev = np.clip(dirs[sky, 2], 0.0, 1.0)[:, None] ** 0.5
-    col[sky] = SKY_HORIZON * (1 - elev) + SKY_ZENITH * elev
-    rgb = np.clip(np.round(col), 0, 255).astype(np.uint8).reshape(cam.height, cam.width, 3)
+    t, hit, normal, code, face = boxes.cast_faces(g_from_c[:3, 3], dirs, world, max_range, exclude)
+    # A pixel's colour depends only on the face it hits (boxes) or its ground code, so shade
+    # every face and ground code once, exactly as per pixel, and look the colours up.
+    m = len(boxes.yaw)
+    face_rgb = np.repeat(boxes.rgb.astype(np.float64), 6, axis=0)                   # <6 m, 3>
+    face_col = shade(face_rgb, face_normals(boxes.cos, boxes.sin)) if m else np.zeros((0, 3))
+    ground_rgb = np.asarray(L.GROUND_RGB, np.float64)
+    ground_col = shade(ground_rgb, np.tile([0.0, 0.0, 1.0], (len(ground_rgb), 1)))
+    table = np.clip(np.round(np.concatenate([face_col, ground_col])), 0, 255).astype(np.uint8)
+    rgb = _compose(hit, face, code, dirs, table, 6 * m, SKY_HORIZON, SKY_ZENITH).reshape(cam.height, cam.width, 3)
     return rgb, hit.reshape(cam.height, cam.width), t.reshape(cam.height, cam.width), dirs
