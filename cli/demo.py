@@ -12,7 +12,7 @@ from cli._user_errors import user_errors
 @click.option("--out", default="ogmbench-demo", show_default=True, type=click.Path(),
               help="Folder for everything the demo writes (replaced if it holds a demo).")
 @click.option("--scenes", default=8, show_default=True, type=click.IntRange(min=2))
-@click.option("--seconds", default=20.0, show_default=True, type=click.FloatRange(min=4.0))
+@click.option("--seconds", default=15.0, show_default=True, type=click.FloatRange(min=4.0))
 @click.option("--seed", default=10, show_default=True, type=click.IntRange(min=0))
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(min=1))
 @click.option("--checkpoints", default=None, type=click.Path(file_okay=False),

@@ -81,8 +81,9 @@ class Encoder(nn.Module):
     def __init__(self, cfg: AutoencoderConfig):
         super().__init__()
         w = _widths(cfg)
-        self.conv_in = nn.Conv2d(cfg.in_channels, w[0], 3, padding=1)
-        layers, c, res = [], w[0], cfg.input_size
+        self.patch = cfg.patch
+        self.conv_in = nn.Conv2d(cfg.in_channels * cfg.patch ** 2, w[0], 3, padding=1)
+        layers, c, res = [], w[0], cfg.input_size // cfg.patch
         for i in range(cfg.num_down + 1):
             n = cfg.blocks if (i or cfg.full_res_blocks) else 0
             layers += _level(cfg, c, w[i], res, n)
@@ -96,6 +97,8 @@ class Encoder(nn.Module):
         self.conv_out = nn.Conv2d(c, 2 * cfg.latent_channels, 3, padding=1)
 
     def forward(self, x):
+        if self.patch > 1:                                  # (B, C_in * p * p, S/p, S/p)
+            x = F.pixel_unshuffle(x, self.patch)
         h = self.body(self.conv_in(x))                      # (B, w[-1], s, s)
         mean, logvar = self.conv_out(F.silu(self.norm_out(h))).chunk(2, dim=1)
         return mean, logvar.clamp(-30.0, 20.0)              # (B, c, s, s) each
@@ -120,10 +123,12 @@ class Decoder(nn.Module):
                 res *= 2
         self.body = nn.Sequential(*layers)
         self.norm_out = nn.GroupNorm(_groups(c), c)
-        self.conv_out = nn.Conv2d(c, cfg.in_channels, 3, padding=1)
+        self.patch = cfg.patch
+        self.conv_out = nn.Conv2d(c, cfg.in_channels * cfg.patch ** 2, 3, padding=1)
 
     def forward(self, z):
-        return self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
+        out = self.conv_out(F.silu(self.norm_out(self.body(self.conv_in(z)))))
+        return F.pixel_shuffle(out, self.patch) if self.patch > 1 else out
 
 
 class VAE(nn.Module):

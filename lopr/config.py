@@ -37,6 +37,10 @@ class AutoencoderConfig:
     :param attn_resolutions: resolutions that get a self-attention block after each residual
         block (authors: ``[16, 8]``).
     :param mid_attention: self-attention between the two middle residual blocks (authors: yes).
+    :param patch: space-to-depth factor: the image is cut into patch x patch cells stacked as
+        channels before the first convolution (and the decoder's last convolution writes them
+        back with a pixel shuffle). 1 (the authors') convolves at full resolution; the ``cpu``
+        preset's 4 makes the full-resolution level 16x cheaper (ours).
     :param disc_channels: discriminator channels of its first layer.
     :param disc_layers: stride-2 layers of each patch discriminator.
     :param disc_scales: scales of the multi-scale discriminator (input, /2, /4, ...).
@@ -51,6 +55,7 @@ class AutoencoderConfig:
     full_res_blocks: bool = True
     attn_resolutions: tuple[int, ...] = (16, 8)
     mid_attention: bool = True
+    patch: int = 1
     disc_channels: int = 64
     disc_layers: int = 3
     disc_scales: int = 1
@@ -62,7 +67,7 @@ class AutoencoderConfig:
     @property
     def input_size(self) -> int:
         """Side of the square image the autoencoder takes (inputs are area-resized to it)."""
-        return self.latent_size * 2 ** self.num_down
+        return self.latent_size * 2 ** self.num_down * self.patch
 
     @property
     def latent_shape(self) -> tuple[int, int, int]:
@@ -226,26 +231,32 @@ def replace(config, **changes):
 
 PAPER = LoprConfig()
 
-# Small enough for 2 CPU cores shared with other jobs: narrow convolutions at 128 x 128
-# (8 channels, no full-resolution blocks, no attention), a short run; the predictor keeps the
-# paper's shape (d_embed 256, 2+1 layers) with short stages. Its coordinator-owned redesign
-# lives in the "Trained models that predict" issue; kl_beta is discussed in docs/lopr.md.
-_CPU_AE = dict(base_channels=8, blocks=1, full_res_blocks=False, attn_resolutions=(),
-               mid_attention=False, disc_channels=8, disc_layers=3)
+# Sized to converge on an otherwise idle 2-core CPU within the "Trained models that predict"
+# budget (autoencoders + both predictors <= 2 h; figures in docs/lopr.md and docs/results.md).
+# Autoencoders: space-to-depth by 4 (patch), so the 128 x 128 OGM is convolved at 32 x 32 with
+# 48 channels, and a 8 x 16 x 16 latent (2,048 values; the paper's 64 x 4 x 4 holds 1,024)
+# that keeps 1-3 cell structure at this size. Camera and map are conditioning only (never
+# decoded at test): 64 x 64 inputs, 4 x 16 x 16 latents. The predictor cuts every latent into
+# 4 x 4 quadrants (16 tokens per image) and is half the paper's width.
+_CPU_AE = dict(latent_size=16, blocks=1, full_res_blocks=True, attn_resolutions=(),
+               mid_attention=False, patch=4, disc_layers=3)
 CPU = LoprConfig(
-    ogm=AutoencoderConfig(channel_mults=(1, 2, 4, 8, 16, 16), disc_scales=2, **_CPU_AE),
-    # camera and map (conditioning only, never decoded at test) are encoded at 64 x 64
-    camera=AutoencoderConfig(in_channels=3, latent_channels=16, channel_mults=(1, 2, 4, 8, 8),
-                             disc_scales=1, **_CPU_AE),
-    map=AutoencoderConfig(in_channels=1, latent_channels=16, channel_mults=(1, 2, 4, 8, 8),
-                          disc_scales=1, **_CPU_AE),
-    autoencoder=AutoencoderTraining(lr=5e-4, batch_size=8, max_steps=120, kl_beta=0.01,
-                                    adv_weight=0.1, adv_start=60, fm_weight=1.0, path_reg=2.0,
-                                    path_every=16, r1_weight=10.0, r1_every=16, val_frames=256,
-                                    val_every=60),
-    predictor_training=PredictorTraining(lr=4e-4, batch_size=16, det_steps=80, low_steps=25,
-                                         high_steps=25, ramp_steps=15, mask_steps=65,
-                                         val_every=65, val_windows=8, val_samples=4),
+    ogm=AutoencoderConfig(in_channels=1, latent_channels=8, base_channels=48,
+                          channel_mults=(1, 1), disc_channels=16, disc_scales=2, **_CPU_AE),
+    camera=AutoencoderConfig(in_channels=3, latent_channels=4, base_channels=32,
+                             channel_mults=(1,), disc_channels=8, disc_scales=1, **_CPU_AE),
+    map=AutoencoderConfig(in_channels=1, latent_channels=4, base_channels=32,
+                          channel_mults=(1,), disc_channels=8, disc_scales=1, **_CPU_AE),
+    autoencoder=AutoencoderTraining(lr=1e-3, batch_size=16, max_steps=4000, kl_beta=0.01,
+                                    adv_weight=0.5, adv_start=1500, fm_weight=1.0,
+                                    path_reg=2.0, path_every=16, r1_weight=10.0, r1_every=16,
+                                    val_frames=256, val_every=250),
+    predictor=PredictorConfig(d_embed=128, n_enc=2, n_dec=2, n_heads=4, d_ff=256,
+                              dropout=0.0, z_stoch=64, quadrants=4),
+    predictor_training=PredictorTraining(lr=5e-4, batch_size=32, det_steps=1500,
+                                         low_steps=600, high_steps=600, ramp_steps=300,
+                                         mask_steps=1200, weight_decay=0.01, val_every=300,
+                                         val_windows=16, val_samples=10),
 )
 
 PRESETS = {"paper": PAPER, "cpu": CPU}

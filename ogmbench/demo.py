@@ -37,7 +37,7 @@ class DemoConfig:
 
     out: str = "ogmbench-demo"
     scenes: int = 8
-    seconds: float = 20.0
+    seconds: float = 15.0   # 8 x 15 s simulates in about a minute on 2 cores (docs/simulator.md)
     seed: int = 10
     workers: int = 2
     samples: int = 10
