@@ -29,6 +29,7 @@ import math
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from lopr.config import PAPER, PredictorConfig, latent_shapes as _latent_shapes
 
@@ -75,6 +76,32 @@ def _encoder(cfg: PredictorConfig, layers: int) -> nn.TransformerEncoder:
 
 def _paper_shapes() -> dict[str, tuple[int, int, int]]:
     return _latent_shapes({"ogm": PAPER.ogm, "camera": PAPER.camera, "map": PAPER.map})
+
+
+def _split_heads(x: torch.Tensor, heads: int) -> torch.Tensor:
+    """(B, n, d) -> (B, heads, n, d / heads)."""
+    b, n, d = x.shape
+    return x.view(b, n, heads, d // heads).transpose(1, 2)
+
+
+def _project_kv(mha: nn.MultiheadAttention, x: torch.Tensor):
+    """Keys and values of ``x`` (B, n, d) with ``mha``'s input projection, heads split."""
+    d = x.shape[-1]
+    w, b = mha.in_proj_weight, mha.in_proj_bias
+    return (_split_heads(F.linear(x, w[d:2 * d], b[d:2 * d]), mha.num_heads),
+            _split_heads(F.linear(x, w[2 * d:], b[2 * d:]), mha.num_heads))
+
+
+def _attend(mha: nn.MultiheadAttention, x, k, v, allow, training: bool):
+    """``mha(x, ., .)`` given projected keys and values; ``allow`` (bool, True = may attend)
+    broadcasts to (B, heads, n, n_keys)."""
+    d = x.shape[-1]
+    w, b = mha.in_proj_weight, mha.in_proj_bias
+    q = _split_heads(F.linear(x, w[:d], b[:d]), mha.num_heads)
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=allow,
+                                         dropout_p=mha.dropout if training else 0.0)
+    bsz, heads, n, hd = out.shape
+    return mha.out_proj(out.transpose(1, 2).reshape(bsz, n, heads * hd))
 
 
 class LoprPredictor(nn.Module):
@@ -227,12 +254,15 @@ class LoprPredictor(nn.Module):
         scene_emb = self.encode_scene(past, padding) if scene_emb is None else scene_emb
         memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)
         mem_pad = self._memory_padding(padding, len(memory), memory.device)
+        # cross-attention keys and values of the memory, projected once per rollout
+        mem_kv = [_project_kv(layer.multihead_attn, memory) for layer in self.decoder.layers]
+        mem_allow = None if mem_pad is None else ~mem_pad[:, None, None, :]   # (B, 1, 1, S+1)
         seq = past["ogm"]
         p, q = seq.shape[1], self.q
         x = self.dec_embed(self.tokens(seq))
         x = x + self._pe(x.shape[1], x)
         cache = [None] * len(self.decoder.layers)
-        h = self._decode_cached(x, memory, cache, frames=p, memory_padding=mem_pad)
+        h = self._decode_cached(x, mem_kv, cache, frames=p, memory_allow=mem_allow)
         last = seq[:, -1:]
         outs = []
         for step in range(horizon):
@@ -243,24 +273,30 @@ class LoprPredictor(nn.Module):
             last = nxt if feed is None else feed(step, nxt)
             x = self.dec_embed(self.tokens(last))
             x = x + self._pe((p + step + 1) * q, x)[-q:]
-            h = self._decode_cached(x, memory, cache, frames=1, memory_padding=mem_pad)
+            h = self._decode_cached(x, mem_kv, cache, frames=1, memory_allow=mem_allow)
         return torch.cat(outs, dim=1)
 
-    def _decode_cached(self, x, memory, cache: list, frames: int, memory_padding=None):
-        """Decoder layers (norm_first) on new tokens x (B, n, d) of ``frames`` frames, keys and
-        values from ``cache`` (per layer, the inputs of all earlier tokens) plus x itself."""
-        new_mask = frame_causal_mask(frames, self.q, x.device)
+    def _decode_cached(self, x, mem_kv: list, cache: list, frames: int, memory_allow=None):
+        """Decoder layers (norm_first) on new tokens x (B, n, d) of ``frames`` frames.
+
+        ``cache[i]`` holds layer i's projected self-attention keys and values of all earlier
+        tokens, (B, heads, n_prev, d/heads) each, and is extended with x's; ``mem_kv[i]`` the
+        projected memory. The same arithmetic as ``nn.TransformerDecoderLayer`` (see
+        ``rollout_reference``), without re-projecting the past at every step.
+        """
+        new_mask = frame_causal_mask(frames, self.q, x.device)           # True = hidden
         for i, layer in enumerate(self.decoder.layers):
-            prev = cache[i]
-            full = x if prev is None else torch.cat([prev, x], dim=1)
-            cache[i] = full
-            n_prev = 0 if prev is None else prev.shape[1]
-            mask = torch.cat([torch.zeros(x.shape[1], n_prev, dtype=torch.bool,
-                                          device=x.device), new_mask], dim=1)
-            kv = layer.norm1(full)
-            x = x + layer.dropout1(layer.self_attn(layer.norm1(x), kv, kv, attn_mask=mask,
-                                                   need_weights=False)[0])
-            x = x + layer._mha_block(layer.norm2(x), memory, None, memory_padding)
+            xn = layer.norm1(x)
+            k, v = _project_kv(layer.self_attn, xn)
+            if cache[i] is not None:
+                k, v = torch.cat([cache[i][0], k], dim=2), torch.cat([cache[i][1], v], dim=2)
+            cache[i] = (k, v)
+            n_prev = k.shape[2] - x.shape[1]
+            allow = ~torch.cat([torch.zeros(x.shape[1], n_prev, dtype=torch.bool,
+                                            device=x.device), new_mask], dim=1)
+            x = x + layer.dropout1(_attend(layer.self_attn, xn, k, v, allow, self.training))
+            x = x + layer.dropout2(_attend(layer.multihead_attn, layer.norm2(x), *mem_kv[i],
+                                           memory_allow, self.training))
             x = x + layer._ff_block(layer.norm3(x))
         return x
 

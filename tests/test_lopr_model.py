@@ -180,10 +180,29 @@ def test_autoencoder_shapes_paper_and_cpu():
         size = cfg.input_size                     # OGM 128; cpu camera/map 64
         x = torch.rand(2, cfg.in_channels, size, size)
         logits, mean, logvar = vae(x)
-        assert logits.shape == x.shape and mean.shape == (2, cfg.latent_channels, 4, 4)
+        assert logits.shape == x.shape and mean.shape == (2, *cfg.latent_shape)
         out = MultiScaleDiscriminator(cfg)(x)
         assert len(out) == cfg.disc_scales
     assert PAPER.ogm.latent_channels == 64 and PAPER.camera.latent_channels == 16
+    assert CPU.ogm.latent_shape == (8, 16, 16) and CPU.ogm.patch == 4
+
+
+def test_space_to_depth_autoencoder_reads_every_cell_and_writes_every_cell():
+    """patch > 1: a change in any one input cell of a p x p block reaches the latent, and every
+    output cell of a block gets its own logit (no cell is a copy of its neighbour)."""
+    torch.manual_seed(0)
+    cfg = CPU.ogm
+    vae = VAE(cfg).eval()
+    x = torch.rand(1, 1, 128, 128)
+    with torch.no_grad():
+        base = vae.encode(x)[0]
+        for r, c in [(76, 12), (77, 13), (79, 15)]:          # three cells of one 4 x 4 block
+            x2 = x.clone()
+            x2[0, 0, r, c] += 0.5
+            assert not torch.allclose(vae.encode(x2)[0], base)
+        logits = vae.decode_logits(base)[0, 0]
+    block = logits[76:80, 12:16].flatten()
+    assert len(torch.unique(block)) == 16
 
 
 def test_registered_default_buildable_predictor_under_4m():
