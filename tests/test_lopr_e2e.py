@@ -11,7 +11,7 @@ from cli.main import main
 from ogmbench.grid import GridSpec
 from tests.conftest import SceneSpec, write_synthetic_store
 
-TINY_AE = {"base_channels": 4, "channel_mults": [1, 2, 4, 4], "blocks": 1,
+TINY_AE = {"base_channels": 4, "latent_size": 4, "patch": 1, "channel_mults": [1, 2, 4, 4], "blocks": 1,
            "full_res_blocks": False, "attn_resolutions": [8], "mid_attention": True,
            "disc_channels": 4, "disc_layers": 2, "disc_scales": 1}
 TINY = {
@@ -21,7 +21,8 @@ TINY = {
     "map": {**TINY_AE, "in_channels": 1, "latent_channels": 16},
     "autoencoder": {"batch_size": 4, "adv_start": 1, "path_every": 2, "r1_every": 2,
                     "val_frames": 8, "val_every": 2},
-    "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8},
+    "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8, "quadrants": 2, "n_dec": 1,
+                  "n_heads": 2},
     "predictor_training": {"batch_size": 4, "det_steps": 2, "low_steps": 1, "high_steps": 1,
                            "ramp_steps": 1, "val_every": 2, "teacher_forcing": 0.5,
                            "teacher_forcing_steps": 2, "mask_steps": 3, "val_windows": 2,

@@ -13,14 +13,15 @@ from ogmbench.train_report import read_lightning_logs
 from ogmbench.training import TrainingError, TrainRequest
 from tests.conftest import SceneSpec, write_synthetic_store
 
-TINY_AE = {"base_channels": 4, "channel_mults": [1, 2, 2, 2], "blocks": 1,
+TINY_AE = {"base_channels": 4, "latent_size": 4, "patch": 1, "channel_mults": [1, 2, 2, 2], "blocks": 1,
            "full_res_blocks": False, "attn_resolutions": [], "mid_attention": False,
            "disc_channels": 4, "disc_layers": 2, "disc_scales": 1}
 CONFIG = {
     "preset": "cpu", "ogm": TINY_AE,
     "autoencoder": {"batch_size": 4, "adv_start": 1, "path_every": 2, "r1_every": 2,
                     "val_frames": 8, "val_every": 2},
-    "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8},
+    "predictor": {"d_embed": 32, "d_ff": 32, "z_stoch": 8, "quadrants": 2, "n_dec": 1,
+                  "n_heads": 2},
     # the schedules change inside the 12 steps: teacher forcing ends at 6, masking at 6,
     # deterministic -> low at 4, low -> high at 8; lightning logs every 10 steps
     "predictor_training": {"batch_size": 4, "det_steps": 4, "low_steps": 4, "high_steps": 4,

@@ -25,7 +25,9 @@ import subprocess
 import time
 from pathlib import Path
 
-AE = {"base_channels": 8, "channel_mults": [1, 2, 4, 8, 8], "blocks": 1,
+# pinned (not inherited from the cpu preset, which has changed since) so that the figures in
+# docs/lopr.md stay reproducible
+AE = {"base_channels": 8, "channel_mults": [1, 2, 4, 8, 8], "blocks": 1, "latent_size": 4, "patch": 1,
       "full_res_blocks": False, "attn_resolutions": [], "mid_attention": False,
       "disc_channels": 8, "disc_layers": 3, "disc_scales": 1}
 
@@ -34,6 +36,8 @@ def _config(ae_steps: int, steps: int, teacher_forced: bool) -> dict:
     det = int(steps * 0.6)
     return {
         "preset": "cpu", "ogm": AE,
+        "predictor": {"d_embed": 256, "n_enc": 2, "n_dec": 1, "n_heads": 2, "d_ff": 128,
+                      "dropout": 0.01, "z_stoch": 64, "quadrants": 2},
         "autoencoder": {"batch_size": 8, "max_steps": ae_steps, "adv_start": ae_steps // 2,
                         "val_every": ae_steps, "val_frames": 64},
         "predictor_training": {
