@@ -1,0 +1,141 @@
+"""Checkpoints shipped with a model's package (``<package>/weights/manifest.json``).
+
+The mechanism is tested with a throw-away plug-in package written into a temporary folder; the
+checkpoints that ogmbench itself ships are checked against their manifest (sha256, loading, a
+2-window evaluation through the CLI).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from importlib.metadata import EntryPoint
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from cli.main import main
+from ogmbench import forecaster as registry
+from ogmbench.forecaster import (CheckpointError, available_forecasters, file_sha256,
+                                 load_forecaster, resolve_checkpoint, save_checkpoint,
+                                 shipped_checkpoint)
+from ogmbench.grid import GridSpec
+from tests.conftest import SceneSpec, write_synthetic_store
+
+GRID = GridSpec(32, 32, 1.0)
+
+PLUGIN = '''
+import torch
+
+class Blur(torch.nn.Module):
+    """A one-weight forecaster: the last frame times a learned scale."""
+    name = "blur-test"
+    stochastic = False
+    inputs = ("ogm",)
+
+    def __init__(self, grid=None):
+        super().__init__()
+        self.scale = torch.nn.Parameter(torch.ones(()))
+
+    def predict(self, batch, horizon, num_samples=1):
+        last = (batch["ogm"][:, -1] * self.scale).clamp(0, 1)
+        return last[:, None, None].expand(-1, 1, horizon, -1, -1).contiguous()
+'''
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    """A package ``blurpkg`` with a model ``blur-test`` and, if asked, a shipped checkpoint."""
+    pkg = tmp_path / "blurpkg"
+    (pkg / "weights").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "model.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    eps = dict(registry._entry_points())
+    eps["blur-test"] = EntryPoint("blur-test", "blurpkg.model:Blur", registry.ENTRY_POINT_GROUP)
+    monkeypatch.setattr(registry, "_entry_points", lambda: eps)
+
+    def ship(scale: float) -> str:
+        model = registry.create_forecaster("blur-test")
+        with torch.no_grad():
+            model.scale.fill_(scale)
+        sha = save_checkpoint(pkg / "weights" / "blur-test.safetensors", model, GRID)
+        (pkg / "weights" / "manifest.json").write_text(json.dumps({"checkpoints": {
+            "blur-test": {"file": "blur-test.safetensors", "sha256": sha, "steps": 7}}}))
+        return sha
+
+    yield ship
+    sys.modules.pop("blurpkg.model", None)
+    sys.modules.pop("blurpkg", None)
+
+
+@pytest.fixture
+def store(tmp_path):
+    return write_synthetic_store(tmp_path / "s.zarr", {"a": SceneSpec(frames=40, split="test")},
+                                 grid=GRID)
+
+
+def test_a_learned_model_without_weights_is_refused_not_scored(plugin, store, tmp_path):
+    assert shipped_checkpoint("blur-test") is None
+    with pytest.raises(CheckpointError, match="no checkpoint is shipped"):
+        resolve_checkpoint("blur-test", None)
+    r = CliRunner().invoke(main, ["evaluate", "--model", "blur-test", "--store", str(store.path),
+                                  "--out", str(tmp_path / "r.json"), "--no-progress"])
+    assert r.exit_code != 0 and not (tmp_path / "r.json").exists()
+    assert "Error: blur-test: a learned model and no checkpoint is shipped" in r.output
+    assert "Traceback" not in r.output
+    # a training-free model needs no weights
+    assert resolve_checkpoint("last-frame", None) == (None, None)
+
+
+def test_evaluate_uses_the_shipped_checkpoint_and_says_which(plugin, store, tmp_path):
+    sha = plugin(0.5)
+    shipped = shipped_checkpoint("blur-test")
+    assert shipped.sha256 == sha == file_sha256(shipped.path)
+    r = CliRunner().invoke(main, ["evaluate", "--model", "blur-test", "--store", str(store.path),
+                                  "--max-windows", "2", "--out", str(tmp_path / "r.json"),
+                                  "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert f"shipped checkpoint blur-test.safetensors (sha256 {sha[:12]}, 7 training" in r.output
+    results = json.loads((tmp_path / "r.json").read_text())
+    assert json.dumps(results).count(sha) >= 1          # the results record the weights used
+    model, ckpt = load_forecaster("blur-test", grid=GRID, checkpoint=shipped.path)
+    assert float(model.scale.detach()) == 0.5 and ckpt.sha256 == sha
+    # a given checkpoint wins over the shipped one
+    other = tmp_path / "other.safetensors"
+    m = registry.create_forecaster("blur-test")
+    save_checkpoint(other, m, GRID)
+    assert resolve_checkpoint("blur-test", other) == (other, None)
+
+
+def test_models_lists_shipped_checkpoints(plugin):
+    r = CliRunner().invoke(main, ["models"])
+    line = next(x for x in r.output.splitlines() if x.startswith("blur-test"))
+    assert "no shipped checkpoint" in line
+    plugin(1.0)
+    r = CliRunner().invoke(main, ["models"])
+    line = next(x for x in r.output.splitlines() if x.startswith("blur-test"))
+    assert "shipped: blur-test.safetensors" in line
+    last = next(x for x in r.output.splitlines() if x.startswith("last-frame"))
+    assert "no weights" in last
+
+
+SHIPPED = [n for n in available_forecasters() if shipped_checkpoint(n) is not None]
+
+
+@pytest.mark.skipif(not SHIPPED, reason="this installation ships no trained checkpoint yet")
+@pytest.mark.parametrize("name", SHIPPED)
+def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_path):
+    shipped = shipped_checkpoint(name)
+    assert file_sha256(shipped.path) == shipped.sha256
+    assert shipped.path.stat().st_size <= 15 * 2 ** 20
+    for key in ("command", "store_recipe", "steps", "train_wall_s", "machine"):
+        assert key in shipped.record, key
+    _, ckpt = load_forecaster(name, checkpoint=shipped.path)
+    store = write_synthetic_store(tmp_path / "s.zarr", {"a": SceneSpec(frames=40, split="test")},
+                                  grid=ckpt.grid)
+    r = CliRunner().invoke(main, ["evaluate", "--model", name, "--store", str(store.path),
+                                  "--max-windows", "2", "--samples", "2",
+                                  "--out", str(tmp_path / "r.json"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "shipped checkpoint" in r.output
