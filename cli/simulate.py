@@ -37,8 +37,12 @@ class _BadRequest(click.ClickException):
 @click.option("--version", default="v1.0-mini", show_default=True, help="nuScenes version folder.")
 @click.option("--lasers", type=click.Choice(["top", "all"]), default="top", show_default=True,
               help="waymo: the TOP laser, or all five (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR).")
+@click.option("--terrain", type=click.Choice(["flat", "varied"]), default="flat", show_default=True,
+              help="flat: the ground plane z = 0 (what the benchmark store is built from); varied: "
+                   "grades, crown, curbs, ramps, rough verges, vehicle clearance (docs/simulator.md).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, camera_size, version, lasers, progress):
+def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, camera_size, version, lasers,
+             terrain, progress):
     """Simulate driving scenes (procedural world, IDM traffic, ray-cast lidar and cameras) and
     write them in the real nuScenes or Waymo Open Dataset format.
 
@@ -53,7 +57,7 @@ def simulate(out, fmt, scenes, seconds, seed, workers, overwrite, all_cameras, c
         raise _BadRequest(f"--camera-size: expected WIDTHxHEIGHT, got {camera_size!r}") from None
     cfg = SimConfig(out=out, format=fmt, scenes=scenes, seconds=seconds, seed=seed, workers=workers,
                     overwrite=overwrite, all_cameras=all_cameras, camera_width=w, camera_height=h,
-                    version=version, lasers=lasers)
+                    version=version, lasers=lasers, terrain=terrain)
     try:
         cfg.validate()
     except SimulationError as exc:

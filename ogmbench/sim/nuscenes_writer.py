@@ -109,7 +109,7 @@ def write_scene(sc: SceneSim, dataroot: str, version: str, seconds: float, cam_s
                 width, height = spec.width, spec.height
             g = sc.global_from_ego(t, local=False)
             T["ego_pose"].append({"token": sd_toks[k], "timestamp": ts,
-                                  "translation": [float(g[0, 3]), float(g[1, 3]), 0.0],
+                                  "translation": [float(g[0, 3]), float(g[1, 3]), float(g[2, 3])],
                                   "rotation": S.yaw_quaternion(math.atan2(g[1, 0], g[0, 0]))})
             T["sample_data"].append({
                 "token": sd_toks[k], "sample_token": sample_toks[sample_i], "ego_pose_token": sd_toks[k],
@@ -137,6 +137,7 @@ def _annotate(sc: SceneSim, T: dict, tok, sample_i: int, t: float, ret: S.LidarR
     ego = pose[0]
     counts = np.bincount(ret.instance[ret.instance >= 0], minlength=len(sc.traj.specs))
     off = sc.map_offset
+    base = sc.agent_base(t)  # zeros on flat ground
     for i in range(1, len(sc.traj.specs)):
         if not present[i] or counts[i] == 0 or math.hypot(*(pose[i, :2] - ego[:2])) > ANNOTATION_RANGE:
             continue
@@ -147,7 +148,7 @@ def _annotate(sc: SceneSim, T: dict, tok, sample_i: int, t: float, ret: S.LidarR
         T["sample_annotation"].append({
             "token": a_tok, "sample_token": tok("sample", sample_i), "instance_token": tok("instance", i),
             "visibility_token": _visibility(int(counts[i])), "attribute_tokens": [token("ogmbench-sim", "attribute", attr)],
-            "translation": [float(pose[i, 0] + off[0]), float(pose[i, 1] + off[1]), spec.height / 2],
+            "translation": [float(pose[i, 0] + off[0]), float(pose[i, 1] + off[1]), float(base[i]) + spec.height / 2],
             "size": [spec.width, spec.length, spec.height], "rotation": S.yaw_quaternion(float(pose[i, 2])),
             "prev": "", "next": "", "num_lidar_pts": int(counts[i]), "num_radar_pts": 0})
         ann_counts.setdefault(i, []).append(a_tok)

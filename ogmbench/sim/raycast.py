@@ -1,4 +1,7 @@
-"""Numba ray casting against a ground plane (z = 0) and upright oriented boxes.
+"""Numba ray casting against the ground and upright oriented boxes.
+
+The ground is the plane z = 0 (``--terrain flat``) or a bilinear height raster
+(``--terrain varied``, :mod:`ogmbench.sim.terrain`), which rays reach by Lipschitz-safe marching.
 
 Culling: boxes are binned by the azimuth interval their footprint subtends from the sensor, each
 bin's list sorted by the footprint's nearest horizontal distance; a ray walks only its own bin and
@@ -11,6 +14,8 @@ import math
 
 import numba as nb
 import numpy as np
+
+from ogmbench.sim.terrain import TILE_CELLS, march_ground
 
 N_BINS = 720  # 0.5 degree azimuth bins
 
@@ -103,7 +108,7 @@ def _slab(p, d, h, tn, tf, ax, sg, a):
 
 @nb.njit(cache=True)
 def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bins,
-              ground, g_x0, g_y0, g_res, max_range, exclude):
+              ground, g_x0, g_y0, g_res, max_range, exclude, height, bounds):
     """First hit of each ray from ``origin`` (world frame).
 
     :param origin: <np.float64: 3>. :param dirs: <np.float64: n, 3> unit directions.
@@ -111,6 +116,9 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
         g_y0 + r*g_res..; outside it the ground is code 0 (terrain).
     :param exclude: rays ignore boxes with index >= exclude (the ego's body, kept last, for a
         camera that sits inside it), or -1 for none.
+    :param height: <np.float32: H, W> ground heights on the ``ground`` raster's cells, or an
+        empty <0, 0> array for the plane z = 0; ``bounds`` <np.float32: 2, Ht, Wt> its marching
+        bounds (terrain.tile_bounds).
     :return: (t <np.float64: n> hit distance, inf for none; hit <np.int64: n> box index, -1 ground,
         -2 nothing; normal <np.float64: n, 3> world unit normal at the hit; code <np.uint8: n>
         ground code of ground hits; face <np.int64: n> the face hit, 6 * box + 2 * axis +
@@ -141,6 +149,16 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
     for k in range(n_bins + 1):
         edge_c[k] = math.cos(k * bw - math.pi)
         edge_s[k] = math.sin(k * bw - math.pi)
+    # the highest ground within reach (tiles whose centre is within max_range + a tile diagonal):
+    # a ray rising above it can stop marching
+    top_all = -np.inf
+    tile_m = g_res * TILE_CELLS
+    for tr in range(bounds.shape[1]):
+        for tc in range(bounds.shape[2]):
+            ex = g_x0 + (tc + 0.5) * tile_m - origin[0]
+            ey = g_y0 + (tr + 0.5) * tile_m - origin[1]
+            if ex * ex + ey * ey <= (max_range + 3.0 * tile_m) ** 2:
+                top_all = max(top_all, bounds[1, tr, tc])
     b = -1
     for r in range(n):
         dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
@@ -151,12 +169,13 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
         nx = 0.0
         ny = 0.0
         nz = 0.0
-        if dz < -1e-9:
-            tg = -origin[2] / dz
-            if tg < best:
-                best = tg
-                best_i = -1
-                nz = 1.0
+        if height.shape[0] == 0:
+            if dz < -1e-9:
+                tg = -origin[2] / dz
+                if tg < best:
+                    best = tg
+                    best_i = -1
+                    nz = 1.0
         hxy = math.sqrt(dx * dx + dy * dy)
         # neighbouring rays mostly share a bin: reuse the last one when the ray lies inside it
         # by a margin (1e-9 rad) far beyond atan2's rounding, so the bin is the one atan2 gives
@@ -194,6 +213,14 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
                     nx, ny, nz = -sg * s, sg * c, 0.0
                 else:
                     nx, ny, nz = 0.0, 0.0, sg
+        if height.shape[0] != 0:
+            # terrain: marched after the boxes, only as far as the nearest box hit
+            tg, gnx, gny, gnz = march_ground(height, bounds, top_all, g_x0, g_y0, g_res, origin[0],
+                                             origin[1], origin[2], dx, dy, dz, best, 0.05)
+            if tg < best:
+                best = tg
+                best_i = -1
+                nx, ny, nz = gnx, gny, gnz
         if best_i == -2:
             continue
         t_out[r] = best
@@ -260,4 +287,4 @@ class BoxScene:
         return cast_rays(origin, np.ascontiguousarray(dirs, dtype=np.float64), self.centre, self.half,
                          self.cos, self.sin, start, items, dmin, N_BINS, world.ground,
                          world.ground_origin[0], world.ground_origin[1], world.ground_res,
-                         max_range, exclude)
+                         max_range, exclude, world.height_raster(), world.height_bounds_raster())

@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass
 
 from ogmbench.errors import OgmbenchError
 from ogmbench.sim.scene import make_scene
+from ogmbench.sim.terrain import TERRAINS
 
 FORMATS = ("nuscenes", "waymo")
 MARKER = ".ogmbench_sim.json"
@@ -28,6 +29,9 @@ class SimConfig:
     :param camera_width, camera_height: image size of every camera (nuScenes 1600x900 scaled).
     :param version: nuScenes table folder; the devkit loads any name, "v1.0-mini" is its default.
     :param lasers: Waymo: "top" (the TOP laser) or "all" (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR).
+    :param terrain: "flat" (the ground plane z = 0: what the fixed benchmark store is built from,
+        and byte-identical to the simulator before terrain existed) or "varied" (grades, crown,
+        curbs, ramps and dips, rough verges, vehicle ground clearance; docs/simulator.md).
     """
 
     out: str
@@ -42,6 +46,7 @@ class SimConfig:
     camera_height: int = 450
     version: str = "v1.0-mini"
     lasers: str = "top"
+    terrain: str = "flat"
 
     def validate(self) -> None:
         if self.format not in FORMATS:
@@ -56,6 +61,8 @@ class SimConfig:
             raise SimulationError(f"--workers must be >= 0 (0 = one per CPU), got {self.workers!r}")
         if self.camera_width < 16 or self.camera_height < 16 or self.camera_width % 2 or self.camera_height % 2:
             raise SimulationError("camera size must be even and at least 16x16")
+        if self.terrain not in TERRAINS:
+            raise SimulationError(f"--terrain must be one of {', '.join(TERRAINS)}, got {self.terrain!r}")
         if self.lasers not in ("top", "all"):
             raise SimulationError(f"--lasers must be 'top' or 'all', got {self.lasers!r}")
         if not self.version or os.sep in self.version or self.version.startswith("."):
@@ -97,7 +104,7 @@ def prepare_out(cfg: SimConfig) -> None:
 def _scene_job(args):
     cfg, index = args
     # one numba/numpy thread per worker: parallelism is across scenes
-    sc = make_scene(cfg.seed, index, cfg.seconds)
+    sc = make_scene(cfg.seed, index, cfg.seconds, terrain=cfg.terrain)
     size = (cfg.camera_width, cfg.camera_height)
     if cfg.format == "nuscenes":
         from ogmbench.sim import nuscenes_writer
@@ -130,7 +137,9 @@ def simulate(cfg: SimConfig, progress: bool = True) -> dict:
                 bar.update()
     bar.close()
     # what made the files (lasers only for Waymo: nuScenes has the one LIDAR_TOP)
-    skip = ("out", "workers", "overwrite") + (("lasers",) if cfg.format == "nuscenes" else ())
+    # (terrain only when varied, so flat output stays byte-identical to the pre-terrain simulator)
+    skip = (("out", "workers", "overwrite") + (("lasers",) if cfg.format == "nuscenes" else ())
+            + (("terrain",) if cfg.terrain == "flat" else ()))
     meta = {"generator": "ogmbench.sim", "config": {k: v for k, v in asdict(cfg).items() if k not in skip}}
     if cfg.format == "nuscenes":
         from ogmbench.sim import nuscenes_writer

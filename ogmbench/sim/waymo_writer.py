@@ -194,7 +194,7 @@ def write_scene(sc: SceneSim, out_dir: str, seconds: float, cam_size=(800, 450),
                     ri.camera_projection_compressed = _matrix_int32(
                         S.camera_projection(im, spec, cam, dataset_pb2.CameraName.FRONT))
                 if spec.name == "TOP":
-                    roll_pitch_yaw_xyz = np.array([0.0, 0.0, math.atan2(g_map[1, 0], g_map[0, 0]), g_map[0, 3], g_map[1, 3], 0.0])
+                    roll_pitch_yaw_xyz = np.array([0.0, 0.0, math.atan2(g_map[1, 0], g_map[0, 0]), g_map[0, 3], g_map[1, 3], g_map[2, 3]])
                     laser.ri_return1.range_image_pose_compressed = _matrix_float(
                         np.broadcast_to(roll_pitch_yaw_xyz, img.shape[:2] + (6,)))
             rgb, _, _, _ = S.render(cam, g_local, boxes, sc.world, exclude=ego_box)
@@ -219,16 +219,18 @@ def _labels(sc: SceneSim, fr, t: float, g_local: np.ndarray, inst: np.ndarray) -
     counts = np.bincount(inst[inst >= 0].ravel(), minlength=len(sc.traj.specs))
     ego_from_global = invert_transform(g_local)
     ego_yaw = math.atan2(g_local[1, 0], g_local[0, 0])
+    base = sc.agent_base(t)  # zeros on flat ground
     for i in range(1, len(sc.traj.specs)):
         if not present[i] or counts[i] == 0:
             continue
-        p = ego_from_global @ np.array([pose[i, 0], pose[i, 1], 0.0, 1.0])
+        p = ego_from_global @ np.array([pose[i, 0], pose[i, 1], base[i], 1.0])
         if math.hypot(p[0], p[1]) > LABEL_RANGE:
             continue
         spec = sc.traj.specs[i]
         lab = fr.laser_labels.add()
         heading = (pose[i, 2] - ego_yaw + math.pi) % (2 * math.pi) - math.pi
-        lab.box.center_x, lab.box.center_y, lab.box.center_z = float(p[0]), float(p[1]), spec.height / 2
+        lab.box.center_x, lab.box.center_y, lab.box.center_z = float(p[0]), float(p[1]), (float(p[2]) + spec.height / 2
+                                                                  if sc.terrain is not None else spec.height / 2)
         lab.box.length, lab.box.width, lab.box.height = spec.length, spec.width, spec.height
         lab.box.heading = float(heading)
         lab.metadata.speed_x = float(speed[i] * math.cos(heading))

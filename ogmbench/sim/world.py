@@ -22,6 +22,8 @@ from ogmbench.sim.geometry import (Path, arc_length, normals, offset, rect_polyg
                                    strip_polygon, tangents)
 
 LAYOUTS = ("straight", "curved", "4-way", "T")
+_NO_HEIGHT = np.zeros((0, 0), np.float32)
+_NO_BOUNDS = np.zeros((2, 0, 0), np.float32)
 GROUND_RES = 0.2  # m per ground-raster cell: lane markings (0.15 m) stay visible in the camera
 
 
@@ -129,6 +131,17 @@ class World:
     ground_res: float
     ego_route: int
     ego_start_s: float
+    # ground heights on the ``ground`` raster (--terrain varied), None for the plane z = 0
+    height: np.ndarray | None = None
+    height_bounds: np.ndarray | None = None   # terrain.tile_bounds of ``height``
+
+    def height_raster(self) -> np.ndarray:
+        """<np.float32: H, W> heights for the ray caster; <0, 0> (the plane z = 0) when flat."""
+        return self.height if self.height is not None else _NO_HEIGHT
+
+    def height_bounds_raster(self) -> np.ndarray:
+        """<np.float32: 2, Ht, Wt> marching bounds of ``height``; <2, 0, 0> when flat."""
+        return self.height_bounds if self.height_bounds is not None else _NO_BOUNDS
 
 
 # ----------------------------------------------------------------------------------------------
