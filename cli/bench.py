@@ -63,33 +63,50 @@ def evaluation(windows: bool, evaluate_1000: bool, cv_warp: bool, as_json: bool)
 
 
 @bench.command("ground")
-@click.option("--dataroot", type=click.Path(file_okay=False), default=None,
-              help="nuScenes dataroot with lidarseg (default: simulate 2 scenes of 4 s now).")
+@click.option("--dataroot", "dataroots", type=click.Path(file_okay=False), multiple=True,
+              help="nuScenes dataroot with lidarseg; repeat for several (default: simulate now, "
+                   "see --terrain).")
 @click.option("--version", default="v1.0-mini", show_default=True)
-@click.option("--max-sweeps", default=400, show_default=True, type=click.IntRange(min=1))
+@click.option("--max-sweeps", default=400, show_default=True, type=click.IntRange(min=1),
+              help="Labelled sweeps read from each dataroot.")
+@click.option("--terrain", type=click.Choice(["flat", "varied", "both"]), default="both", show_default=True,
+              help="Without --dataroot: simulate 3 seeds x 1 scene of 2 s on this terrain (both: one "
+                   "report each).")
+@click.option("--compare", type=click.Choice(["patchworkpp"]), multiple=True,
+              help="Also run this method on the same sweeps (patchworkpp: pip install -e '.[patchworkpp]').")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
-def ground(dataroot: str | None, version: str, max_sweeps: int, as_json: bool) -> None:
-    """Ground segmentation precision/recall against nuScenes-lidarseg labels."""
+def ground(dataroots: tuple[str, ...], version: str, max_sweeps: int, terrain: str, compare: tuple[str, ...],
+           as_json: bool) -> None:
+    """Ground segmentation precision/recall per class and range band against lidarseg labels,
+    with the time per sweep (and Patchwork++ on the same sweeps with --compare patchworkpp)."""
     import tempfile
 
     from cli._user_errors import user_errors
-    from ogmbench.bench import format_report, machine_summary
-    from ogmbench.bench.ground import bench_ground
+    from ogmbench.bench import machine_summary
+    from ogmbench.bench.ground import bench_ground, format_ground_report
 
     with tempfile.TemporaryDirectory() as tmp, user_errors():
-        if dataroot is None:
+        sets = {"given": list(dataroots)} if dataroots else {}
+        if not dataroots:
             from ogmbench.sim.run import SimConfig, simulate
 
-            dataroot = f"{tmp}/sim"
-            click.echo("simulating 2 scenes of 4 s (seed 0) with lidarseg labels ...", err=True)
-            simulate(SimConfig(out=dataroot, format="nuscenes", scenes=2, seconds=4.0, seed=0,
-                               version=version), progress=False)
+            for t in (("flat", "varied") if terrain == "both" else (terrain,)):
+                sets[t] = []
+                for seed in (1, 2, 3):
+                    out = f"{tmp}/{t}{seed}"
+                    click.echo(f"simulating 1 scene of 2 s (seed {seed}, terrain {t}) ...", err=True)
+                    simulate(SimConfig(out=out, scenes=1, seconds=2.0, seed=seed, workers=1, terrain=t,
+                                       camera_width=16, camera_height=16, version=version), progress=False)
+                    sets[t].append(out)
         try:
-            results = {"machine": machine_summary(), "dataroot": dataroot,
-                       "ground": bench_ground(dataroot, version, max_sweeps)}
+            results = {"machine": machine_summary(),
+                       "ground": {k: bench_ground(v, version, max_sweeps, compare=compare) for k, v in sets.items()}}
         except ValueError as exc:
-            raise click.ClickException(str(exc)) from None
+            raise click.ClickException(str(exc).splitlines()[0]) from None
     if as_json:
         click.echo(json.dumps(results, indent=2))
     else:
-        click.echo(format_report("ogmbench bench ground (measured in this run)", results))
+        click.echo("ogmbench bench ground (measured in this run)")
+        click.echo(f"machine: {results['machine']}")
+        for k, r in results["ground"].items():
+            click.echo(f"\n[{k}] " + format_ground_report(r))

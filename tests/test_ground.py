@@ -49,7 +49,9 @@ def test_wall_with_hidden_base_after_occluded_gap_is_not_ground():
     # Road up to 10 m, nothing between 10 and 25 m (occluded), then a wall whose lowest visible
     # point is 1 m up: the capped slope allowance must not accept it as ground.
     road = ring_cloud(lambda x, y: 0 * x, ranges=np.arange(3.0, 10.0, 0.5))
-    wall = ring_cloud(lambda x, y: 1.0 + 0 * x, ranges=np.array([25.0]))
+    # a wall is vertical: rings on it from 1.0 to 2.5 m (a lone raised ring would be a terrace)
+    wall = np.concatenate([ring_cloud(lambda x, y, h=h: h + 0 * x, ranges=np.array([25.0]))
+                           for h in (1.0, 1.5, 2.0, 2.5)], axis=1)
     labels = segment_ground(np.concatenate([road, wall], axis=1))
     assert labels[:road.shape[1]].all() and not labels[road.shape[1]:].any()
 
@@ -98,3 +100,21 @@ def test_sweep_measurement_sees_the_synthetic_cars():
     state, stats = sweep_measurement(sweep.points, sweep.ego_from_sensor)
     assert stats.n_ground > 10_000
     assert (state == OCCUPIED).sum() > 100
+
+
+@pytest.mark.parametrize("grade", [0.08, -0.08])
+def test_curb_is_not_an_obstacle_but_a_car_side_is_on_a_grade_at_40m(grade):
+    # an 8 % grade (up or down ahead), a 15 cm curb to a sidewalk at y > 6 m
+    surface = lambda x, y: grade * x + np.where(y > 6.0, 0.15, 0.0)  # noqa: E731
+    cloud = ring_cloud(surface, ranges=np.arange(3.0, 60.0, 0.5))
+    # a car's side 40 m ahead: 0.2 m clearance, body up to 1.5 m above the road there
+    zs = np.linspace(0.2, 1.5, 12)
+    ys = np.linspace(-1.0, 1.0, 20)
+    yy, zz = np.meshgrid(ys, zs)
+    car = np.stack([np.full(yy.size, 40.0), yy.ravel(), zz.ravel() + grade * 40.0 - 1.84])
+    keep = ~((np.abs(cloud[0] - 41.0) < 1.2) & (np.abs(cloud[1]) < 1.0))  # road hidden by the car
+    labels = segment_ground(np.concatenate([cloud[:, keep], car], axis=1))
+    ground, found_car = labels[:keep.sum()], labels[keep.sum():]
+    on_curb = (cloud[1, keep] > 5.5) & (cloud[1, keep] < 7.0) & (np.hypot(cloud[0, keep], cloud[1, keep]) > 30)
+    assert ground[on_curb].mean() > 0.99 and ground.mean() > 0.99
+    assert not found_car.any()
