@@ -29,7 +29,9 @@ directly below it (the LIDAR_TOP sensor frame, ~1.84 m up; its yaw does not matt
 """
 from __future__ import annotations
 
+import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import numba as nb
@@ -72,64 +74,101 @@ class GroundParams:
         e = self.zone_edges
         if len(e) < 2 or e[0] != 0.0 or any(b <= a for a, b in zip(e[:-1], e[1:])):
             raise ValueError("GroundParams.zone_edges must start at 0 and increase")
+        if any(abs(v * 2 - round(v * 2)) > 1e-9 for v in e):
+            raise ValueError("GroundParams.zone_edges must be multiples of 0.5 m")
 
 
 @nb.njit(cache=True)
-def vertical_cells(x, y, z, n_sectors, cell, n_rings, column_height, column_spread):
-    """Whether each point's fine polar cell holds a vertical structure.
+def polar_cells(x, y, n_sectors, ring_lut, lut_res, column_sectors, column_size, n_columns):
+    """Zone bin and fine column cell of every point, from one atan2 and one sqrt per point.
 
-    NumPy equivalent, per cell ``c`` (sector of arctan2(y, x), ring floor(hypot(x, y) / cell)
-    capped at n_rings - 1)::
+    NumPy equivalent::
 
-        low = z[c].min(); high = z[c][z[c] <= low + column_height].max()
-        vertical[c] = high - low > column_spread        # <np.bool: n> per point
+        a = (arctan2(y, x) + pi) / (2 pi); r = hypot(x, y)
+        zone = min(floor(a * n_sectors), n_sectors - 1) * n_rings
+               + ring_lut[minimum(floor(r / lut_res), len(ring_lut) - 1)]
+        column = min(floor(a * column_sectors), column_sectors - 1) * n_columns
+                 + minimum(floor(r / column_size), n_columns - 1)
+        return zone, column                      # <np.int64: n> each
+
+    (``ring_lut[k]`` is the zone ring of ranges in [k lut_res, (k + 1) lut_res); n_rings its max + 1.)
     """
     n = x.shape[0]
-    n_cells = n_sectors * n_rings
-    index = np.empty(n, np.int64)
-    two_pi = 2.0 * np.pi
+    n_rings = ring_lut[-1] + 1
+    n_lut = ring_lut.shape[0]
+    zone = np.empty(n, np.int64)
+    column = np.empty(n, np.int64)
+    inv_two_pi = 1.0 / (2.0 * np.pi)
     for i in range(n):
-        s = int((math.atan2(y[i], x[i]) + np.pi) / two_pi * n_sectors)
-        if s >= n_sectors:
-            s = n_sectors - 1
-        r = int(math.sqrt(x[i] * x[i] + y[i] * y[i]) / cell)
-        if r >= n_rings:
-            r = n_rings - 1
-        index[i] = s * n_rings + r
-    low = np.full(n_cells, np.inf)
+        a = (math.atan2(y[i], x[i]) + np.pi) * inv_two_pi
+        r = math.sqrt(x[i] * x[i] + y[i] * y[i])
+        s = min(int(a * n_sectors), n_sectors - 1)
+        k = min(int(r / lut_res), n_lut - 1)
+        zone[i] = s * n_rings + ring_lut[k]
+        sc = min(int(a * column_sectors), column_sectors - 1)
+        rc = min(int(r / column_size), n_columns - 1)
+        column[i] = sc * n_columns + rc
+    return zone, column
+
+
+@nb.njit(cache=True)
+def vertical_cells(column, z, low, high, column_height, column_spread):
+    """Whether each point's fine column cell holds a vertical structure.
+
+    NumPy equivalent, per cell ``c``::
+
+        low = z[column == c].min(); high = z[(column == c) & (z <= low + column_height)].max()
+        vertical[column == c] = high - low > column_spread      # <np.bool: n>
+
+    ``low`` and ``high`` (<np.float64: n_cells>, any content) are scratch: only the cells that
+    hold points are touched, so a buffer kept between sweeps costs nothing to reuse.
+    """
+    n = z.shape[0]
     for i in range(n):
-        if z[i] < low[index[i]]:
-            low[index[i]] = z[i]
-    high = np.full(n_cells, -np.inf)
+        low[column[i]] = np.inf
+        high[column[i]] = -np.inf
     for i in range(n):
-        c = index[i]
+        if z[i] < low[column[i]]:
+            low[column[i]] = z[i]
+    for i in range(n):
+        c = column[i]
         if z[i] <= low[c] + column_height and z[i] > high[c]:
             high[c] = z[i]
     out = np.empty(n, np.bool_)
     for i in range(n):
-        c = index[i]
+        c = column[i]
         out[i] = high[c] - low[c] > column_spread
     return out
 
 
-@nb.njit(cache=True)
-def zone_index(x, y, n_sectors, edges):
-    """Zone bin ``sector * n_rings + ring`` of each point (ring by ``edges``, the last ring taking
-    everything beyond). :return: <np.int64: n>."""
-    n = x.shape[0]
-    n_rings = edges.shape[0] - 1
-    out = np.empty(n, np.int64)
-    two_pi = 2.0 * np.pi
-    for i in range(n):
-        s = int((math.atan2(y[i], x[i]) + np.pi) / two_pi * n_sectors)
-        if s >= n_sectors:
-            s = n_sectors - 1
-        r = math.sqrt(x[i] * x[i] + y[i] * y[i])
-        k = np.searchsorted(edges, r, side="right") - 1
-        if k >= n_rings:
-            k = n_rings - 1
-        out[i] = s * n_rings + k
-    return out
+def ring_lookup(edges: np.ndarray, lut_res: float = 0.5) -> np.ndarray:
+    """<np.int64: k> zone ring of ranges [k lut_res, (k + 1) lut_res); edges must be multiples of
+    lut_res (checked by GroundParams)."""
+    n = int(round(edges[-1] / lut_res))
+    centres = (np.arange(n) + 0.5) * lut_res
+    return np.ascontiguousarray(np.searchsorted(edges, centres, side="right") - 1, dtype=np.int64)
+
+
+@nb.njit(cache=True, inline="always")
+def _solve3(m, rhs):
+    """Cramer's rule for the 3 x 3 system ``m @ sol = rhs`` (symmetric positive definite here:
+    the ridge term keeps it so)."""
+    d = (m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]) - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
+         + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
+    sol = np.empty(3)
+    for j in range(3):
+        a00 = rhs[0] if j == 0 else m[0, 0]
+        a10 = rhs[1] if j == 0 else m[1, 0]
+        a20 = rhs[2] if j == 0 else m[2, 0]
+        a01 = rhs[0] if j == 1 else m[0, 1]
+        a11 = rhs[1] if j == 1 else m[1, 1]
+        a21 = rhs[2] if j == 1 else m[2, 1]
+        a02 = rhs[0] if j == 2 else m[0, 2]
+        a12 = rhs[1] if j == 2 else m[1, 2]
+        a22 = rhs[2] if j == 2 else m[2, 2]
+        sol[j] = (a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20)
+                  + a02 * (a10 * a21 - a11 * a20)) / d
+    return sol
 
 
 @nb.njit(cache=True)
@@ -196,7 +235,7 @@ def fit_planes(x, y, z, vertical, zone, n_sectors, edges, start_height, seed_ban
                 rhs[0] = sums[b, 3]
                 rhs[1] = sums[b, 7] + lam * pb
                 rhs[2] = sums[b, 8] + lam * pc
-                sol = np.linalg.solve(m, rhs)
+                sol = _solve3(m, rhs)
                 d = math.sqrt((cx - ax) ** 2 + (cy - ay) ** 2)
                 if (abs(sol[0] - pred) <= step_tolerance + slope_change * d
                         and sol[1] * sol[1] + sol[2] * sol[2] <= max_slope * max_slope):
@@ -250,6 +289,23 @@ def label_points(x, y, z, vertical, zone, planes, n_sectors, n_rings, height_thr
     return out
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch(n_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-thread scratch for :func:`vertical_cells` (a fresh 3 MB pair per sweep costs page
+    faults that dominated the segmenter's time)."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or buf[0].shape[0] != n_cells:
+        buf = _SCRATCH.buf = (np.empty(n_cells), np.empty(n_cells))
+    return buf
+
+
+@functools.lru_cache(maxsize=8)
+def _ring_lut(edges: tuple[float, ...]) -> np.ndarray:
+    return ring_lookup(np.asarray(edges, dtype=np.float64))
+
+
 def segment_ground(points: np.ndarray, params: GroundParams = GroundParams()) -> np.ndarray:
     """Ground mask of a sweep.
 
@@ -263,10 +319,11 @@ def segment_ground(points: np.ndarray, params: GroundParams = GroundParams()) ->
     if x.shape[0] == 0:
         return np.zeros(0, dtype=bool)
     n_col = max(1, int(np.ceil(params.max_range / params.column_size)))
-    vertical = vertical_cells(x, y, z, params.column_sectors, params.column_size, n_col,
-                              params.column_height, params.column_spread)
     edges = np.asarray(params.zone_edges, dtype=np.float64)
-    zone = zone_index(x, y, params.n_sectors, edges)
+    zone, column = polar_cells(x, y, params.n_sectors, _ring_lut(params.zone_edges), 0.5,
+                               params.column_sectors, params.column_size, n_col)
+    low, high = _scratch(params.column_sectors * n_col)
+    vertical = vertical_cells(column, z, low, high, params.column_height, params.column_spread)
     planes = fit_planes(x, y, z, vertical, zone, params.n_sectors, edges, -params.origin_height,
                         params.seed_band, params.min_seeds, params.slope_prior, params.step_tolerance,
                         params.slope_change, params.max_slope, params.vertical_seeds)

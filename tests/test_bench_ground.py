@@ -43,3 +43,10 @@ def test_cli_bench_ground_bad_input(tmp_path, varied_root):
     except ImportError:
         res = CliRunner().invoke(main, ["bench", "ground", "--compare", "patchworkpp", "--dataroot", varied_root])
         assert res.exit_code == 1 and "pip install" in res.output and "Traceback" not in res.output
+
+
+def test_compare_patchworkpp_on_the_same_sweeps(varied_root):
+    pytest.importorskip("pypatchworkpp")
+    r = bench_ground([varied_root], "v1.0-mini", max_sweeps=2, compare=("patchworkpp",))
+    a, b = r["methods"]["ogmbench"], r["methods"]["patchworkpp"]
+    assert a["all"]["ground_points"] == b["all"]["ground_points"] > 0 and b["ms_per_sweep"] > 0

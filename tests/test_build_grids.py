@@ -213,10 +213,11 @@ def test_bench_ground_against_lidarseg(sim_nuscenes_root):
     assert out.exit_code == 0, out.output
     import json
 
-    g = json.loads(out.output)["ground"]
-    assert g["sweeps"] > 100 and g["points"] > 1_000_000
-    assert g["nonground_precision"] > 0.97 and g["nonground_recall"] > 0.85
-    assert g["ground_recall"] > 0.97
+    g = json.loads(out.output)["ground"]["given"]
+    s = g["methods"]["ogmbench"]["all"]
+    assert g["sweeps"] > 100 and s["ground_points"] + s["nonground_points"] > 1_000_000
+    assert s["nonground_precision"] > 0.97 and s["nonground_recall"] > 0.85
+    assert s["ground_recall"] > 0.97
 
 
 def test_nuscenes_and_waymo_builds_of_one_world_agree(sim_nuscenes_store, sim_waymo_root, tmp_path):
