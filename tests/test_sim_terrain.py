@@ -87,3 +87,21 @@ def test_lidar_ground_returns_lie_on_the_terrain():
     assert np.quantile(np.abs(world[ground, 2] - h), 0.999) < 0.1
     # the relief is seen: ground returns span more than a flat road's few centimetres
     assert np.ptp(world[ground, 2]) > 0.3
+
+
+def test_cli_terrain_option(tmp_path):
+    from click.testing import CliRunner
+
+    from cli.main import main
+    from ogmbench.sim.run import SimConfig, SimulationError
+
+    res = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "o"), "--terrain", "hilly"])
+    assert res.exit_code == 2 and "hilly" in res.output and "Traceback" not in res.output
+    with pytest.raises(SimulationError, match="--terrain"):
+        SimConfig(out=str(tmp_path / "o"), terrain="hilly").validate()
+    res = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "v"), "--terrain", "varied", "--scenes", "1",
+                                    "--seconds", "1", "--workers", "1", "--camera-size", "16x16", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    import json
+    meta = json.loads((tmp_path / "v" / ".ogmbench_sim.json").read_text())
+    assert meta["config"]["terrain"] == "varied"
