@@ -1,6 +1,6 @@
 """TFRecord files without TensorFlow: a reader that checks every CRC and a writer.
 
-Framing of one record (formats.md, "TFRecord framing"):
+Framing of one record (as TensorFlow writes it):
 
     uint64  length           little endian
     uint32  masked_crc32c(length bytes)
@@ -27,14 +27,23 @@ from typing import BinaryIO, Iterator
 
 from ogmbench.errors import OgmbenchError
 
-__all__ = ["TFRecordError", "crc32c", "masked_crc32c", "iter_records", "read_records",
-           "TFRecordWriter", "write_records"]
+__all__ = ["TFRecordError", "crc32c", "masked_crc32c", "read_record_at", "iter_records",
+           "read_records", "TFRecordWriter", "write_records"]
 
 _MASK_DELTA = 0xA282EAD8
 
 
 class TFRecordError(OgmbenchError, ValueError):
-    """A TFRecord file is truncated or a CRC does not match. The message names file and offset."""
+    """A TFRecord file is truncated or a CRC does not match. The message is
+    ``"<path>: <reason>"``; ``reason`` names the byte offset of the bad record, ``next_offset``
+    is where the following record starts (None: the framing is lost from here on)."""
+
+    def __init__(self, path: str, reason: str, next_offset: int | None = None):
+        super().__init__(f"{path}: {reason}")
+        self.path, self.reason, self.next_offset = path, reason, next_offset
+
+    def __reduce__(self):  # keep the fields across processes
+        return (type(self), (self.path, self.reason, self.next_offset))
 
 
 def _make_table() -> list[int]:
@@ -80,12 +89,39 @@ def masked_crc32c(data: bytes) -> int:
     return ((((c >> 15) | (c << 17)) & 0xFFFFFFFF) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def _read_exact(f: BinaryIO, n: int, path: str, offset: int, what: str) -> bytes:
-    buf = f.read(n)
-    if len(buf) != n:
-        raise TFRecordError(f"{path}: truncated record at byte offset {offset}: "
-                            f"expected {n} bytes of {what}, got {len(buf)}")
-    return buf
+def read_record_at(f: BinaryIO, path: str, offset: int, check_crc: bool = True) -> bytes | None:
+    """Data of the record that starts at byte ``offset`` of the open file ``f``; None at the
+    clean end of the file. The one function that reads TFRecord framing: :func:`iter_records`
+    walks a file with it, the Waymo source reads single records at indexed offsets with it.
+
+    :raises TFRecordError: a truncated record or a CRC mismatch; its ``reason`` names the byte
+        offset, its ``next_offset`` is where the next record starts, or None when the framing is
+        lost (a short or corrupt length field: no later record can be found).
+    """
+    f.seek(offset)
+    header = f.read(8)
+    if not header:
+        return None
+    if len(header) != 8:
+        raise TFRecordError(path, f"truncated record at byte offset {offset}: "
+                                  f"expected 8 length bytes, got {len(header)}")
+    (length,) = struct.unpack("<Q", header)
+    length_crc = f.read(4)
+    if len(length_crc) != 4:
+        raise TFRecordError(path, f"truncated record at byte offset {offset}: "
+                                  f"expected 4 bytes of length CRC, got {len(length_crc)}")
+    if check_crc and masked_crc32c(header) != struct.unpack("<I", length_crc)[0]:
+        raise TFRecordError(path, f"length CRC mismatch in record at byte offset {offset}")
+    data = f.read(length)
+    data_crc = f.read(4)
+    if len(data) != length or len(data_crc) != 4:
+        raise TFRecordError(path, f"truncated record at byte offset {offset}: "
+                                  f"expected {length} bytes of data and 4 of data CRC, "
+                                  f"got {len(data) + len(data_crc)}")
+    if check_crc and masked_crc32c(data) != struct.unpack("<I", data_crc)[0]:
+        raise TFRecordError(path, f"data CRC mismatch in record at byte offset {offset}",
+                            next_offset=offset + 16 + length)
+    return data
 
 
 def iter_records(path: str | os.PathLike, check_crc: bool = True) -> Iterator[bytes]:
@@ -99,23 +135,9 @@ def iter_records(path: str | os.PathLike, check_crc: bool = True) -> Iterator[by
     path = os.fspath(path)
     with open(path, "rb") as f:
         offset = 0
-        while True:
-            header = f.read(8)
-            if not header:
-                return
-            if len(header) != 8:
-                raise TFRecordError(f"{path}: truncated record at byte offset {offset}: "
-                                    f"expected 8 length bytes, got {len(header)}")
-            (length,) = struct.unpack("<Q", header)
-            (length_crc,) = struct.unpack("<I", _read_exact(f, 4, path, offset, "length CRC"))
-            if check_crc and masked_crc32c(header) != length_crc:
-                raise TFRecordError(f"{path}: length CRC mismatch in record at byte offset {offset}")
-            data = _read_exact(f, length, path, offset, "data")
-            (data_crc,) = struct.unpack("<I", _read_exact(f, 4, path, offset, "data CRC"))
-            if check_crc and masked_crc32c(data) != data_crc:
-                raise TFRecordError(f"{path}: data CRC mismatch in record at byte offset {offset}")
+        while (data := read_record_at(f, path, offset, check_crc)) is not None:
             yield data
-            offset += 16 + length
+            offset += 16 + len(data)
 
 
 def read_records(path: str | os.PathLike, check_crc: bool = True) -> list[bytes]:

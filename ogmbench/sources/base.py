@@ -104,6 +104,25 @@ def jpeg_reduction(height: int, width: int, min_size: tuple[int, int] | None) ->
     return 1
 
 
+def decode_rgb(image: str | bytes, reduce: int, where: str) -> np.ndarray:
+    """<np.uint8: h, w, 3> RGB of an image file (a path) or of encoded bytes (JPEG, PNG),
+    decoded by OpenCV at 1/``reduce`` scale (1, 2, 4 or 8; JPEG DCT scaling).
+
+    :raises FrameError: ``"<where>: image is missing or cannot be decoded"``.
+    """
+    import cv2
+
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+            8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
+    if isinstance(image, str):
+        bgr = cv2.imread(image, flag)
+    else:
+        bgr = cv2.imdecode(np.frombuffer(image, np.uint8), flag)
+    if bgr is None:
+        raise FrameError(f"{where}: image is missing or cannot be decoded")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
 def hash_split(scene_name: str, fractions: tuple[float, float] = (0.7, 0.85)) -> str:
     """Deterministic split of a scene no official split lists (simulated or a user's own).
 

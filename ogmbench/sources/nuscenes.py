@@ -24,7 +24,9 @@ import numpy as np
 
 from ogmbench.grid import GridSpec, transform_matrix
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   SweepLimits, check_sweep, hash_split, jpeg_reduction)
+                                   SweepLimits, check_sweep, decode_rgb, hash_split,
+                                   jpeg_reduction)
+from ogmbench.sources.map_raster import MapRaster
 
 NUSCENES_MAPS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
@@ -124,16 +126,9 @@ def read_lidar_points(path: str) -> np.ndarray:
 
 
 def read_rgb(path: str, reduce: int = 1) -> np.ndarray:
-    """<np.uint8: h, w, 3> RGB of an image file, decoded at 1/``reduce`` scale (1, 2, 4, 8);
-    ``FrameError`` if missing or undecodable."""
-    import cv2
-
-    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
-    image = cv2.imread(path, flag)
-    if image is None:
-        raise FrameError(f"{path}: image is missing or cannot be decoded")
-    return image[:, :, ::-1]
+    """<np.uint8: h, w, 3> RGB of an image file at 1/``reduce`` scale (see
+    :func:`~ogmbench.sources.base.decode_rgb`); ``FrameError`` if missing or undecodable."""
+    return decode_rgb(path, reduce, path)
 
 
 @dataclass(frozen=True)
@@ -231,7 +226,7 @@ class NuScenesSceneReader:
                               "with --map-layers none)")
         nusc_map = load_map(str(self.nusc.dataroot), location)
         positions = np.array([s.global_from_ego[:2, 3] for s in self.sweeps()])
-        return GlobalRaster.from_nuscenes_map(nusc_map, positions, grid, layers)
+        return nuscenes_map_raster(nusc_map, positions, grid, layers)
 
 
 @functools.lru_cache(maxsize=4)
@@ -241,44 +236,14 @@ def load_map(dataroot: str, location: str):
     return NuScenesMap(dataroot=dataroot, map_name=location)
 
 
-class GlobalRaster:
-    """Map layers rasterized once in the global frame, sampled per frame in the ego grid."""
-
-    def __init__(self, layers: np.ndarray, x_min: float, y_min: float, grid: GridSpec):
-        """:param layers: <np.uint8: n_layers, rows, cols>, row i covering global
-        y in [y_min + i res, y_min + (i + 1) res) and col j likewise in x."""
-        self.layers = layers
-        self.x_min = x_min
-        self.y_min = y_min
-        self.grid = grid
-        xs, ys = grid.cell_centres()
-        self._cells_ego = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
-
-    @classmethod
-    def from_nuscenes_map(cls, nusc_map, positions_xy: np.ndarray, grid: GridSpec,
-                          layers: tuple[str, ...]) -> "GlobalRaster":
-        """Rasterize ``layers`` over the ego positions' bounding box plus the grid's half diagonal."""
-        margin = np.hypot(grid.extent[1], grid.extent[3]) + 4 * grid.resolution
-        lo = positions_xy.min(axis=0) - margin
-        hi = positions_xy.max(axis=0) + margin
-        res = grid.resolution
-        cols = int(np.ceil((hi[0] - lo[0]) / res))
-        rows = int(np.ceil((hi[1] - lo[1]) / res))
-        width, height = cols * res, rows * res
-        centre = (lo[0] + width / 2, lo[1] + height / 2)
-        mask = nusc_map.get_map_mask((centre[0], centre[1], height, width), 0.0,
-                                     list(layers), canvas_size=(rows, cols))
-        return cls(np.ascontiguousarray(mask.astype(np.uint8)), float(lo[0]), float(lo[1]), grid)
-
-    def __call__(self, global_from_ego: np.ndarray) -> np.ndarray:
-        """<np.uint8: n_layers, H, W> of the layers around one ego pose (0 outside the raster)."""
-        m = global_from_ego
-        gx = m[0, 0] * self._cells_ego[0] + m[0, 1] * self._cells_ego[1] + m[0, 3]
-        gy = m[1, 0] * self._cells_ego[0] + m[1, 1] * self._cells_ego[1] + m[1, 3]
-        col = np.floor((gx - self.x_min) / self.grid.resolution).astype(np.int64)
-        row = np.floor((gy - self.y_min) / self.grid.resolution).astype(np.int64)
-        n, rows, cols = self.layers.shape
-        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        out = np.zeros((n, row.size), dtype=np.uint8)
-        out[:, inside] = self.layers[:, row[inside], col[inside]]
-        return out.reshape(n, *self.grid.shape)
+def nuscenes_map_raster(nusc_map, positions_xy: np.ndarray, grid: GridSpec,
+                        layers: tuple[str, ...]) -> MapRaster:
+    """``layers`` of a devkit ``NuScenesMap`` rasterized (``get_map_mask``, north-aligned) over
+    the ego positions <n, 2> by :class:`MapRaster`'s margin rule, in the global frame."""
+    x0, y0, rows, cols = MapRaster.bounds(positions_xy, grid)
+    res = grid.resolution
+    width, height = cols * res, rows * res
+    centre = (x0 + width / 2, y0 + height / 2)
+    mask = nusc_map.get_map_mask((centre[0], centre[1], height, width), 0.0,
+                                 list(layers), canvas_size=(rows, cols))
+    return MapRaster(np.ascontiguousarray(mask.astype(np.uint8)), x0, y0, grid)
