@@ -39,17 +39,15 @@ labelled as such.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
+
+from ogmbench.config import from_dict
 
 
 def _jsonable(cfg) -> dict[str, Any]:
     """A config's fields, JSON-ready (tuples as lists)."""
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
-
-
-def _tuples(data: dict[str, Any]) -> dict[str, Any]:
-    return {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -339,16 +337,11 @@ PRESETS: dict[str, dict[str, Preset]] = {
 def model_config(name: str, overrides: dict[str, Any]):
     """The ``paper`` architecture config of ``name`` with ``overrides`` (constructor keywords).
 
-    Lists become tuples; unknown keys raise ``TypeError`` (what ``create_forecaster`` reports
-    as a bad config).
+    :func:`ogmbench.config.from_dict`: lists become tuples; unknown keys raise ``ConfigError``,
+    a ``TypeError`` (what ``create_forecaster`` reports as a bad config).
     """
     base = PRESETS[name]["paper"].arch
-    allowed = {f.name for f in fields(base)}
-    unknown = set(overrides) - allowed
-    if unknown:
-        raise TypeError(f"{name}: unknown config field(s) {', '.join(sorted(unknown))}; "
-                        f"architecture fields: {', '.join(sorted(allowed))}")
-    return replace(base, **_tuples(overrides))
+    return from_dict(type(base), overrides, name, base=base)
 
 
 def preset_from_fields(name: str, data: dict[str, Any], source: str) -> Preset:
@@ -357,7 +350,8 @@ def preset_from_fields(name: str, data: dict[str, Any], source: str) -> Preset:
     ``data["preset"]`` (default ``"paper"``) is the starting point; every other key must be a
     field of exactly one of the three configs.
 
-    :raises ValueError: unknown preset or field, or a value a config rejects.
+    :raises ValueError: unknown preset or field, or a value a config rejects (``ConfigError``
+        from :func:`ogmbench.config.from_dict` for the latter two).
     """
     data = dict(data)
     base_name = data.pop("preset", "paper")
@@ -370,9 +364,6 @@ def preset_from_fields(name: str, data: dict[str, Any], source: str) -> Preset:
     unknown = set(data) - set().union(*owned.values())
     if unknown:
         raise ValueError(f"{source}: unknown config field(s) {', '.join(sorted(unknown))}")
-    try:
-        new = {part: replace(cfg, **_tuples({k: v for k, v in data.items() if k in owned[part]}))
-               for part, cfg in parts.items()}
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{source}: {exc}") from None
-    return Preset(**new)
+    return Preset(**{part: from_dict(type(cfg), {k: v for k, v in data.items() if k in owned[part]},
+                                     source, base=cfg)
+                     for part, cfg in parts.items()})

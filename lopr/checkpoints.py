@@ -8,8 +8,9 @@ import json
 from pathlib import Path
 
 from lopr.autoencoder import VAE
-from lopr.config import AutoencoderConfig, LoprConfig, sub_config
+from lopr.config import AutoencoderConfig, LoprConfig
 from lopr.predictor import LoprPredictor
+from ogmbench.config import from_dict
 from ogmbench.forecaster import file_sha256, save_checkpoint
 from ogmbench.training import TrainingError
 
@@ -40,7 +41,7 @@ def load_autoencoders(path: str | Path) -> tuple[dict[str, VAE], dict, str]:
         state = {k: f.get_tensor(k) for k in f.keys()}
     vaes = {}
     for m, c in meta["configs"].items():
-        vae = VAE(sub_config(AutoencoderConfig, c))
+        vae = VAE(from_dict(AutoencoderConfig, c, f"{path}: {m} autoencoder"))
         vae.load_state_dict({k[len(m) + 1:]: v for k, v in state.items() if k.startswith(m + ".")})
         vaes[m] = vae.eval()
     return vaes, meta["configs"], file_sha256(path)

@@ -17,7 +17,9 @@ takes each modality's latent shape from the autoencoder configs (:func:`latent_s
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+
+from ogmbench.config import from_dict
 
 
 @dataclass(frozen=True)
@@ -188,30 +190,15 @@ class LoprConfig:
     autoencoder_checkpoint: str | None = None  # default: <out>/../lopr-autoencoder/
 
     @classmethod
-    def from_dict(cls, data: dict) -> "LoprConfig":
-        """Nested dicts (a JSON config file) -> LoprConfig; unknown fields raise TypeError."""
-        sub = {"ogm": AutoencoderConfig, "camera": AutoencoderConfig, "map": AutoencoderConfig,
-               "autoencoder": AutoencoderTraining, "predictor": PredictorConfig,
-               "predictor_training": PredictorTraining}
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise TypeError(f"unknown LoprConfig field(s): {sorted(unknown)}")
-        return cls(**{k: sub_config(sub[k], v) if k in sub else v for k, v in data.items()})
+    def from_dict(cls, data: dict, where: str = "LoprConfig",
+                  base: "LoprConfig | None" = None) -> "LoprConfig":
+        """Nested dicts (a JSON config file) -> LoprConfig, merged over ``base`` (default: the
+        paper's); :func:`ogmbench.config.from_dict` (unknown fields: ConfigError naming them
+        and ``where``)."""
+        return from_dict(cls, data, where, base=base)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def sub_config(cls, value):
-    """A config dataclass from an instance or a dict of its fields (JSON lists -> tuples);
-    unknown fields raise TypeError naming them."""
-    if isinstance(value, cls):
-        return value
-    value = dict(value)
-    unknown = set(value) - {f.name for f in fields(cls)}
-    if unknown:
-        raise TypeError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
 
 
 def latent_shapes(autoencoders: dict[str, AutoencoderConfig]) -> dict[str, tuple[int, int, int]]:
@@ -220,13 +207,9 @@ def latent_shapes(autoencoders: dict[str, AutoencoderConfig]) -> dict[str, tuple
 
 
 def replace(config, **changes):
-    """dataclasses.replace that also takes nested dicts for sub-configs."""
-    nested = {}
-    for key, value in changes.items():
-        if isinstance(value, dict):
-            value = dataclasses.replace(getattr(config, key), **value)
-        nested[key] = value
-    return dataclasses.replace(config, **nested)
+    """dataclasses.replace that also takes nested dicts for sub-configs (merged over the
+    config's own; :func:`ogmbench.config.from_dict`)."""
+    return from_dict(type(config), changes, "replace", base=config)
 
 
 PAPER = LoprConfig()

@@ -17,13 +17,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from lopr.autoencoder import VAE
-from lopr.config import PAPER, AutoencoderConfig, PredictorConfig, latent_shapes, sub_config
+from lopr.config import PAPER, AutoencoderConfig, PredictorConfig, latent_shapes
+from ogmbench.config import from_dict
 from lopr.predictor import LoprPredictor
 from lopr.preprocess import encode_means
 
 
 def _cfg(cls, value, default):
-    return default if value is None else sub_config(cls, value)
+    return default if value is None else from_dict(cls, value, cls.__name__)
 
 
 class _LoprBase(nn.Module):

@@ -48,19 +48,7 @@ def load_config(choice: str) -> LoprConfig:
     base = PRESETS.get(data.pop("preset", "paper"))
     if base is None:
         raise TrainingError(f"{path}: unknown preset; known: {', '.join(PRESETS)}")
-    try:
-        merged = base.to_dict()
-        for key, value in data.items():
-            if isinstance(value, dict) and isinstance(merged.get(key), dict):
-                unknown = set(value) - set(merged[key])
-                if unknown:
-                    raise TypeError(f"unknown {key} field(s) {sorted(unknown)}")
-                merged[key] = {**merged[key], **value}
-            else:
-                merged[key] = value
-        return LoprConfig.from_dict(merged)
-    except TypeError as exc:
-        raise TrainingError(f"{path}: {exc}") from None
+    return LoprConfig.from_dict(data, str(path), base=base)
 
 
 def train(request: TrainRequest) -> Path:

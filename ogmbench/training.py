@@ -13,7 +13,7 @@ documents for the cluster at hand).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, Callable
@@ -21,6 +21,7 @@ from typing import Any, Callable
 TRAINER_GROUP = "ogmbench.trainers"
 
 
+from ogmbench.config import from_dict
 from ogmbench.errors import TrainingError  # noqa: E402,F401  (re-exported)
 
 
@@ -77,18 +78,12 @@ def read_config_file(choice: str, presets: dict[str, Any]) -> tuple[Path, dict]:
 
 
 def resolve_config(config_cls: type, presets: dict[str, Any], choice: str):
-    """A config dataclass instance from a preset name or a JSON file of its fields."""
+    """A config dataclass instance from a preset name or a JSON file of its fields
+    (:func:`ogmbench.config.from_dict`: errors name the file)."""
     if choice in presets:
         return presets[choice]
     path, data = read_config_file(choice, presets)
-    known = {f.name for f in fields(config_cls)}
-    unknown = set(data) - known
-    if unknown:
-        raise TrainingError(f"{path}: unknown config field(s) {', '.join(sorted(unknown))}")
-    try:
-        return config_cls(**data)
-    except (TypeError, ValueError) as exc:  # a config class refusing a value: the user's file
-        raise TrainingError(f"{path}: {exc}") from None
+    return from_dict(config_cls, data, str(path))
 
 
 def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
