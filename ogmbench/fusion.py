@@ -1,6 +1,6 @@
 """Temporal fusion of per-sweep measurements into an occupancy grid that moves with the ego.
 
-Default (DESIGN.md §2): Dempster–Shafer evidence on the frame {occupied, free}. Per sweep:
+Default (docs/kernels.md, "Temporal fusion"): Dempster–Shafer evidence on the frame {occupied, free}. Per sweep:
 
 1. warp the previous masses into the current ego frame (SE(2), bilinear, outside -> unknown);
 2. decay them toward unknown: ``m_O <- min(alpha m_O, 1 - m_F)``, ``m_F <- min(alpha m_F, 1 - m_O)``;

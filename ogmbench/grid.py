@@ -1,6 +1,6 @@
 """Grid geometry: the one cell-indexing rule every raster follows, and the frame transforms.
 
-Conventions (DESIGN.md §2):
+Conventions (docs/architecture.md, "Grid rule"; docs/kernels.md):
 
 - Vehicle (ego) frame: x forward, y left, z up; origin at the rear axle as nuScenes ``ego_pose``
   and the Waymo vehicle frame define it.

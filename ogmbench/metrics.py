@@ -1,6 +1,6 @@
 """The benchmark's metrics: image similarity (IS) and occupied-cell accuracy (Acc).
 
-Definitions (notes/metrics.md, docs/metrics.md):
+Definitions (docs/metrics.md):
 
 - Cells are classed from occupancy probability p: occupied ``p >= occupied_threshold`` (0.85),
   free ``p < free_threshold`` (0.20), occluded (unknown) otherwise.

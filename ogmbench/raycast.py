@@ -1,6 +1,6 @@
 """Inverse sensor model: one LiDAR sweep to a per-cell measurement (unknown / free / occupied).
 
-DESIGN.md §2, per sweep:
+The rule (docs/kernels.md, "Inverse sensor model"), per sweep:
 
 - every non-ground return inside the grid marks its cell OCCUPIED;
 - from the sensor's cell, an exact 2-D grid traversal (Amanatides & Woo 1987) visits every cell

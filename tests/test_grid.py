@@ -1,4 +1,4 @@
-"""GridSpec indexing rule and frame transforms (DESIGN.md §2)."""
+"""GridSpec indexing rule and frame transforms (docs/architecture.md, "Grid rule")."""
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st

@@ -1,4 +1,4 @@
-"""Inverse sensor model: properties from DESIGN.md §2 and an independent traversal oracle."""
+"""Inverse sensor model: properties from docs/kernels.md and an independent traversal oracle."""
 import numpy as np
 import pytest
 from hypothesis import assume, given, settings, strategies as st
@@ -44,7 +44,7 @@ def segment_cells(grid, start_xy, end_xy):
 
 
 def oracle_state(grid, points, is_ground, sensor):
-    """DESIGN.md §2 written out with the oracle traversal: hits first, then each ray's prefix."""
+    """docs/kernels.md's rule written out with the oracle traversal: hits first, then each ray's prefix."""
     state = np.zeros(grid.shape, np.uint8)
     rows, cols, inside = grid.cells_from_ego(points[:2])
     for r, c, ins, g in zip(rows, cols, inside, is_ground):

@@ -29,7 +29,7 @@ def _matrix(blob):
 
 
 def _points(frame):
-    """Range image -> world points, by the recipe in formats.md (independent of the writer)."""
+    """Range image -> world points, by the recipe in docs/sources.md (independent of the writer)."""
     calib = next(c for c in frame.context.laser_calibrations if c.name == dataset_pb2.LaserName.TOP)
     laser = next(l for l in frame.lasers if l.name == dataset_pb2.LaserName.TOP)
     ri = _matrix(laser.ri_return1.range_image_compressed)

@@ -46,7 +46,7 @@ def render(e: np.ndarray, incl_rows: np.ndarray, width: int, wall_x: float = WAL
     """The test's own range image: <np.float32: H, W, 4>, range -1 where nothing is hit.
 
     Row i looks at inclination incl_rows[i]; column j at laser azimuth
-    ((W - j - 0.5) / W * 2 - 1) * pi - yaw(E) (formats.md).
+    ((W - j - 0.5) / W * 2 - 1) * pi - yaw(E) (docs/sources.md).
     """
     h = len(incl_rows)
     img = np.zeros((h, width, 4), np.float32)

@@ -239,7 +239,7 @@ def waymo_top_directions(spec: LidarSpec) -> np.ndarray:
     (computed once per laser; read-only).
 
     Column j's azimuth is ((W - j - 0.5) / W * 2 - 1) * pi minus the extrinsic's yaw, as Waymo's
-    range-image convention (formats.md).
+    range-image convention (docs/sources.md, "Range image → points").
     """
     dirs = _waymo_directions(spec)
     dirs.setflags(write=False)
