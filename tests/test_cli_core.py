@@ -1,10 +1,13 @@
 """The CLI's core commands and the README/CI contract."""
 import json
 import re
+import shutil
 import subprocess
 import sys
+from importlib.metadata import entry_points
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 import ogmbench
@@ -24,9 +27,20 @@ def test_version_and_help():
 
 
 def test_console_script_is_installed():
-    result = subprocess.run([sys.executable, "-m", "cli.main", "--version"], capture_output=True,
+    """The ``ogmbench`` script pip installs (not ``python -m cli.main``) starts the CLI."""
+    exe = shutil.which("ogmbench")
+    if exe is None:
+        pytest.skip("no `ogmbench` on PATH: the package is not installed (pip install -e .)")
+    scripts = [ep for ep in entry_points(group="console_scripts") if ep.name == "ogmbench"]
+    assert [ep.value for ep in scripts] == ["cli.main:main"]
+    result = subprocess.run([exe, "--version"], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"ogmbench, version {ogmbench.__version__}"
+    # a bad argument through the script: exit status 2, no traceback
+    result = subprocess.run([exe, "build-grids", "--dataset", "nope"], capture_output=True,
                             text=True, cwd=ROOT)
-    assert result.returncode == 0 and "ogmbench" in result.stdout
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert "nope" in result.stderr
 
 
 def test_selfcheck_passes():

@@ -24,6 +24,11 @@ def test_same_seed_byte_identical(tmp_path, fmt):
     b = _digest(simulate(SimConfig(out=str(tmp_path / "b"), seed=7, workers=2, **kw), progress=False) and tmp_path / "b")
     assert len(a) >= (3 if fmt == "waymo" else 20) and a == b
     c = _digest(simulate(SimConfig(out=str(tmp_path / "c"), seed=8, workers=1, **kw), progress=False) and tmp_path / "c")
-    data = [k for k in a if k.endswith((".bin", ".tfrecord", ".jpg"))]
-    assert data and all(a[k] != c.get(k) for k in data if k in c)
-    assert set(a) != set(c) or any(a[k] != c[k] for k in data)
+    kinds = (".bin", ".tfrecord", ".jpg")
+    data_a = {k: h for k, h in a.items() if k.endswith(kinds)}
+    data_c = {k: h for k, h in c.items() if k.endswith(kinds)}
+    # another seed: as many data files of each kind (file names carry the seed), and no data
+    # file of one run has the bytes of any data file of the other
+    count = lambda d: sorted(k.rsplit(".", 1)[-1] for k in d)  # noqa: E731
+    assert data_a and count(data_a) == count(data_c)
+    assert set(data_a.values()).isdisjoint(data_c.values())
