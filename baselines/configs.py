@@ -39,15 +39,10 @@ labelled as such.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
-from ogmbench.config import from_dict
-
-
-def _jsonable(cfg) -> dict[str, Any]:
-    """A config's fields, JSON-ready (tuples as lists)."""
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()}
+from ogmbench.config import from_dict, to_dict
 
 
 # ---------------------------------------------------------------------------------------------
@@ -294,8 +289,8 @@ class Preset:
     model_training: Any = field(default_factory=NoTraining)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
-        return {"arch": _jsonable(self.arch), "train": _jsonable(self.train),
-                "model_training": _jsonable(self.model_training)}
+        return {"arch": to_dict(self.arch), "train": to_dict(self.train),
+                "model_training": to_dict(self.model_training)}
 
 
 # cpu presets: one thread, 128x128 grids, batch 2. Far smaller than the published models and a

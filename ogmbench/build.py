@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ogmbench.config import jsonable as _jsonable
 from ogmbench.fusion import FusionParams, OccupancyFilter
 from ogmbench.grid import GridSpec
 from ogmbench.occupancy import OccupancyParams, sweep_measurement
@@ -53,14 +54,6 @@ class BuildConfig:
         d = asdict(self)
         d.pop("strict")
         return _jsonable(d)
-
-
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    return value
 
 
 @dataclass

@@ -28,7 +28,7 @@ from typing import Any, Mapping, TypeVar
 
 from ogmbench.errors import TrainingError
 
-__all__ = ["ConfigError", "from_dict", "to_dict"]
+__all__ = ["ConfigError", "from_dict", "to_dict", "jsonable"]
 
 T = TypeVar("T")
 
@@ -104,13 +104,16 @@ def _default(cls: type, name: str) -> Any:
     return None
 
 
+def jsonable(value: Any) -> Any:
+    """``value`` with every tuple, at any depth of dicts and lists, made a list (JSON-ready)."""
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    return value
+
+
 def to_dict(config: Any) -> dict[str, Any]:
     """A config's fields as plain JSON values (nested dicts, tuples as lists); the inverse of
     :func:`from_dict`."""
-    def plain(v):
-        if isinstance(v, dict):
-            return {k: plain(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [plain(x) for x in v]
-        return v
-    return plain(dataclasses.asdict(config))
+    return jsonable(dataclasses.asdict(config))
