@@ -515,3 +515,18 @@ def test_inclination_list_is_reversed_not_sorted():
     stored = np.array([-0.3, -0.1, -0.2, 0.05])
     np.testing.assert_array_equal(row_inclinations(stored, 0, 0, 4), [0.05, -0.2, -0.1, -0.3])
     assert not np.array_equal(row_inclinations(stored, 0, 0, 4), np.sort(stored)[::-1])
+
+
+def test_truncated_last_record_is_named_and_the_rest_read(tmp_path):
+    """The Waymo index reads records with the one TFRecord reader
+    (``ogmbench.formats.tfrecord.read_record_at``) and keeps its error reporting per record."""
+    seg = write_segment(tmp_path / "seg-t.tfrecord", [make_frame(i * 100_000) for i in range(3)])
+    offs = _record_offsets(seg)
+    seg.write_bytes(seg.read_bytes()[:offs[2] + 30])      # record 2 cut inside its data
+    _, reader = only_reader(seg)
+    sweeps = reader.sweeps()
+    assert [s.timestamp_us for s in sweeps] == [0, 100_000, 200_000]
+    sweeps[1].load_points()
+    with pytest.raises(FrameError, match=rf"seg-t\.tfrecord: record 2: truncated record at byte "
+                                         rf"offset {offs[2]}"):
+        sweeps[2].load_points()
