@@ -155,22 +155,26 @@ class PredictorTraining:
         ``val_samples``); the written checkpoints are the best on them.
     """
 
+    # optimiser and windows
     lr: float = 4e-4
     batch_size: int = 256
+    weight_decay: float = 0.01
     past: int = 5
     future: int = 15
+    # the three KL stages
     det_steps: int = 20_000
     low_steps: int = 20_000
     high_steps: int = 20_000
     ramp_steps: int = 5_000
     beta_low: float = 1e-4
     beta_high: float = 1e-3
+    # what the rollout is fed, and which conditioning tokens are dropped
     teacher_forcing: float = 0.0
     teacher_forcing_steps: int = 0
     mask_start: float = 1.0
     mask_end: float = 0.1
     mask_steps: int = 30_000
-    weight_decay: float = 0.01
+    # validation and checkpoint selection
     val_every: int = 2_000
     val_windows: int = 16
     val_samples: int = 10
