@@ -7,7 +7,8 @@ Per scene (:func:`build_scene`, run in a worker process or a Ray task):
 2. per sweep: read points, :func:`ogmbench.occupancy.sweep_measurement` (clean, ground, ray cast)
    and :class:`ogmbench.fusion.OccupancyFilter` (warp to the sweep's ego pose, decay, combine);
 3. per frame: the fused grid as uint8, the nearest image of each camera channel resized to the
-   grid, the map layers around the ego pose;
+   grid, the map layers around the ego pose, and (sources with boxes) the ground-truth boxes of
+   the emitted sweep that reach the grid, with the sweep's returns inside each counted;
 4. :meth:`ogmbench.store.OgmStore.write_scene` writes the scene whole and marks it complete last.
 
 A sweep that cannot be read is skipped and counted (fatal with ``strict``); a frame whose sweep is
@@ -25,11 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ogmbench.agents import boxes_in_grid, points_in_boxes, scene_boxes
 from ogmbench.fusion import FusionParams, OccupancyFilter
-from ogmbench.grid import GridSpec
+from ogmbench.grid import GridSpec, apply_transform
 from ogmbench.occupancy import OccupancyParams, sweep_measurement
 from ogmbench.errors import BuildError, FrameError, SourceError, StoreError
-from ogmbench.sources.base import SceneInfo, Source
+from ogmbench.sources.base import AgentBoxes, SceneInfo, Source
 from ogmbench.store import OgmStore, StoreLock, is_store, probability_to_uint8, remove_store
 
 DEFAULT_MAP_LAYERS = ("drivable_area", "ped_crossing", "stop_line")
@@ -119,7 +121,8 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
     emit = set(frame_schedule(np.array([s.timestamp_us for s in sweeps]),
                               config.frame_interval_us).tolist())
     filt = OccupancyFilter(grid, config.fusion)
-    ogm, stamps, poses, frame_sweeps = [], [], [], []
+    ogm, stamps, poses, frame_sweeps, frame_boxes = [], [], [], [], []
+    with_boxes = any(s.boxes is not None for s in sweeps)
     for i, sweep in enumerate(sweeps):
         try:
             points = sweep.load_points()
@@ -141,6 +144,8 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
             stamps.append(sweep.timestamp_us)
             poses.append(sweep.global_from_ego)
             frame_sweeps.append(i)
+            if with_boxes:
+                frame_boxes.append(_sweep_boxes(sweep, points, grid, report, config.strict))
     t = len(ogm)
     need = t * frame_bytes(config)
     available = available_memory()
@@ -182,6 +187,7 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
             timestamp_us=np.array(stamps, dtype=np.int64),
             ego_pose=np.stack(poses) if t else np.zeros((0, 4, 4)),
             split=info.split, location=info.location, camera=camera, map=maps,
+            boxes=scene_boxes(frame_boxes) if with_boxes else None,
             sweeps=len(sweeps), skipped=dict(report.skipped))
     except OSError as exc:  # a full disk, a read-only file system: fatal for the whole run
         raise StoreError(f"{store_path}: cannot write scene {info.name}: "
@@ -190,6 +196,29 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
     report.frames = t
     report.seconds = time.perf_counter() - start
     return report
+
+
+def _sweep_boxes(sweep, points: np.ndarray, grid: GridSpec, report: SceneReport,
+                 strict: bool) -> tuple[AgentBoxes, np.ndarray]:
+    """The boxes of an emitted sweep that reach the grid, with the sweep's returns in each.
+
+    Unreadable boxes leave the frame without boxes (counted; fatal with ``strict``)."""
+    try:
+        boxes = sweep.load_boxes()
+    except FrameError as exc:
+        message = str(exc) if sweep.path in str(exc) else f"{sweep.path}: {exc}"
+        if strict:
+            raise BuildError(message) from None
+        report.fault("unreadable boxes (frame left without boxes)", message)
+        boxes = None
+    if boxes is None or not len(boxes):
+        return AgentBoxes.empty(), np.zeros(0, np.int32)
+    keep = np.flatnonzero(boxes_in_grid(boxes, grid))
+    boxes = AgentBoxes(boxes.center[keep], boxes.size[keep], boxes.yaw[keep],
+                       boxes.velocity[keep], tuple(boxes.category[i] for i in keep),
+                       tuple(boxes.instance[i] for i in keep))
+    ego_points = apply_transform(sweep.ego_from_sensor, np.asarray(points, np.float64)[:3])
+    return boxes, points_in_boxes(ego_points, boxes)
 
 
 @dataclass

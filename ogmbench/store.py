@@ -8,7 +8,15 @@ Layout (see docs/build.md)::
       scenes/<scene>/map           uint8 (T, n_layers, H, W)      (when built with maps)
       scenes/<scene>/timestamp_us  int64 (T,)
       scenes/<scene>/ego_pose      float64 (T, 4, 4)              (global_from_ego)
+      scenes/<scene>/boxes         float32 (N, 9)   (format 2, sources with boxes; see SceneBoxes)
+      scenes/<scene>/box_offsets   int64 (T + 1,)   frame t's boxes are rows offsets[t]:offsets[t+1]
+      scenes/<scene>/box_instance  int32 (N,)       index into attrs box_instances
+      scenes/<scene>/box_category  int16 (N,)       index into attrs box_categories
+      scenes/<scene>/box_points    int32 (N,)       lidar points inside the box at that frame
                                    attrs: split, location, frames, complete (written last)
+
+Format 2 added the box arrays; format 1 stores (no boxes) are still read, and evaluate without
+the agent metrics. A scene built from a source without boxes has none of the box arrays.
 
 A scene counts only when its ``complete`` attribute is true. Writing a scene first removes any
 incomplete leftover of the same name, writes every array, and sets ``complete`` last, so a crash
@@ -32,7 +40,9 @@ import zarr
 import ogmbench
 from ogmbench.grid import GridSpec
 
-STORE_FORMAT = 1
+STORE_FORMAT = 2
+READABLE_FORMATS = (1, 2)   # format 1: no box arrays
+BOX_COLUMNS = ("x", "y", "z", "length", "width", "height", "yaw", "vx", "vy")
 _SCENE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
 _FRAME_CHUNK = 16
 
@@ -217,6 +227,55 @@ class Scene:
     def map(self) -> zarr.Array | None:
         return self.group["map"] if "map" in self.group else None
 
+    @property
+    def has_boxes(self) -> bool:
+        return "boxes" in self.group
+
+    def boxes(self) -> "SceneBoxes | None":
+        """All ground-truth boxes of the scene (read whole: a few kB a frame), or None."""
+        if not self.has_boxes:
+            return None
+        g = self.group
+        return SceneBoxes(boxes=np.asarray(g["boxes"][...]),
+                          offsets=np.asarray(g["box_offsets"][...]),
+                          instance=np.asarray(g["box_instance"][...]),
+                          category=np.asarray(g["box_category"][...]),
+                          points=np.asarray(g["box_points"][...]),
+                          instances=tuple(g.attrs.get("box_instances", ())),
+                          categories=tuple(g.attrs.get("box_categories", ())))
+
+
+@dataclass(frozen=True)
+class SceneBoxes:
+    """The ground-truth boxes of one scene, ragged by frame.
+
+    :param boxes: <np.float32: N, 9> columns :data:`BOX_COLUMNS`: centre x, y, z, length (along
+        yaw), width, height (metres), yaw (radians, counter-clockwise from x), ground-relative
+        velocity vx, vy (m/s, NaN where unknown), all in the EGO frame of the box's frame (the
+        grid's frame: x forward, y left).
+    :param offsets: <np.int64: T + 1> frame t's boxes are rows ``offsets[t]:offsets[t + 1]``.
+    :param instance: <np.int32: N> index into ``instances`` (stable across the scene's frames).
+    :param category: <np.int16: N> index into ``categories``.
+    :param points: <np.int32: N> lidar returns inside the box in the frame's sweep.
+    """
+
+    boxes: np.ndarray
+    offsets: np.ndarray
+    instance: np.ndarray
+    category: np.ndarray
+    points: np.ndarray
+    instances: tuple[str, ...]
+    categories: tuple[str, ...]
+
+    def frame(self, t: int) -> slice:
+        """Rows of frame ``t``."""
+        return slice(int(self.offsets[t]), int(self.offsets[t + 1]))
+
+    @property
+    def speed(self) -> np.ndarray:
+        """<np.float32: N> ground speed, m/s (NaN where unknown)."""
+        return np.hypot(self.boxes[:, 7], self.boxes[:, 8])
+
 
 class OgmStore:
     """A built dataset on disk. Create with :meth:`create`, open with :meth:`open`."""
@@ -264,8 +323,13 @@ class OgmStore:
         except Exception as exc:  # zarr raises several types for a damaged store
             raise StoreError(f"{path}: cannot open as a Zarr v3 group ({exc})") from None
         fmt = root.attrs.get("ogmbench_store_format")
-        if fmt != STORE_FORMAT:
-            raise StoreError(f"{path}: store format {fmt!r}, this ogmbench reads format {STORE_FORMAT}")
+        if fmt not in READABLE_FORMATS:
+            raise StoreError(f"{path}: store format {fmt!r}, this ogmbench reads formats "
+                             f"{', '.join(map(str, READABLE_FORMATS))}")
+        if mode != "r" and fmt != STORE_FORMAT:
+            raise StoreError(f"{path}: store format {fmt} (no ground-truth boxes) cannot be "
+                             f"extended by this ogmbench (format {STORE_FORMAT}); rebuild it "
+                             "with --overwrite or choose another --out")
         if "scenes" not in root:
             raise StoreError(f"{path}: store has no 'scenes' group")
         return cls(root, path)
@@ -315,7 +379,7 @@ class OgmStore:
     def write_scene(self, name: str, *, ogm: np.ndarray, timestamp_us: np.ndarray,
                     ego_pose: np.ndarray, split: str, location: str = "",
                     camera: np.ndarray | None = None, map: np.ndarray | None = None,
-                    **attrs) -> Scene:
+                    boxes: "SceneBoxes | None" = None, **attrs) -> Scene:
         """Write one scene whole; ``complete`` is set only after every array is on disk.
 
         :param ogm: <np.uint8: T, H, W> store-encoded probabilities (see probability_to_uint8).
@@ -323,6 +387,7 @@ class OgmStore:
         :param ego_pose: <np.float64: T, 4, 4> global_from_ego.
         :param camera: <np.uint8: T, n_cam, 3, H, W> or None.
         :param map: <np.uint8: T, n_layers, H, W> or None.
+        :param boxes: the scene's ground-truth boxes (``offsets`` of length T + 1), or None.
         """
         validate_scene_name(name)
         grid = self.grid
@@ -349,9 +414,40 @@ class OgmStore:
             put("camera", np.asarray(camera, dtype=np.uint8))
         if map is not None:
             put("map", np.asarray(map, dtype=np.uint8))
+        if boxes is not None:
+            _put_boxes(group, boxes, t)
         group.attrs.update({"split": split, "location": location, "frames": t, **attrs})
         group.attrs.update({"complete": True})  # last: only now does the scene count
         return Scene(name, group)
+
+
+_BOX_CHUNK = 4096
+
+
+def _put_boxes(group: zarr.Group, boxes: SceneBoxes, frames: int) -> None:
+    """Write the box arrays of a scene (rows chunked by 4096; a zero-box scene still gets them)."""
+    n = len(boxes.boxes)
+    if np.shape(boxes.boxes) != (n, len(BOX_COLUMNS)) or np.shape(boxes.offsets) != (frames + 1,):
+        raise ValueError(f"boxes must be (N, {len(BOX_COLUMNS)}) with offsets (T + 1,), got "
+                         f"{np.shape(boxes.boxes)} and {np.shape(boxes.offsets)}")
+    if boxes.offsets[0] != 0 or boxes.offsets[-1] != n or np.any(np.diff(boxes.offsets) < 0):
+        raise ValueError("box offsets must rise from 0 to the number of boxes")
+    for key, data, dtype in (("boxes", boxes.boxes, np.float32),
+                             ("box_instance", boxes.instance, np.int32),
+                             ("box_category", boxes.category, np.int16),
+                             ("box_points", boxes.points, np.int32)):
+        data = np.asarray(data, dtype=dtype)
+        arr = group.create_array(key, shape=data.shape, dtype=dtype,
+                                 chunks=(min(_BOX_CHUNK, max(n, 1)), *data.shape[1:]))
+        if n:
+            arr[...] = data
+    offsets = np.asarray(boxes.offsets, dtype=np.int64)
+    arr = group.create_array("box_offsets", shape=offsets.shape, dtype=np.int64,
+                             chunks=offsets.shape)
+    arr[...] = offsets
+    group.attrs.update({"box_instances": list(boxes.instances),
+                        "box_categories": list(boxes.categories),
+                        "box_columns": list(BOX_COLUMNS)})
 
 
 def store_summary(store: OgmStore) -> dict:

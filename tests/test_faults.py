@@ -469,7 +469,7 @@ def test_a_full_disk_is_one_line_and_a_rerun_after_freeing_space_equals_a_clean_
 
     def fills_up(self, key, value):
         calls["n"] += 1
-        if calls["n"] > 5:  # 5 arrays per scene: the second scene does not fit
+        if calls["n"] > 10:  # 10 arrays per scene (5 of them boxes): the second does not fit
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return real(self, key, value)
 

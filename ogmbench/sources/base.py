@@ -47,9 +47,53 @@ class LidarSweep:
     ego_from_sensor: np.ndarray
     global_from_ego: np.ndarray
     path: str = ""
+    boxes: Callable[[], "AgentBoxes"] | None = None
 
     def load_points(self) -> np.ndarray:
         return self.points() if callable(self.points) else self.points
+
+    def load_boxes(self) -> "AgentBoxes | None":
+        """The ground-truth boxes at this sweep, or None where the source has no boxes."""
+        return None if self.boxes is None else self.boxes()
+
+
+@dataclass(frozen=True)
+class AgentBoxes:
+    """Ground-truth agent boxes at one sweep, in that sweep's EGO frame (the grid's frame: x
+    forward, y left, metres). ``boxes`` of a :class:`LidarSweep` returns one.
+
+    :param center: <np.float64: n, 3> box centre.
+    :param size: <np.float64: n, 3> length (along ``yaw``), width, height.
+    :param yaw: <np.float64: n> heading of the length axis, radians counter-clockwise from x.
+    :param velocity: <np.float64: n, 2> ground-relative velocity in the ego axes, m/s (NaN where
+        the source cannot tell).
+    :param category: n category names as the source spells them.
+    :param instance: n instance ids, the same for one agent in every sweep of the scene.
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    category: tuple[str, ...]
+    instance: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.instance)
+        shapes = {"center": (n, 3), "size": (n, 3), "yaw": (n,), "velocity": (n, 2)}
+        for name, shape in shapes.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise FrameError(f"AgentBoxes.{name} has shape {np.shape(getattr(self, name))}, "
+                                 f"expected {shape}", reason="implausible")
+        if len(self.category) != n:
+            raise FrameError("AgentBoxes: one category per box", reason="implausible")
+
+    def __len__(self) -> int:
+        return len(self.instance)
+
+    @classmethod
+    def empty(cls) -> "AgentBoxes":
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), (), ())
 
 
 @dataclass

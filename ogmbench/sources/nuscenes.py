@@ -7,6 +7,11 @@
 - Sweeps: the scene's LIDAR_TOP ``sample_data`` chain (key frames and sweeps, ~20 Hz), walked by
   ``next`` from the first sample's record. ``ego_from_sensor`` from its ``calibrated_sensor``,
   ``global_from_ego`` from its ``ego_pose``; points read with ``LidarPointCloud.from_file``.
+- Boxes: per sweep, the devkit's ``NuScenes.get_boxes(sample_data_token)`` (key-frame
+  annotations; between key frames, centre and rotation interpolated from the previous key
+  frame's annotation of the same instance), moved into that sweep's ego frame. Velocity: on an
+  interpolated box the velocity of that interpolation (the two annotations' displacement over
+  their time apart), else ``NuScenes.box_velocity``; NaN where the devkit has none.
 - Cameras: each channel's chain walked the same way; JPEGs decoded with OpenCV.
 - Maps: ``NuScenesMap(dataroot, location)`` rasterized once per scene over the area the ego
   covers (``get_map_mask`` at the grid resolution, north-aligned), then sampled per frame at the
@@ -22,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ogmbench.grid import GridSpec, transform_matrix
-from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   SweepLimits, check_sweep, hash_split, jpeg_reduction)
+from ogmbench.grid import GridSpec, invert_transform, transform_matrix
+from ogmbench.sources.base import (AgentBoxes, CameraImage, FrameError, LidarSweep, SceneInfo,
+                                   SourceError, SweepLimits, check_sweep, hash_split,
+                                   jpeg_reduction)
 
 NUSCENES_MAPS = ("singapore-onenorth", "singapore-hollandvillage", "singapore-queenstown",
                  "boston-seaport")
@@ -199,14 +205,53 @@ class NuScenesSceneReader:
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
             pose = nusc.get("ego_pose", sd["ego_pose_token"])
             path = os.path.join(nusc.dataroot, sd["filename"])
+            global_from_ego = transform_matrix(pose["translation"], pose["rotation"])
             out.append(LidarSweep(
                 timestamp_us=int(sd["timestamp"]),
                 points=functools.partial(read_lidar_points, path),
                 ego_from_sensor=transform_matrix(cs["translation"], cs["rotation"]),
-                global_from_ego=transform_matrix(pose["translation"], pose["rotation"]),
-                path=path))
+                global_from_ego=global_from_ego,
+                path=path, boxes=functools.partial(self.boxes_at, sd["token"], global_from_ego)))
         out.sort(key=lambda s: s.timestamp_us)
         return out
+
+    def boxes_at(self, sample_data_token: str, global_from_ego: np.ndarray) -> AgentBoxes:
+        """The annotated boxes at one LIDAR_TOP sweep (``NuScenes.get_boxes``) in its ego frame."""
+        nusc = self.nusc
+        sd = nusc.get("sample_data", sample_data_token)
+        sample = nusc.get("sample", sd["sample_token"])
+        boxes = nusc.get_boxes(sample_data_token)
+        # get_boxes interpolates exactly when this holds (and the instance was in the previous
+        # key frame); then the interpolation's own velocity is the box's.
+        prev_by_instance, dt = {}, 0.0
+        if sample["prev"] and not sd["is_key_frame"]:
+            prev = nusc.get("sample", sample["prev"])
+            dt = (sample["timestamp"] - prev["timestamp"]) * 1e-6
+            for token in prev["anns"]:
+                ann = nusc.get("sample_annotation", token)
+                prev_by_instance[ann["instance_token"]] = ann
+        ego_from_global = invert_transform(global_from_ego)
+        rot = ego_from_global[:3, :3]
+        n = len(boxes)
+        center, size, yaw = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
+        velocity = np.full((n, 2), np.nan)
+        category, instance = [], []
+        for i, box in enumerate(boxes):
+            ann = nusc.get("sample_annotation", box.token)
+            center[i] = rot @ np.asarray(box.center, np.float64) + ego_from_global[:3, 3]
+            w, length, h = box.wlh
+            size[i] = (length, w, h)
+            r = rot @ box.rotation_matrix
+            yaw[i] = np.arctan2(r[1, 0], r[0, 0])
+            before = prev_by_instance.get(ann["instance_token"])
+            if before is not None and dt > 0:
+                v_global = (np.asarray(ann["translation"]) - np.asarray(before["translation"])) / dt
+            else:
+                v_global = nusc.box_velocity(box.token)
+            velocity[i] = (rot @ np.asarray(v_global, np.float64))[:2]
+            category.append(ann["category_name"])
+            instance.append(ann["instance_token"])
+        return AgentBoxes(center, size, yaw, velocity, tuple(category), tuple(instance))
 
     def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
                       ) -> list[CameraImage]:

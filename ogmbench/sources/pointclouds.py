@@ -12,6 +12,9 @@ Scans: ``.bin`` (float32, ``bin_fields`` = 4 values per point x, y, z, intensity
 as nuScenes' x, y, z, intensity, ring; NumPy only) and ``.pcd`` / ``.ply`` (read with open3d, an
 optional extra: ``pip install -e ".[open3d]"``; intensity kept when the file has it).
 
+No boxes: point clouds come without annotations, so every sweep's ``boxes`` is None and the
+built scenes have no box arrays (the evaluator then reports no agent metrics).
+
 Poses CSV: a header row with (at least) the columns ``timestamp, x, y, z, qw, qx, qy, qz``, one
 row per scan giving ``global_from_ego`` (translation in metres, unit quaternion w-first) at the
 scan time. ``timestamp`` is in ``timestamp_unit`` (``us`` default, or ``ns``, ``ms``, ``s``).
@@ -437,7 +440,7 @@ class PointCloudSource:
 
 
 class PointCloudSceneReader:
-    """The sweeps of one scene directory (no cameras, no map)."""
+    """The sweeps of one scene directory (no cameras, no map, no ground-truth boxes)."""
 
     def __init__(self, info: SceneInfo, sweeps: list[LidarSweep]):
         self.info = info

@@ -60,6 +60,7 @@ from ogmbench.grid import GridSpec, invert_transform, se2_from_se3
 from ogmbench.sources.base import SweepLimits, check_sweep
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
                                    hash_split, jpeg_reduction)
+from ogmbench.sources.waymo_boxes import FrameBoxLoader
 from ogmbench.store import safe_scene_name
 
 __all__ = ["WaymoSource", "WaymoSceneReader", "LASER_NAMES", "CAMERA_NAMES", "MAP_LAYERS",
@@ -690,7 +691,9 @@ class WaymoSceneReader:
             out.append(LidarSweep(timestamp_us=int(e.timestamp_us),
                                   points=_PointLoader(self.source, self.path, e),
                                   ego_from_sensor=ext.copy(), global_from_ego=e.pose.copy(),
-                                  path=f"{self.path}#record{e.index}"))
+                                  path=f"{self.path}#record{e.index}",
+                                  boxes=FrameBoxLoader(self.path, e.index, e.offset,
+                                                       self.source.check_crc)))
         return out
 
     # ----- cameras ---------------------------------------------------------------------------
