@@ -14,6 +14,9 @@ Protocol, exactly (see ``docs/evaluation.md``):
   over t = 1..F is the best-of-K sample, and all its metrics (IS curve, parts, Acc, missing
   classes) are that sample's; the mean over the K samples of each per-window metric is reported
   beside it;
+- agent metrics (stores with ground-truth boxes; ``ogmbench.agents``): per future frame the
+  moving agents the prediction keeps (overall and by speed group) and the occupied cells it
+  recalls on the moving agents and on the static rest; best-of-K takes the best-IS sample's;
 - reported: mean over windows with a scene-level (block) bootstrap standard error (and the
   per-window i.i.d. one beside it), per-frame curves, per-class IS parts, the missing-class rate
   of the predictions, latency of ``predict`` per window (median, p90 over batches), parameters.
@@ -42,12 +45,13 @@ from torch.utils.data import BatchSampler, DataLoader, SequentialSampler
 from tqdm import tqdm
 
 import ogmbench
+from ogmbench import agents as agent_metrics
 from ogmbench import metrics
 from ogmbench.forecaster import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
                                  count_parameters, load_forecaster, resolve_checkpoint)
-from ogmbench.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION, AccStat, Curve, Latency,
-                              Metrics, ModelInfo, Protocol, Results, ResultsFormatError, Stat,
-                              StoreInfo, Summary, Timing, WindowsInfo)
+from ogmbench.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION, AccStat, AgentSummary,
+                              Curve, Latency, Metrics, ModelInfo, Protocol, Results,
+                              ResultsFormatError, Stat, StoreInfo, Summary, Timing, WindowsInfo)
 from ogmbench.store import OgmStore
 from ogmbench.windows import WindowConfig, WindowDataset
 
@@ -80,6 +84,8 @@ class EvalConfig:
     :param device: torch device for the model.
     :param num_workers: DataLoader workers reading windows.
     :param label: Row name in the leaderboard (default: the model name).
+    :param agent_metrics: Score the agent metrics when the store has ground-truth boxes (off:
+        the run is as before format 3, e.g. to time what they cost).
     """
 
     split: str = "test"
@@ -99,6 +105,7 @@ class EvalConfig:
     device: str = "cpu"
     num_workers: int = 0
     label: str | None = None
+    agent_metrics: bool = True
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.batch_size < 1 or self.bootstrap_resamples < 2:
@@ -117,6 +124,52 @@ class EvalConfig:
 def is_key(past: int, horizon: int) -> str:
     """Name of the IS mean over future frames 1..horizon, e.g. ``IS_5->30``."""
     return f"IS_{past}->{horizon}"
+
+
+def horizon_key(past: int, horizon: int) -> str:
+    """Name of a mean over future frames 1..horizon of another metric, e.g. ``5->30``."""
+    return f"{past}->{horizon}"
+
+
+AGENT_THRESHOLDS = {
+    "moving_speed_m_s": agent_metrics.MOVING_SPEED, "fast_speed_m_s": agent_metrics.FAST_SPEED,
+    "keep_share": agent_metrics.KEEP_SHARE,
+    "visible": "at least one truth-occupied cell inside the box",
+    "box_cells": "cells whose centre lies inside the box footprint (else the centre's cell)"}
+
+
+class AgentScorer:
+    """Agent counts of predictions against the boxes of their windows' future frames.
+
+    Each store frame's :class:`~ogmbench.agents.FrameAgents` is prepared once and kept while
+    windows of its scene come (windows are ordered by scene, so the cache holds one scene).
+    """
+
+    def __init__(self, dataset: WindowDataset, config: EvalConfig):
+        self.dataset = dataset
+        self.grid = dataset.grid
+        self.threshold = config.occupied_threshold
+        self._scene = None
+        self._frames: dict[int, agent_metrics.FrameAgents] = {}
+
+    def counts(self, indices, truth: np.ndarray, pred: np.ndarray) -> np.ndarray:
+        """:param truth: <np.float32: B, F, H, W>; pred: <np.float32: B, K, F, H, W>.
+        :return: <np.float64: B, K, F, 10> in ``ogmbench.agents.COUNT_NAMES`` order."""
+        b, k, f = pred.shape[:3]
+        out = np.empty((b, k, f, len(agent_metrics.COUNT_NAMES)))
+        for j, index in enumerate(indices):
+            scene, frames = self.dataset.future_frames(int(index))
+            if scene != self._scene:
+                self._scene, self._frames = scene, {}
+            boxes = self.dataset.scene_boxes(scene)
+            for t, frame in enumerate(frames):
+                prepared = self._frames.get(frame)
+                if prepared is None:
+                    prepared = agent_metrics.FrameAgents.prepare(
+                        boxes.boxes[boxes.frame(frame)], truth[j, t], self.grid, self.threshold)
+                    self._frames[frame] = prepared
+                out[j, :, t] = prepared.counts(pred[j, :, t].reshape(k, -1), self.threshold)
+        return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -184,9 +237,12 @@ class _Accumulator:
     missing_mean: list = field(default_factory=list)  # (F, 3) fraction of the K samples
     acc_best: list = field(default_factory=list)
     acc_mean: list = field(default_factory=list)
+    agents_best: list = field(default_factory=list)  # (F, 10) counts of ogmbench.agents
+    agents_mean: list = field(default_factory=list)
 
-    def add(self, scenes, starts, is_total, is_parts, acc, missing) -> None:
-        """:param is_total: <B, K, F>; is_parts: <B, K, F, 3>; acc: <B, K>; missing <B, K, F, 3>."""
+    def add(self, scenes, starts, is_total, is_parts, acc, missing, agents=None) -> None:
+        """:param is_total: <B, K, F>; is_parts: <B, K, F, 3>; acc: <B, K>; missing <B, K, F, 3>;
+        agents: <B, K, F, 10> agent counts or None."""
         scores = is_total.mean(axis=2)  # (B, K): the best-of-K criterion
         best = np.argmin(scores, axis=1)  # first minimum on ties
         rows = np.arange(len(best))
@@ -203,6 +259,11 @@ class _Accumulator:
         self.acc_best += acc[rows, best].tolist()
         # NaN truth-side for every sample at once, so the mean stays NaN exactly there.
         self.acc_mean += acc.mean(axis=1).tolist()
+        if agents is not None:
+            # The truth-side counts are the same for every sample, so the mean of the counts
+            # over samples gives the mean over samples of each per-frame ratio.
+            self.agents_best += list(agents[rows, best])
+            self.agents_mean += list(agents.mean(axis=1))
 
 
 @dataclass
@@ -274,13 +335,40 @@ def window_stat(values: np.ndarray, scenes: list, config: EvalConfig) -> Stat:
     return Stat(mean=mean, se=se, se_iid=se_iid, n=n, scenes=len(set(used.tolist())))
 
 
+def agent_window_values(counts: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
+    """Per window, each agent metric pooled over future frames 1..horizon.
+
+    :param counts: <np.float64: N, F, 10> agent counts of one selection.
+    :return: ``{metric: <np.float64: N>}`` (NaN: nothing to score in the window).
+    """
+    return agent_metrics.ratios(counts[:, :horizon].sum(axis=1))
+
+
+def summarize_agents(counts: np.ndarray, scenes: list, config: EvalConfig) -> AgentSummary:
+    """:param counts: <np.float64: N, F, 10> agent counts of one selection."""
+    per_frame = agent_metrics.ratios(counts)  # (N, F) each
+    with np.errstate(all="ignore"):
+        curves = {m: [None if not np.isfinite(v).any() else float(np.nanmean(v))
+                      for v in per_frame[m].T] for m in agent_metrics.AGENT_METRICS}
+    horizons = {m: {} for m in agent_metrics.AGENT_METRICS}
+    for h in config.is_horizons:
+        values = agent_window_values(counts, h)
+        for m in agent_metrics.AGENT_METRICS:
+            horizons[m][horizon_key(config.past, h)] = window_stat(values[m], scenes, config)
+    visible = counts[:, :, 3:6].sum(axis=(0, 1))
+    return AgentSummary(horizons=horizons, per_frame=curves,
+                        scored={"static": int(visible[0]), "slow": int(visible[1]),
+                                "fast": int(visible[2]), "moving": int(visible[1] + visible[2])})
+
+
 def summarize(is_frames: np.ndarray, is_parts: np.ndarray, acc: np.ndarray,
-              missing: np.ndarray, scenes: list, config: EvalConfig) -> Summary:
+              missing: np.ndarray, scenes: list, config: EvalConfig,
+              agents: np.ndarray | None = None) -> Summary:
     """Summary of one selection (best-of-K or mean over samples).
 
     :param is_frames: <np.float64: N, F>; is_parts: <N, F, 3>; acc: <N> (NaN = left out);
         missing: <N, F, 3> (1 where the class is absent from the prediction; sample-mean: the
-        fraction of samples); scenes: N scene names.
+        fraction of samples); scenes: N scene names; agents: <N, F, 10> agent counts or None.
     """
     keys = {h: is_key(config.past, h) for h in config.is_horizons}
     acc_base = window_stat(acc, scenes, config)
@@ -303,7 +391,8 @@ def summarize(is_frames: np.ndarray, is_parts: np.ndarray, acc: np.ndarray,
         IS_parts_per_frame={name: is_parts[:, :, c].mean(axis=0).tolist()
                             for c, name in enumerate(IS_CLASSES)},
         missing_class_per_frame={name: missing[:, :, c].mean(axis=0).tolist()
-                                 for c, name in enumerate(IS_CLASSES)})
+                                 for c, name in enumerate(IS_CLASSES)},
+        agents=None if agents is None else summarize_agents(agents, scenes, config))
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,6 +465,9 @@ def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tup
     """Predict every batch (past frames only) and score it against its future."""
     k = config.samples if model.stochastic else 1
     gathered = _Accumulator()
+    dataset = loader.dataset
+    scorer = (AgentScorer(dataset, config) if config.agent_metrics
+              and getattr(dataset, "has_boxes", False) else None)
     latencies_ms, predict_s, metric_s = [], 0.0, 0.0
     t_run = time.perf_counter()
     with tqdm(total=n_windows, unit="window", desc=f"evaluate {model.name}",
@@ -398,10 +490,14 @@ def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tup
             latencies_ms.append(1000.0 * dt / b)
             pred = _check_prediction(pred, model, b, k, config.future, hw)
             t0 = time.perf_counter()
-            is_total, is_parts, acc = frame_scores(pred, batch["future"]["ogm"].numpy(), config)
+            truth = batch["future"]["ogm"].numpy()
+            is_total, is_parts, acc = frame_scores(pred, truth, config)
             missing = missing_classes(pred, config)
+            # Future boxes are read only now, after predict, and never reach the model.
+            agents = None if scorer is None else scorer.counts(batch["index"].tolist(), truth, pred)
             metric_s += time.perf_counter() - t0
-            gathered.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc, missing)
+            gathered.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc, missing,
+                          agents)
             bar.update(b)
     return _Scored(gathered, latencies_ms, predict_s, metric_s, time.perf_counter() - t_run, k)
 
@@ -416,6 +512,8 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
     parts_best, parts_mean = np.stack(g.parts_best), np.stack(g.parts_mean)
     missing_best, missing_mean = np.stack(g.missing_best), np.stack(g.missing_mean)
     acc_best, acc_mean = np.asarray(g.acc_best), np.asarray(g.acc_mean)
+    agents_best = np.stack(g.agents_best) if g.agents_best else None
+    agents_mean = np.stack(g.agents_mean) if g.agents_mean else None
     # The first batch carries one-off costs (allocation, JIT, cudnn autotune): left out when
     # there are others.
     lat = scored.latencies_ms
@@ -444,13 +542,16 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
             occupied_threshold=config.occupied_threshold, free_threshold=config.free_threshold,
             empty_class_rule=config.empty_class_rule, max_windows=config.max_windows,
             batch_size=config.batch_size, seed=config.seed,
-            bootstrap_resamples=config.bootstrap_resamples),
+            bootstrap_resamples=config.bootstrap_resamples,
+            agent_metrics=None if agents_best is None else dict(AGENT_THRESHOLDS)),
         windows=WindowsInfo(count=n, scenes=len(set(g.scene)), sha256=windows_sha,
                             acc_counted=int(np.isfinite(acc_best).sum()),
                             acc_left_out=int((~np.isfinite(acc_best)).sum())),
         metrics=Metrics(
-            best_of_k=summarize(is_best, parts_best, acc_best, missing_best, g.scene, config),
-            sample_mean=summarize(is_mean, parts_mean, acc_mean, missing_mean, g.scene, config)),
+            best_of_k=summarize(is_best, parts_best, acc_best, missing_best, g.scene, config,
+                                agents_best),
+            sample_mean=summarize(is_mean, parts_mean, acc_mean, missing_mean, g.scene, config,
+                                  agents_mean)),
         latency_ms_per_window=Latency(
             median=float(np.median(timed)), p90=float(np.percentile(timed, 90)),
             batches_timed=len(timed), first_batch_excluded=len(lat) > 1,
@@ -466,6 +567,11 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
                for h in config.is_horizons},
             "Acc_best": _nan_to_none(acc_best), "Acc_sample_mean": _nan_to_none(acc_mean),
             "sample_scores": [np.asarray(s).tolist() for s in g.sample_scores],
+            **({} if agents_best is None else {
+                f"{m}_{horizon_key(past, h)}_best": _nan_to_none(v[m])
+                for h in config.is_horizons
+                for v in [agent_window_values(agents_best, h)]
+                for m in agent_metrics.AGENT_METRICS}),
         },
         ogmbench_version=ogmbench.__version__,
         machine=_machine(config.device),

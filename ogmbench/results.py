@@ -6,9 +6,12 @@ the leaderboard, the figures and the demo read fields by attribute (``run.metric
 field or a value of the wrong type is a ``ResultsFormatError`` naming the file and the field
 (e.g. ``r.json: metrics.best_of_k.IS.IS_5->30.mean is not a number ('abc')``).
 
-Format version 2 (this one) added the missing-class rates, the per-class parts per horizon under
-one key, and scene-bootstrap standard errors. Files of version 1 are refused with one line asking
-to re-run ``ogmbench evaluate`` (their standard errors were per-window and not comparable).
+Format version 3 (this one) added the agent metrics (``Summary.agents``, ``Protocol
+.agent_metrics``; None when the store has no ground-truth boxes). Version 2 files are read as they
+are, without agent metrics. Version 2 had added the missing-class rates, the per-class parts per
+horizon under one key, and scene-bootstrap standard errors; files of version 1 are refused with
+one line asking to re-run ``ogmbench evaluate`` (their standard errors were per-window and not
+comparable).
 The JSON layout is documented in ``docs/evaluation.md`` ("Results JSON").
 """
 from __future__ import annotations
@@ -22,8 +25,11 @@ from typing import Any
 from ogmbench.errors import OgmbenchError
 
 RESULTS_FORMAT = "ogmbench-results"
-RESULTS_FORMAT_VERSION = 2
+RESULTS_FORMAT_VERSION = 3
+READABLE_VERSIONS = (2, 3)  # 2: no agent metrics
 IS_CLASSES = ("occupied", "occluded", "free")  # = ogmbench.metrics.CLASS_NAMES
+AGENT_METRICS = ("moving_recall", "recall_static", "recall_slow", "recall_fast",
+                 "agent_cell_recall", "static_cell_recall")  # = ogmbench.agents.AGENT_METRICS
 
 
 class ResultsFormatError(OgmbenchError, ValueError):
@@ -167,6 +173,31 @@ class Curve:
 
 
 @dataclass(frozen=True)
+class AgentSummary:
+    """Agent metrics of one selection (definitions in ``docs/evaluation.md``, "Agent metrics").
+
+    :param horizons: ``{metric: {"5->15": Stat, "5->30": Stat}}``: per window the metric pooled
+        over future frames 1..h (agents kept / agents scored; cells recalled / truth cells),
+        then the mean over windows (windows with nothing to score left out).
+    :param per_frame: ``{metric: [mean over windows per future frame]}`` (None: nothing scored).
+    :param scored: agent-frames scored over frames 1..F of all windows, per speed group
+        (``static``, ``slow``, ``fast``), and the moving ones (``moving`` = slow + fast).
+    """
+
+    horizons: dict[str, dict[str, Stat]]
+    per_frame: dict[str, list[float | None]]
+    scored: dict[str, int]
+
+    @classmethod
+    def read(cls, r: _Reader) -> "AgentSummary":
+        hr, pr, sr = r.sub("horizons"), r.sub("per_frame"), r.sub("scored")
+        return cls(horizons={m: {k: Stat.read(hr.sub(m).sub(k)) for k in hr.sub(m).data}
+                             for m in AGENT_METRICS},
+                   per_frame={m: pr.numbers(m) for m in AGENT_METRICS},
+                   scored={g: sr.integer(g) for g in ("static", "slow", "fast", "moving")})
+
+
+@dataclass(frozen=True)
 class Summary:
     """Scores of one selection of samples (best-of-K or the mean over samples).
 
@@ -184,6 +215,7 @@ class Summary:
     IS_per_frame: Curve
     IS_parts_per_frame: dict[str, list[float]]
     missing_class_per_frame: dict[str, list[float]]
+    agents: AgentSummary | None = None
 
     @classmethod
     def read(cls, r: _Reader) -> "Summary":
@@ -199,7 +231,9 @@ class Summary:
                                 for c in IS_CLASSES},
             IS_per_frame=Curve.read(r.sub("IS_per_frame")),
             IS_parts_per_frame={c: ppf_r.numbers(c) for c in IS_CLASSES},
-            missing_class_per_frame={c: mpf_r.numbers(c) for c in IS_CLASSES})
+            missing_class_per_frame={c: mpf_r.numbers(c) for c in IS_CLASSES},
+            agents=(AgentSummary.read(r.sub("agents")) if r.data.get("agents") is not None
+                    else None))
 
 
 @dataclass(frozen=True)
@@ -261,6 +295,7 @@ class Protocol:
     batch_size: int
     seed: int
     bootstrap_resamples: int
+    agent_metrics: dict | None = None   # thresholds of the agent metrics; None: not computed
 
     @classmethod
     def read(cls, r: _Reader) -> "Protocol":
@@ -272,7 +307,9 @@ class Protocol:
                    occupied_threshold=r.number("occupied_threshold"),
                    free_threshold=r.number("free_threshold"),
                    empty_class_rule=r.text("empty_class_rule"),
-                   max_windows=r.integer("max_windows", optional=True))
+                   max_windows=r.integer("max_windows", optional=True),
+                   agent_metrics=(r.mapping("agent_metrics", optional=True)
+                                  if "agent_metrics" in r.data else None))
 
 
 @dataclass(frozen=True)
@@ -386,10 +423,11 @@ class Results:
         if data.get("format") != RESULTS_FORMAT:
             r.fail(f"not an ogmbench results file (no 'format': {RESULTS_FORMAT!r})")
         version = data.get("format_version")
-        if version != RESULTS_FORMAT_VERSION:
+        if version not in READABLE_VERSIONS:
             import ogmbench
             r.fail(f"results format version {version!r}; this ogmbench {ogmbench.__version__} "
-                   f"reads version {RESULTS_FORMAT_VERSION} (re-run `ogmbench evaluate`)")
+                   f"reads versions {', '.join(map(str, READABLE_VERSIONS))} "
+                   "(re-run `ogmbench evaluate`)")
         metrics = r.sub("metrics")
         command = r.raw("command")
         if command is not None and not (isinstance(command, list)
@@ -404,7 +442,7 @@ class Results:
                    latency_ms_per_window=Latency.read(r.sub("latency_ms_per_window")),
                    timing=Timing.read(r.sub("timing")), per_window=r.mapping("per_window"),
                    ogmbench_version=r.text("ogmbench_version"), machine=r.mapping("machine"),
-                   command=command, source=source)
+                   command=command, format_version=version, source=source)
 
     @classmethod
     def from_json(cls, path: str | Path) -> "Results":

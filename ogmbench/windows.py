@@ -20,6 +20,10 @@ with a leading batch axis, see ``WindowDataset.__getitem__``)::
 camera, map and ego pose are read for past frames only (the published LOPR loader leaked future
 map and camera frames; here no code path reads them). ``future`` is the ground truth.
 
+Ground-truth boxes (stores of format 2 built from a source with boxes) are never part of an
+item or a batch: the evaluator asks for the boxes of a window's FUTURE frames with
+:meth:`WindowDataset.future_boxes`, after the model has predicted, to score the agent metrics.
+
 ``ego_pose`` is (x, y, yaw) of each past ego pose expressed in the frame of the *last* past ego
 pose (x forward, y left, metres; yaw radians, counter-clockwise), so row P-1 is (0, 0, 0) and a
 forward-driving ego has negative x in the earlier rows. It is the planar part of
@@ -208,6 +212,7 @@ class WindowDataset(Dataset):
                               f"of split {split!r}")
         self._cache = _ChunkCache(cache_bytes)
         self._arrays: dict[tuple[str, str], object] = {}
+        self._boxes: dict[str, object] = {}
 
     def _check_modalities(self, scene) -> None:
         for wanted, key in ((self.config.camera, "camera"), (self.config.map, "map")):
@@ -227,6 +232,34 @@ class WindowDataset(Dataset):
     def windows(self) -> list[tuple[str, int]]:
         """(scene, start) of every window, in order."""
         return [self.window(i) for i in range(len(self))]
+
+    # -- ground-truth boxes (evaluator only) ------------------------------------------------------
+    @property
+    def has_boxes(self) -> bool:
+        """True when every scene of the dataset has ground-truth box arrays."""
+        return all(scene.has_boxes for scene in self._scenes.values())
+
+    def future_frames(self, index: int) -> tuple[str, range]:
+        """(scene, store frame indices) of the FUTURE frames of window ``index``."""
+        scene, start = self.window(index)
+        first = start + self.config.past
+        return scene, range(first, first + self.config.future)
+
+    def scene_boxes(self, scene: str):
+        """The :class:`~ogmbench.store.SceneBoxes` of a scene (read once, kept), or None."""
+        if scene not in self._boxes:
+            self._boxes[scene] = self._scenes[scene].boxes()
+        return self._boxes[scene]
+
+    def future_boxes(self, index: int) -> list[np.ndarray]:
+        """Boxes of the F future frames of window ``index``, for scoring: <np.float32: n_t, 9>
+        each (columns :data:`ogmbench.store.BOX_COLUMNS`). Never handed to a model; past
+        frames' boxes are not offered at all."""
+        scene, frames = self.future_frames(index)
+        boxes = self.scene_boxes(scene)
+        if boxes is None:
+            raise StoreError(f"{self.store.path}: scene {scene!r} has no ground-truth boxes")
+        return [boxes.boxes[boxes.frame(t)] for t in frames]
 
     # -- reading ------------------------------------------------------------------------------
     def _array(self, scene: str, key: str):
@@ -311,6 +344,7 @@ class WindowDataset(Dataset):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_arrays"] = {}
+        state["_boxes"] = {}
         state["_cache"] = _ChunkCache(self._cache.max_bytes)
         return state
 

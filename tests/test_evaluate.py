@@ -395,7 +395,7 @@ def test_bad_input_results_of_an_older_format(make_store, tmp_path):
                 ["plot", str(old_path), "--out", str(tmp_path / "p.png")],
                 ["visualize", "--results", str(old_path), "--out", str(tmp_path / "v.png")]):
         _one_line_error(CliRunner().invoke(_cli(), cmd),
-                        r"old\.json: results format version 0; this ogmbench .* reads version 2")
+                        r"old\.json: results format version 0; this ogmbench .* reads versions 2, 3")
     junk = tmp_path / "junk.json"
     junk.write_text("{not json")
     _one_line_error(CliRunner().invoke(_cli(), ["leaderboard", str(junk)]), "not a JSON results file")
