@@ -15,10 +15,17 @@ from cli._user_errors import user_errors
 @click.option("--selection", type=click.Choice(["best_of_k", "sample_mean"]),
               default="best_of_k", show_default=True)
 @click.option("--title", default=None)
-def plot(results, out, selection, title):
-    """Plot mean IS per future frame of RESULTS files."""
-    from ogmbench.figures import plot_is_vs_horizon
+@click.option("--metric", default="IS", show_default=True,
+              help="IS, or an agent metric (moving_recall, recall_slow, recall_fast, "
+                   "recall_static, agent_cell_recall, static_cell_recall)")
+def plot(results, out, selection, title, metric):
+    """Plot mean IS (or an agent metric) per future frame of RESULTS files."""
+    from ogmbench.figures import plot_agent_recall_vs_horizon, plot_is_vs_horizon
 
     with user_errors():
-        path = plot_is_vs_horizon(results, out, selection=selection, title=title)
+        if metric == "IS":
+            path = plot_is_vs_horizon(results, out, selection=selection, title=title)
+        else:
+            path = plot_agent_recall_vs_horizon(results, out, selection=selection,
+                                                metric=metric, title=title)
     click.echo(f"plot: {path}")

@@ -146,9 +146,89 @@ def plot_is_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
     return out
 
 
+def plot_agent_recall_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
+                                 selection: str = "best_of_k", metric: str = "moving_recall",
+                                 title: str | None = None) -> Path:
+    """An agent metric per future frame (default: moving-agent recall) for every run that has
+    agent metrics, one line each; runs without them (stores without boxes, format-2 results) are
+    named in the title as left out, and none at all is a ``FigureError``.
+
+    :param metric: one of :data:`ogmbench.results.AGENT_METRICS`.
+    """
+    from ogmbench.results import AGENT_METRICS
+
+    out = _check_out(out, (".png",))
+    if selection not in ("best_of_k", "sample_mean"):
+        raise FigureError(f"selection must be best_of_k or sample_mean, got {selection!r}")
+    if metric not in AGENT_METRICS:
+        raise FigureError(f"metric must be one of {', '.join(AGENT_METRICS)}, got {metric!r}")
+    paths = list(results_paths)
+    runs = [load_results(p) for p in paths]
+    if not runs:
+        raise FigureError("no results files given")
+    with_agents = [r for r in runs if r.metrics.select(selection).agents is not None]
+    if not with_agents:
+        raise FigureError(f"{paths[0]}: no run has agent metrics (evaluate on a store built with "
+                          "ground-truth boxes, store format 2)")
+    left_out = [run_label(r) for r in runs if r.metrics.select(selection).agents is None]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for run in with_agents:
+        agents = run.metrics.select(selection).agents
+        y = np.asarray([np.nan if v is None else v for v in agents.per_frame[metric]], float)
+        x = 0.1 * np.arange(1, len(y) + 1)
+        ax.plot(x, y, label=f"{run_label(run)} (n={agents.scored['moving']})")
+    ax.set_xlabel("prediction horizon (s)")
+    ax.set_ylabel(metric.replace("_", " ") + " (higher is better)")
+    ax.set_ylim(-0.02, 1.02)
+    text = title or (f"{metric.replace('_', ' ')} vs horizon ({selection.replace('_', ' ')}, "
+                     f"{with_agents[0].windows.count} windows)")
+    if left_out:
+        text += f"\nno agent metrics: {', '.join(left_out)}"
+    ax.set_title(text, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Prediction strips
 # --------------------------------------------------------------------------------------------
+
+def box_outline_pixels(boxes: np.ndarray, grid, moving_speed: float = 0.5) -> list[np.ndarray]:
+    """Footprint corners of the MOVING boxes (speed > ``moving_speed``) in image coordinates
+    (x = column, y = row, pixel centres at integers) of a grid raster.
+
+    :param boxes: <np.float32: n, 9> rows of ``ogmbench.store.BOX_COLUMNS``.
+    :return: one <np.float64: 4, 2> corner array per moving box.
+    """
+    out = []
+    for b in np.asarray(boxes, dtype=np.float64):
+        if not np.hypot(b[7], b[8]) > moving_speed:
+            continue
+        c, s = np.cos(b[6]), np.sin(b[6])
+        half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [b[3] / 2, b[4] / 2]
+        x = b[0] + c * half[:, 0] - s * half[:, 1]
+        y = b[1] + s * half[:, 0] + c * half[:, 1]
+        col = x / grid.resolution + grid.width / 2 - 0.5
+        row = grid.height / 2 - y / grid.resolution - 0.5
+        out.append(np.stack([col, row], axis=1))
+    return out
+
+
+def _outline_rgb(tile: np.ndarray, corners: list[np.ndarray]) -> np.ndarray:
+    """``tile`` <np.uint8: H, W, 3> with the box outlines drawn in magenta."""
+    import cv2
+
+    if not corners:
+        return tile
+    tile = np.ascontiguousarray(tile).copy()
+    polys = [np.round(c).astype(np.int32).reshape(-1, 1, 2) for c in corners]
+    cv2.polylines(tile, polys, isClosed=True, color=(255, 0, 255), thickness=1)
+    return tile
 
 def predict_windows(results: dict | str | Path, windows: Sequence[int], *,
                     seed: int | None = None) -> list[dict]:
@@ -160,7 +240,8 @@ def predict_windows(results: dict | str | Path, windows: Sequence[int], *,
     :param windows: Indices into the run's window list (``per_window``).
     :return: per window: {"scene", "start", "index", "past" <np.float32: P, H, W>,
         "truth" <F, H, W>, "samples" <K, F, H, W>, "best" (sample index), "random" (sample index),
-        "model" (the run's label with its extra inputs, see :func:`run_label`)}.
+        "model" (the run's label with its extra inputs, see :func:`run_label`), "boxes" (the
+        future frames' ground-truth boxes, F arrays <np.float32: n, 9>, or None), "grid"}.
     """
     run = results if isinstance(results, Results) else load_results(results)
     count = run.windows.count
@@ -201,9 +282,11 @@ def predict_windows(results: dict | str | Path, windows: Sequence[int], *,
         is_total, _, _ = frame_scores(samples[None], future["ogm"][None], config)
         best = int(np.argmin(is_total[0].mean(axis=1)))
         others = [k for k in range(len(samples)) if k != best] or [best]
+        boxes = dataset.future_boxes(where[key]) if dataset.has_boxes else None
         out.append({"scene": key[0], "start": key[1], "index": w, "past": past["ogm"],
                     "truth": future["ogm"], "samples": samples, "best": best,
-                    "random": int(rng.choice(others)), "model": run_label(run)})
+                    "random": int(rng.choice(others)), "model": run_label(run),
+                    "boxes": boxes, "grid": store.grid})
     return out
 
 
@@ -223,7 +306,9 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
 
     PNG: per window three rows (truth, best, random; two for K = 1: truth, prediction) over the
     chosen future ``frames`` (1-based), the last past frame first. GIF: every future frame in
-    time, each window a row of (truth | best | random).
+    time, each window a row of (truth | best | random). Where the store has ground-truth boxes,
+    every future tile (truth and predictions) outlines the moving agents' true boxes (magenta),
+    so a forecast that lets an agent fade shows an empty outline.
     """
     out = _check_out(out, (".png", ".gif"))
     if not predictions:
@@ -236,8 +321,10 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
             rows = []
             for p in predictions:
                 name = f"{p['scene']}@{p['start']}"
-                tiles = [_labelled(ogm_to_rgb(seq[t]), label, 2) for label, seq in _strip_rows(p)]
-                tiles[0] = _labelled(ogm_to_rgb(p["truth"][t]),
+                corners = _corners(p, t)
+                tiles = [_labelled(_outline_rgb(ogm_to_rgb(seq[t]), corners), label, 2)
+                         for label, seq in _strip_rows(p)]
+                tiles[0] = _labelled(_outline_rgb(ogm_to_rgb(p["truth"][t]), corners),
                                      f"truth {name} +{(t + 1) / 10:.1f}s", 2)
                 rows.append(_hstack(tiles))
             images.append(_vstack(rows))
@@ -264,6 +351,9 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
                     continue
                 t = frames[c - 1]
                 ax.imshow(ogm_to_rgb(seq[t - 1]), interpolation="nearest")
+                for corner in _corners(p, t - 1):
+                    ax.add_patch(plt.Polygon(corner, closed=True, fill=False, lw=0.6,
+                                             edgecolor="magenta"))
                 if r == 0:
                     ax.set_title(f"+{t / 10:.1f} s", fontsize=7)
     models = sorted({p["model"] for p in predictions if "model" in p})
@@ -274,6 +364,13 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def _corners(p: dict, t: int) -> list[np.ndarray]:
+    """Outlines of the moving boxes at future frame index ``t`` (0-based) of one window."""
+    if p.get("boxes") is None or p.get("grid") is None:
+        return []
+    return box_outline_pixels(p["boxes"][t], p["grid"])
 
 
 def visualize_results(results: str | Path, out: str | Path, *,

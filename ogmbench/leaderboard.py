@@ -8,7 +8,11 @@ typed by hand. Columns (CSV):
     windows, scenes, K, then: latency_p90_ms, Acc_windows, Acc_left_out, IS_5->15_sample_mean,
     IS_5->30_sample_mean, Acc_sample_mean, per horizon h and class c (occupied, occluded, free)
     IS_5->h_<c> (the class's part of IS) and missing_<c>_5->h (fraction of predicted frames
-    1..h without a cell of class c), stochastic, split, checkpoint_sha256, results
+    1..h without a cell of class c), the agent columns per horizon h (empty for a run without
+    agent metrics: a store without boxes, or results of format 2) MAR_5->h, MAR_5->h_se
+    (moving-agent recall), MAR_slow_5->h, MAR_fast_5->h, recall_static_5->h,
+    agent_cell_recall_5->h, static_cell_recall_5->h, and moving_agents_scored, then stochastic,
+    split, checkpoint_sha256, results
 
 IS and Acc columns are the best-of-K scores (deterministic models: K = 1, the only sample); the
 ``*_sample_mean`` columns are the means over the K samples. ``*_se`` are scene-bootstrap
@@ -113,6 +117,18 @@ def _row(path: Path, run: Results) -> dict:
         horizon = key.split("_", 1)[1]  # "5->15"
         for c in IS_CLASSES:
             row[f"missing_{c}_{horizon}"] = best.missing_class_rate[c][key]
+    agents = best.agents
+    for h in _HORIZONS:
+        key = f"{run.protocol.past}->{h}"
+        for column, metric in (("MAR", "moving_recall"), ("MAR_slow", "recall_slow"),
+                               ("MAR_fast", "recall_fast"), ("recall_static", "recall_static"),
+                               ("agent_cell_recall", "agent_cell_recall"),
+                               ("static_cell_recall", "static_cell_recall")):
+            stat = agents.horizons[metric].get(key) if agents is not None else None
+            row[f"{column}_{key}"] = stat.mean if stat is not None else None
+            if column == "MAR":
+                row[f"MAR_{key}_se"] = stat.se if stat is not None else None
+    row["moving_agents_scored"] = agents.scored["moving"] if agents is not None else None
     row["stochastic"] = run.model.stochastic
     row["split"] = run.split
     row["checkpoint_sha256"] = run.model.checkpoint_sha256
@@ -173,6 +189,22 @@ def markdown_table(rows: list[dict]) -> str:
         cells += [_num(r[f"{k}_{c}"]) for k in keys for c in IS_CLASSES]
         cells += [_percent(r[f"missing_{c}_{short[k]}"]) for k in keys for c in IS_CLASSES]
         lines.append(_md_row(cells))
+    if any(r.get("moving_agents_scored") is not None for r in rows):
+        head = ["model"] + [f"MAR {short[k]}" for k in keys] \
+            + [f"MAR {g} ({short[keys[-1]]})" for g in ("slow", "fast")] \
+            + [f"{name} ({short[keys[-1]]})" for name in ("agent-cell recall",
+                                                         "static-cell recall")]
+        lines += ["", "Agents (best-of-K): moving-agent recall (MAR) and occupied recall on the "
+                      "moving agents' and the static cells (docs/evaluation.md).", "",
+                  _md_row(head), _md_align(len(head))]
+        last = short[keys[-1]]
+        for r in rows:
+            cells = [markdown_escape(r["model"])]
+            cells += [_pm(r[f"MAR_{short[k]}"], r[f"MAR_{short[k]}_se"], 3) for k in keys]
+            cells += [_num(r[f"MAR_{g}_{last}"], 3) for g in ("slow", "fast")]
+            cells += [_num(r[f"{c}_{last}"], 3) for c in ("agent_cell_recall",
+                                                         "static_cell_recall")]
+            lines.append(_md_row(cells))
     return "\n".join(lines) + "\n"
 
 

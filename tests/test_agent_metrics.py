@@ -248,3 +248,52 @@ def test_format_2_results_are_read_without_agent_metrics(tmp_path):
     assert back.metrics.best_of_k.IS == res.metrics.best_of_k.IS
     again = Results.from_json(res.to_json(tmp_path / "new.json"))
     assert again.metrics.best_of_k.agents == res.metrics.best_of_k.agents
+
+
+def test_leaderboard_agent_columns_and_the_recall_figure(tmp_path, make_store):
+    import csv
+
+    from click.testing import CliRunner
+    from conftest import SceneSpec
+
+    from cli.main import main
+    from ogmbench.figures import plot_agent_recall_vs_horizon
+    from ogmbench.leaderboard import write_leaderboard
+
+    store = crossing_car_store(tmp_path / "s.zarr")
+    a = evaluate(LastFrame(), store, EvalConfig(bootstrap_resamples=10), progress=False)
+    a.to_json(tmp_path / "a.json")
+    csv_path, md_path = write_leaderboard([tmp_path / "a.json"], tmp_path / "lb.csv")
+    row = next(csv.DictReader(open(csv_path)))
+    want = a.metrics.best_of_k.agents.horizons["moving_recall"]["5->30"].mean
+    assert float(row["MAR_5->30"]) == pytest.approx(want)
+    assert float(row["static_cell_recall_5->30"]) == 1.0 and row["MAR_fast_5->30"] == ""
+    assert "Agents (best-of-K)" in md_path.read_text()
+    png = plot_agent_recall_vs_horizon([tmp_path / "a.json"], tmp_path / "mar.png")
+    assert png.stat().st_size > 1000
+    # through the CLI; a store without boxes gives a run without agent metrics: one line
+    plain = make_store({"x": SceneSpec(frames=40)})
+    evaluate(LastFrame(), plain, EvalConfig(bootstrap_resamples=10),
+             progress=False).to_json(tmp_path / "plain.json")
+    result = CliRunner().invoke(main, ["plot", str(tmp_path / "plain.json"), "--metric",
+                                       "moving_recall", "--out", str(tmp_path / "x.png")])
+    assert result.exit_code == 1 and "no run has agent metrics" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+
+
+def test_strip_outlines_the_true_moving_boxes():
+    from ogmbench.figures import _outline_rgb, box_outline_pixels, ogm_to_rgb
+
+    grid = GridSpec(64, 64, 0.5)
+    moving = np.array([[2.0, 3.0, 0, 4.0, 2.0, 1.5, 0.0, 3.0, 0.0]], np.float32)
+    parked = np.array([[-8.0, -8.0, 0, 4.0, 2.0, 1.5, 0.0, 0.0, 0.0]], np.float32)
+    corners = box_outline_pixels(np.concatenate([moving, parked]), grid)
+    assert len(corners) == 1  # only the moving box
+    # x in [0, 4], y in [2, 4] m -> columns 32..40, rows 24..28 (pixel centres, -0.5)
+    np.testing.assert_allclose(corners[0][:, 0].min(), 31.5)
+    np.testing.assert_allclose(corners[0][:, 0].max(), 39.5)
+    np.testing.assert_allclose(corners[0][:, 1].min(), 23.5)
+    np.testing.assert_allclose(corners[0][:, 1].max(), 27.5)
+    tile = _outline_rgb(ogm_to_rgb(np.full(grid.shape, 0.05, np.float32)), corners)
+    magenta = np.all(tile == (255, 0, 255), axis=-1)
+    assert magenta.any() and not magenta[:20].any() and not magenta[:, :28].any()

@@ -258,7 +258,7 @@ def test_results_record_what_reproduces_the_run(make_store, tmp_path):
                          checkpoint=ckpt, out=tmp_path / "r.json", progress=False)
     assert load_results(out).model.checkpoint_sha256 == digest  # the typed view of the file
     res = read_results(out)
-    assert res["format_version"] == 2 and res["format"] == "ogmbench-results"
+    assert res["format_version"] == 3 and res["format"] == "ogmbench-results"
     assert res["model"]["name"] == "last-frame" and res["model"]["parameters"] == 0
     assert res["model"]["checkpoint_sha256"] == digest
     assert res["store"]["path"] == str(store.path.resolve())
