@@ -25,8 +25,11 @@ MOVING_SPEED = 0.5       # m/s: an agent faster than this is moving
 FAST_SPEED = 5.0         # m/s: moving agents faster than this are "fast"
 SPEED_GROUPS = ("static", "slow", "fast")
 # An agent is kept when the prediction has at least KEEP_SHARE as many occupied cells inside its
-# box as the truth has (see docs/evaluation.md for how the value was chosen).
-KEEP_SHARE = 0.5
+# box as the truth has; boxes are grown by BOX_MARGIN_CELLS cells on every side, because the
+# returns of a box's surface land in the cells on its outline (docs/evaluation.md says how both
+# values were chosen from data).
+KEEP_SHARE = 0.25
+BOX_MARGIN_CELLS = 0.5
 
 # Columns of the per-frame counts agent_counts returns, in order.
 COUNT_NAMES = ("kept_static", "kept_slow", "kept_fast", "visible_static", "visible_slow",
@@ -97,14 +100,16 @@ def scene_boxes(frames: list[tuple[AgentBoxes, np.ndarray]]) -> SceneBoxes:
 # Cells of a box
 # --------------------------------------------------------------------------------------------
 
-def box_cells(box: np.ndarray, grid: GridSpec) -> np.ndarray:
+def box_cells(box: np.ndarray, grid: GridSpec, margin: float = 0.0) -> np.ndarray:
     """Flat indices (``row * W + col``) of the grid cells whose centres lie inside a box's
-    footprint; a box smaller than a cell gets the cell of its centre (if in the grid).
+    footprint grown by ``margin`` metres on every side; a box that holds no cell centre gets the
+    cell of its centre (if in the grid).
 
     :param box: <np.float: 9+> one row of :data:`~ogmbench.store.BOX_COLUMNS`.
     :return: <np.int64: m> sorted.
     """
-    x, y, length, width, yaw = float(box[0]), float(box[1]), float(box[3]), float(box[4]), float(box[6])
+    x, y, yaw = float(box[0]), float(box[1]), float(box[6])
+    length, width = float(box[3]) + 2 * margin, float(box[4]) + 2 * margin
     res = grid.resolution
     reach = np.hypot(length, width) / 2
     rows_, cols_, _ = grid.cells_from_ego(np.array([[x - reach, x + reach], [y + reach, y - reach]]))
@@ -139,7 +144,8 @@ def speed_group(speed: np.ndarray) -> np.ndarray:
 class FrameAgents:
     """What the agent metrics need of one truth frame (prepared once per store frame).
 
-    :param cells: <np.int64: m> flat cells of the visible agents' boxes, box after box.
+    :param cells: <np.int64: m> flat cells of the visible agents' boxes (grown by
+        ``BOX_MARGIN_CELLS``), box after box.
     :param starts: <np.int64: a> where each visible agent's cells start in ``cells``.
     :param need: <np.float64: a> predicted occupied cells an agent needs inside its box to be
         kept: ``KEEP_SHARE`` x the truth's occupied cells there.
@@ -166,8 +172,9 @@ class FrameAgents:
         moving_union = np.zeros(occupied.size, dtype=bool)
         visible_moving = np.zeros(occupied.size, dtype=bool)
         total = 0
+        margin = BOX_MARGIN_CELLS * grid.resolution
         for box, g in zip(boxes, groups):
-            inside = box_cells(box, grid)
+            inside = box_cells(box, grid, margin)
             if g >= 1:
                 moving_union[inside] = True
             if g < 0:

@@ -133,9 +133,10 @@ def horizon_key(past: int, horizon: int) -> str:
 
 AGENT_THRESHOLDS = {
     "moving_speed_m_s": agent_metrics.MOVING_SPEED, "fast_speed_m_s": agent_metrics.FAST_SPEED,
-    "keep_share": agent_metrics.KEEP_SHARE,
+    "keep_share": agent_metrics.KEEP_SHARE, "box_margin_cells": agent_metrics.BOX_MARGIN_CELLS,
     "visible": "at least one truth-occupied cell inside the box",
-    "box_cells": "cells whose centre lies inside the box footprint (else the centre's cell)"}
+    "box_cells": "cells whose centre lies inside the box footprint grown by box_margin_cells "
+                 "cells on every side (else the centre's cell)"}
 
 
 class AgentScorer:

@@ -82,7 +82,7 @@ def test_a_crossing_car_fades_from_last_frame_once_it_has_moved_a_box_length(tmp
     moved = speed * 0.1 * np.arange(1, 31)  # metres travelled since the last past frame
     curve = np.array(last.per_frame["moving_recall"])
     assert np.all(curve[moved >= CAR_LENGTH] == 0.0)       # a whole box length: gone
-    assert np.all(curve[moved < CAR_LENGTH / 2 - 0.5] == 1.0)  # most of it still overlapping
+    assert np.all(curve[moved < CAR_LENGTH / 2] == 1.0)  # half of it still overlapping
     assert truth.per_frame["moving_recall"] == [1.0] * 30
     assert truth.horizons["moving_recall"]["5->30"].mean == 1.0
     assert truth.horizons["agent_cell_recall"]["5->30"].mean == 1.0
@@ -101,7 +101,8 @@ def test_a_fast_car_counts_in_the_fast_group(tmp_path):
     assert agents.per_frame["recall_fast"] == agents.per_frame["moving_recall"]
 
 
-def brute_force_agent_metrics(store, split, past, future, pred_fn, thr=0.85, share=0.5):
+def brute_force_agent_metrics(store, split, past, future, pred_fn, thr=0.85, share=0.25,
+                              margin_cells=0.5):
     """Per window, pooled over frames 1..future: moving-agent recall, agent-cell and
     static-cell occupied recall, from the store's arrays, box by box over every cell."""
     grid = store.grid
@@ -120,7 +121,8 @@ def brute_force_agent_metrics(store, split, past, future, pred_fn, thr=0.85, sha
                 moving_any = np.zeros(grid.shape, bool)
                 moving_visible = np.zeros(grid.shape, bool)
                 for row in b.boxes[b.frame(frame)]:
-                    mask = footprint(grid, row[0], row[1], row[3], row[4], row[6])
+                    m = 2 * margin_cells * grid.resolution
+                    mask = footprint(grid, row[0], row[1], row[3] + m, row[4] + m, row[6])
                     if not mask.any():
                         r, c, ok = grid.cells_from_ego(np.array([[row[0]], [row[1]]]))
                         if ok[0]:
