@@ -35,8 +35,10 @@ from cli._user_errors import user_errors
 @click.option("--out", type=click.Path(path_type=Path), default=Path("results.json"),
               show_default=True, help="Results JSON to write.")
 @click.option("--no-progress", is_flag=True, help="Hide the progress bar.")
+@click.option("--no-agent-metrics", is_flag=True,
+              help="Skip the agent metrics (they need a store with ground-truth boxes).")
 def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_windows, stride,
-             seed, device, label, model_options, out, no_progress):
+             seed, device, label, model_options, out, no_progress, no_agent_metrics):
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
     from ogmbench.evaluate import EvalConfig, evaluate_model, load_results
     from ogmbench.forecaster import resolve_checkpoint
@@ -52,7 +54,7 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
     model_config = _parse_options(model_options)
     config = EvalConfig(split=split, samples=samples, batch_size=batch_size,
                         max_windows=max_windows, stride=stride, seed=seed, device=device,
-                        label=label)
+                        label=label, agent_metrics=not no_agent_metrics)
     with user_errors():
         if checkpoint is None:
             _, shipped = resolve_checkpoint(model_name, None)
@@ -71,6 +73,14 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
     parts.append(f"Acc {m.Acc.mean:.3f}" if m.Acc.mean is not None else "Acc n/a")
     click.echo(f"{run.label}: " + ", ".join(parts) + f" over {n} windows of "
                f"{run.windows.scenes} scenes (K={run.protocol.K}; ± scene-bootstrap SE)")
+    if m.agents is not None:
+        mar = m.agents.horizons["moving_recall"]
+        click.echo("moving-agent recall: " + ", ".join(
+            f"{v.mean:.3f} ({key})" if v.mean is not None else f"n/a ({key})"
+            for key, v in mar.items()) + f" over {m.agents.scored['moving']} moving agent-frames")
+    else:
+        click.echo("agent metrics: none (the store has no ground-truth boxes, or "
+                   "--no-agent-metrics)")
     missing = m.missing_class_rate["occupied"]
     click.echo("predicted frames without an occupied cell: "
                + ", ".join(f"{100 * v:.1f} % ({key})" for key, v in missing.items()))
