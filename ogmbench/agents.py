@@ -11,9 +11,11 @@ predicted sample, the agents kept and the occupied cells recalled.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from ogmbench.grid import GridSpec
 from ogmbench.sources.base import AgentBoxes
@@ -110,22 +112,84 @@ def box_cells(box: np.ndarray, grid: GridSpec, margin: float = 0.0) -> np.ndarra
     """
     x, y, yaw = float(box[0]), float(box[1]), float(box[6])
     length, width = float(box[3]) + 2 * margin, float(box[4]) + 2 * margin
-    res = grid.resolution
-    reach = np.hypot(length, width) / 2
-    rows_, cols_, _ = grid.cells_from_ego(np.array([[x - reach, x + reach], [y + reach, y - reach]]))
-    r0, r1 = max(int(rows_[0]), 0), min(int(rows_[1]), grid.height - 1)
-    c0, c1 = max(int(cols_[0]), 0), min(int(cols_[1]), grid.width - 1)
+    res, h, w = grid.resolution, grid.height, grid.width
+    reach = math.hypot(length, width) / 2
+    # the same rule as GridSpec.cells_from_ego, on the box's bounding square
+    c0 = max(math.floor((x - reach) / res) + w // 2, 0)
+    c1 = min(math.floor((x + reach) / res) + w // 2, w - 1)
+    r0 = max(h // 2 - 1 - math.floor((y + reach) / res), 0)
+    r1 = min(h // 2 - 1 - math.floor((y - reach) / res), h - 1)
     if r0 <= r1 and c0 <= c1:
-        rr, cc = np.mgrid[r0:r1 + 1, c0:c1 + 1]
-        rr, cc = rr.ravel(), cc.ravel()
-        cx = (cc - grid.width // 2 + 0.5) * res - x
-        cy = (grid.height // 2 - 1 - rr + 0.5) * res - y
-        c, s = np.cos(yaw), np.sin(yaw)
+        rr = np.arange(r0, r1 + 1)[:, None]
+        cc = np.arange(c0, c1 + 1)[None, :]
+        cx = (cc - w // 2 + 0.5) * res - x
+        cy = (h // 2 - 1 - rr + 0.5) * res - y
+        c, s = math.cos(yaw), math.sin(yaw)
         inside = (np.abs(c * cx + s * cy) <= length / 2) & (np.abs(-s * cx + c * cy) <= width / 2)
         if inside.any():
-            return np.sort(rr[inside] * grid.width + cc[inside])
-    r, cidx, ok = grid.cells_from_ego(np.array([[x], [y]]))
-    return (r[ok] * grid.width + cidx[ok]).astype(np.int64)
+            r_in, c_in = np.nonzero(inside)
+            return (r_in + r0) * w + (c_in + c0)
+    col = math.floor(x / res) + w // 2
+    row = h // 2 - 1 - math.floor(y / res)
+    if 0 <= row < h and 0 <= col < w:
+        return np.array([row * w + col], dtype=np.int64)
+    return np.zeros(0, dtype=np.int64)
+
+
+@njit(cache=True)
+def _frame_box_cells(boxes, margin, res, h, w):  # pragma: no cover - numba
+    """:func:`box_cells` of every box of a frame at once.
+
+    :param boxes: <np.float64: n, 9+>. :return: (cells <np.int64: m> box after box, counts
+        <np.int64: n> cells per box)."""
+    n = boxes.shape[0]
+    counts = np.zeros(n, np.int64)
+    cap = 64
+    for i in range(n):
+        length = boxes[i, 3] + 2 * margin
+        width = boxes[i, 4] + 2 * margin
+        side = int(np.hypot(length, width) / res) + 3
+        cap += side * side
+    cells = np.empty(cap, np.int64)
+    m = 0
+    for i in range(n):
+        x, y, yaw = boxes[i, 0], boxes[i, 1], boxes[i, 6]
+        length = boxes[i, 3] + 2 * margin
+        width = boxes[i, 4] + 2 * margin
+        reach = np.hypot(length, width) / 2
+        c0 = max(int(np.floor((x - reach) / res)) + w // 2, 0)
+        c1 = min(int(np.floor((x + reach) / res)) + w // 2, w - 1)
+        r0 = max(h // 2 - 1 - int(np.floor((y + reach) / res)), 0)
+        r1 = min(h // 2 - 1 - int(np.floor((y - reach) / res)), h - 1)
+        c, s = np.cos(yaw), np.sin(yaw)
+        start = m
+        for r in range(r0, r1 + 1):
+            cy = (h // 2 - 1 - r + 0.5) * res - y
+            for col in range(c0, c1 + 1):
+                cx = (col - w // 2 + 0.5) * res - x
+                if abs(c * cx + s * cy) <= length / 2 and abs(-s * cx + c * cy) <= width / 2:
+                    cells[m] = r * w + col
+                    m += 1
+        if m == start:  # no cell centre inside: the cell of the centre, if in the grid
+            col = int(np.floor(x / res)) + w // 2
+            r = h // 2 - 1 - int(np.floor(y / res))
+            if 0 <= r < h and 0 <= col < w:
+                cells[m] = r * w + col
+                m += 1
+        counts[i] = m - start
+    return cells[:m], counts
+
+
+def frame_box_cells(boxes: np.ndarray, grid: GridSpec, margin: float = 0.0) -> list[np.ndarray]:
+    """:func:`box_cells` of each box of a frame (one compiled pass over all boxes).
+
+    :param boxes: <np.float: n, 9>. :return: n arrays <np.int64: m_i>, each sorted."""
+    if not len(boxes):
+        return []
+    cells, counts = _frame_box_cells(np.ascontiguousarray(boxes, dtype=np.float64),
+                                     float(margin), float(grid.resolution), grid.height,
+                                     grid.width)
+    return np.split(cells, np.cumsum(counts)[:-1])
 
 
 def speed_group(speed: np.ndarray) -> np.ndarray:
@@ -173,8 +237,7 @@ class FrameAgents:
         visible_moving = np.zeros(occupied.size, dtype=bool)
         total = 0
         margin = BOX_MARGIN_CELLS * grid.resolution
-        for box, g in zip(boxes, groups):
-            inside = box_cells(box, grid, margin)
+        for inside, g in zip(frame_box_cells(boxes, grid, margin), groups):
             if g >= 1:
                 moving_union[inside] = True
             if g < 0:
@@ -216,6 +279,98 @@ class FrameAgents:
         out[:, 7] = self.agent_cells.size
         out[:, 8] = (pred[:, self.static_cells] >= thr).sum(axis=1)
         out[:, 9] = self.static_cells.size
+        return out
+
+
+def _segment_sums(hit: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Sums of ``hit`` (K, m) over the column segments ``bounds[i]:bounds[i+1]`` (empty ones
+    give 0): <np.int64: K, len(bounds) - 1>."""
+    cs = np.zeros((hit.shape[0], hit.shape[1] + 1), dtype=np.int64)
+    np.cumsum(hit, axis=1, out=cs[:, 1:])
+    return cs[:, bounds[1:]] - cs[:, bounds[:-1]]
+
+
+@dataclass(frozen=True)
+class SceneAgents:
+    """The :class:`FrameAgents` of every frame of a scene, concatenated frame after frame, so
+    that a window's F future frames are one slice (a constant number of array operations per
+    window, whatever F).
+
+    ``*_bounds`` <np.int64: T + 1> delimit frame t's entries; ``*_frame`` give each entry's
+    frame; ``agent_start`` indexes ``cells``.
+    """
+
+    cells: np.ndarray
+    cell_frame: np.ndarray
+    cell_bounds: np.ndarray
+    agent_start: np.ndarray
+    need: np.ndarray
+    group: np.ndarray
+    agent_bounds: np.ndarray
+    agent_cells: np.ndarray
+    agent_cell_frame: np.ndarray
+    agent_cell_bounds: np.ndarray
+    static_cells: np.ndarray
+    static_cell_frame: np.ndarray
+    static_cell_bounds: np.ndarray
+
+    @classmethod
+    def join(cls, frames: list[FrameAgents]) -> "SceneAgents":
+        def cat(name):
+            parts = [getattr(fr, name) for fr in frames]
+            sizes = np.array([p.size for p in parts], dtype=np.int64)
+            values = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+            frame = np.repeat(np.arange(len(parts)), sizes)
+            return values, frame, np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+        cells, cell_frame, cell_bounds = cat("cells")
+        starts = [fr.starts + cell_bounds[t] for t, fr in enumerate(frames)]
+        agent_counts = np.array([fr.starts.size for fr in frames], dtype=np.int64)
+        agent_cells, agent_cell_frame, agent_cell_bounds = cat("agent_cells")
+        static_cells, static_cell_frame, static_cell_bounds = cat("static_cells")
+        return cls(cells=cells, cell_frame=cell_frame, cell_bounds=cell_bounds,
+                   agent_start=np.concatenate(starts).astype(np.int64) if starts else
+                   np.zeros(0, np.int64),
+                   need=np.concatenate([fr.need for fr in frames]) if frames else np.zeros(0),
+                   group=np.concatenate([fr.group for fr in frames]) if frames else
+                   np.zeros(0, np.int8),
+                   agent_bounds=np.concatenate([[0], np.cumsum(agent_counts)]).astype(np.int64),
+                   agent_cells=agent_cells, agent_cell_frame=agent_cell_frame,
+                   agent_cell_bounds=agent_cell_bounds, static_cells=static_cells,
+                   static_cell_frame=static_cell_frame, static_cell_bounds=static_cell_bounds)
+
+    def window_counts(self, first: int, f: int, pred: np.ndarray, occupied_threshold: float
+                      ) -> np.ndarray:
+        """Counts of :data:`COUNT_NAMES` for frames ``first .. first+f-1`` of the scene.
+
+        :param pred: <np.float32: K, f*H*W> the predictions of those frames, frame after frame.
+        :return: <np.float64: K, f, 10> (frame by frame equal to :meth:`FrameAgents.counts`).
+        """
+        k = pred.shape[0]
+        hw = pred.shape[1] // f
+        thr = np.float32(occupied_threshold)
+        out = np.zeros((k, f, len(COUNT_NAMES)))
+        a0, a1 = self.agent_bounds[first], self.agent_bounds[first + f]
+        if a1 > a0:
+            c0, c1 = self.cell_bounds[first], self.cell_bounds[first + f]
+            idx = self.cells[c0:c1] + (self.cell_frame[c0:c1] - first) * hw
+            bounds = np.append(self.agent_start[a0:a1] - c0, c1 - c0)
+            kept = _segment_sums(pred[:, idx] >= thr, bounds) >= self.need[a0:a1]
+            group = self.group[a0:a1]
+            frame_bounds = self.agent_bounds[first:first + f + 1] - a0
+            for g in range(3):
+                mine = group == g
+                out[:, :, g] = _segment_sums(kept & mine, frame_bounds)
+                out[:, :, 3 + g] = _segment_sums(mine[None], frame_bounds)[0]
+        for col, values, frame, bounds in (
+                (6, self.agent_cells, self.agent_cell_frame, self.agent_cell_bounds),
+                (8, self.static_cells, self.static_cell_frame, self.static_cell_bounds)):
+            bounds = bounds[first:first + f + 1]
+            lo, hi = bounds[0], bounds[-1]
+            if hi > lo:
+                idx = values[lo:hi] + (frame[lo:hi] - first) * hw
+                out[:, :, col] = _segment_sums(pred[:, idx] >= thr, bounds - lo)
+            out[:, :, col + 1] = np.diff(bounds)
         return out
 
 

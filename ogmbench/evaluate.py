@@ -142,8 +142,9 @@ AGENT_THRESHOLDS = {
 class AgentScorer:
     """Agent counts of predictions against the boxes of their windows' future frames.
 
-    Each store frame's :class:`~ogmbench.agents.FrameAgents` is prepared once and kept while
-    windows of its scene come (windows are ordered by scene, so the cache holds one scene).
+    The truth side of a scene (box cells, truth-occupied cells, of every frame) is prepared
+    once, when its first window comes, and kept while its windows come (windows are ordered by
+    scene, so one scene is held): a frame is in the future of up to F windows.
     """
 
     def __init__(self, dataset: WindowDataset, config: EvalConfig):
@@ -151,25 +152,28 @@ class AgentScorer:
         self.grid = dataset.grid
         self.threshold = config.occupied_threshold
         self._scene = None
-        self._frames: dict[int, agent_metrics.FrameAgents] = {}
+        self._agents: agent_metrics.SceneAgents | None = None
 
-    def counts(self, indices, truth: np.ndarray, pred: np.ndarray) -> np.ndarray:
-        """:param truth: <np.float32: B, F, H, W>; pred: <np.float32: B, K, F, H, W>.
+    def _scene_agents(self, scene: str) -> agent_metrics.SceneAgents:
+        if scene != self._scene:
+            boxes = self.dataset.scene_boxes(scene)
+            # the same float32 probabilities the batches carry (q / 255)
+            truth = self.dataset.truth_ogm(scene).astype(np.float32) / np.float32(255.0)
+            frames = [agent_metrics.FrameAgents.prepare(boxes.boxes[boxes.frame(t)], truth[t],
+                                                        self.grid, self.threshold)
+                      for t in range(len(truth))]
+            self._scene, self._agents = scene, agent_metrics.SceneAgents.join(frames)
+        return self._agents
+
+    def counts(self, indices, pred: np.ndarray) -> np.ndarray:
+        """:param pred: <np.float32: B, K, F, H, W>.
         :return: <np.float64: B, K, F, 10> in ``ogmbench.agents.COUNT_NAMES`` order."""
         b, k, f = pred.shape[:3]
         out = np.empty((b, k, f, len(agent_metrics.COUNT_NAMES)))
         for j, index in enumerate(indices):
             scene, frames = self.dataset.future_frames(int(index))
-            if scene != self._scene:
-                self._scene, self._frames = scene, {}
-            boxes = self.dataset.scene_boxes(scene)
-            for t, frame in enumerate(frames):
-                prepared = self._frames.get(frame)
-                if prepared is None:
-                    prepared = agent_metrics.FrameAgents.prepare(
-                        boxes.boxes[boxes.frame(frame)], truth[j, t], self.grid, self.threshold)
-                    self._frames[frame] = prepared
-                out[j, :, t] = prepared.counts(pred[j, :, t].reshape(k, -1), self.threshold)
+            out[j] = self._scene_agents(scene).window_counts(
+                frames.start, f, pred[j].reshape(k, -1), self.threshold)
         return out
 
 
@@ -495,7 +499,7 @@ def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tup
             is_total, is_parts, acc = frame_scores(pred, truth, config)
             missing = missing_classes(pred, config)
             # Future boxes are read only now, after predict, and never reach the model.
-            agents = None if scorer is None else scorer.counts(batch["index"].tolist(), truth, pred)
+            agents = None if scorer is None else scorer.counts(batch["index"].tolist(), pred)
             metric_s += time.perf_counter() - t0
             gathered.add(batch["scene"], batch["start"].tolist(), is_total, is_parts, acc, missing,
                           agents)

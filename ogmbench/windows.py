@@ -251,6 +251,11 @@ class WindowDataset(Dataset):
             self._boxes[scene] = self._scenes[scene].boxes()
         return self._boxes[scene]
 
+    def truth_ogm(self, scene: str) -> np.ndarray:
+        """<np.uint8: T, H, W> every stored OGM of a scene, through the chunk cache (the
+        evaluator's truth side of the agent metrics; never handed to a model)."""
+        return self._frames(scene, "ogm", 0, self._scenes[scene].num_frames)
+
     def future_boxes(self, index: int) -> list[np.ndarray]:
         """Boxes of the F future frames of window ``index``, for scoring: <np.float32: n_t, 9>
         each (columns :data:`ogmbench.store.BOX_COLUMNS`). Never handed to a model; past

@@ -206,3 +206,16 @@ def test_pointcloud_stores_have_no_boxes_and_format_1_stores_still_open(tmp_path
     assert OgmStore.open(tmp_path / "s.zarr").scene("a").boxes() is None
     with pytest.raises(StoreError, match="format 1 .*rebuild it with --overwrite"):
         OgmStore.open(tmp_path / "s.zarr", mode="r+")
+
+
+def test_the_compiled_frame_pass_gives_box_cells_of_every_box():
+    from ogmbench.agents import frame_box_cells
+
+    rng = np.random.default_rng(5)
+    n = 40
+    boxes = np.column_stack([rng.uniform(-25, 25, (n, 2)), np.zeros(n), rng.uniform(0.1, 8, (n, 2)),
+                             np.ones(n), rng.uniform(-np.pi, np.pi, n), np.zeros((n, 2))])
+    for margin in (0.0, 1 / 6):
+        got = frame_box_cells(boxes, GRID, margin)
+        for row, cells in zip(boxes, got):
+            assert np.array_equal(cells, box_cells(row, GRID, margin))

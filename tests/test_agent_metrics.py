@@ -299,3 +299,27 @@ def test_strip_outlines_the_true_moving_boxes():
     tile = _outline_rgb(ogm_to_rgb(np.full(grid.shape, 0.05, np.float32)), corners)
     magenta = np.all(tile == (255, 0, 255), axis=-1)
     assert magenta.any() and not magenta[:20].any() and not magenta[:, :28].any()
+
+
+def test_scene_slices_count_what_each_frame_counts_alone(sim_nuscenes_store):
+    """SceneAgents.window_counts (one slice per window) equals FrameAgents.counts frame by
+    frame, for random predictions over every window start."""
+    from ogmbench.agents import FrameAgents, SceneAgents
+
+    store = OgmStore.open(sim_nuscenes_store)
+    rng = np.random.default_rng(0)
+    for name in store.scene_names():
+        scene = store.scene(name)
+        truth = uint8_to_probability(np.asarray(scene.ogm[:]))
+        b = scene.boxes()
+        frames = [FrameAgents.prepare(b.boxes[b.frame(t)], truth[t], store.grid, 0.85)
+                  for t in range(len(truth))]
+        joined = SceneAgents.join(frames)
+        f = 7
+        for first in range(0, len(truth) - f + 1, 5):
+            pred = np.where(rng.random((3, f, *store.grid.shape)) < 0.3, 0.9, 0.1).astype(np.float32)
+            pred[0] = truth[first:first + f]
+            got = joined.window_counts(first, f, pred.reshape(3, -1), 0.85)
+            for t in range(f):
+                want = frames[first + t].counts(pred[:, t].reshape(3, -1), 0.85)
+                np.testing.assert_array_equal(got[:, t], want)

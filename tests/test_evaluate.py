@@ -27,7 +27,10 @@ LEADERBOARD_COLUMNS = [
     "Acc_left_out", "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean",
     *[f"IS_5->{h}_{c}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
     *[f"missing_{c}_5->{h}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
-    "stochastic", "split", "checkpoint_sha256", "results"]
+    *[c for h in (15, 30) for c in (f"MAR_5->{h}", f"MAR_5->{h}_se", f"MAR_slow_5->{h}",
+                                    f"MAR_fast_5->{h}", f"recall_static_5->{h}",
+                                    f"agent_cell_recall_5->{h}", f"static_cell_recall_5->{h}")],
+    "moving_agents_scored", "stochastic", "split", "checkpoint_sha256", "results"]
 
 
 def _cli():

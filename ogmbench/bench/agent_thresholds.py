@@ -5,9 +5,10 @@ moving box (speed > 0.5 m/s) in the grid of every frame of a built store with bo
 
 - how many boxes hold at least one truth-occupied cell, and how many hold >= 5 lidar points;
 - the percentiles of the truth-occupied cells per visible moving box;
-- for a copy of the truth lagged by 1, 2, 3, 5 and 10 frames (what a forecast that is a little
-  late shows), the share of the truth's occupied cells inside the box that the lagged copy has
-  there, and the fraction of agents "kept" at keep shares 0.25 / 0.5 / 0.75 / 1.0;
+- for a forecast that is perfect except that the agent lags 1, 2, 3, 5 or 10 frames behind (the
+  truth's occupied cells inside the box moved back by the agent's own velocity x the lag, so ego
+  motion plays no part), the share of the truth's occupied cells that stay inside the box, and
+  the fraction of agents "kept" at keep shares 0.25 / 0.5 / 0.75 / 1.0;
 
 each for boxes grown by the given margins (in cells).
 """
@@ -50,9 +51,14 @@ def threshold_table(store: OgmStore, margin_cells: float, occupied: float = 0.85
                 n_occ.append(truth)
                 pts.append(int(n_points))
                 if truth:
+                    occupied_cells = cells[flat[t, cells]]
+                    xy = grid.ego_from_cells(occupied_cells // grid.width,
+                                             occupied_cells % grid.width)
                     for lag in LAGS:
-                        if t >= lag:
-                            ratios[lag].append(flat[t - lag, cells].sum() / truth)
+                        moved = xy - np.asarray(row[7:9], np.float64)[:, None] * 0.1 * lag
+                        r, c, ok = grid.cells_from_ego(moved)
+                        inside = np.isin(r[ok] * grid.width + c[ok], cells)
+                        ratios[lag].append(inside.sum() / truth)
     n_occ, pts = np.asarray(n_occ), np.asarray(pts)
     return {"moving_boxes": int(n_occ.size), "fast": int(fast),
             "with_occupied_cell": float(np.mean(n_occ >= 1)) if n_occ.size else None,
@@ -80,7 +86,7 @@ def main(argv=None) -> None:
               f"{table['points_but_no_occupied_cell']:.3f}; occupied cells per visible box "
               f"p5/25/50/75/95 {table['occupied_cells_p5_p25_p50_p75_p95']}")
         for lag, kept in table["kept_by_lag"].items():
-            print(f"  truth lagged {lag:2d} frame(s): kept at share "
+            print(f"  agent {lag:2d} frame(s) late: kept at share "
                   + " / ".join(f"{s:g}: {k:.3f}" for s, k in zip(SHARES, kept)))
 
 
