@@ -27,7 +27,10 @@ LEADERBOARD_COLUMNS = [
     "Acc_left_out", "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean",
     *[f"IS_5->{h}_{c}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
     *[f"missing_{c}_5->{h}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
-    "stochastic", "split", "checkpoint_sha256", "results"]
+    *[c for h in (15, 30) for c in (f"MAR_5->{h}", f"MAR_5->{h}_se", f"MAR_slow_5->{h}",
+                                    f"MAR_fast_5->{h}", f"recall_static_5->{h}",
+                                    f"agent_cell_recall_5->{h}", f"static_cell_recall_5->{h}")],
+    "moving_agents_scored", "stochastic", "split", "checkpoint_sha256", "results"]
 
 
 def _cli():
@@ -258,7 +261,7 @@ def test_results_record_what_reproduces_the_run(make_store, tmp_path):
                          checkpoint=ckpt, out=tmp_path / "r.json", progress=False)
     assert load_results(out).model.checkpoint_sha256 == digest  # the typed view of the file
     res = read_results(out)
-    assert res["format_version"] == 2 and res["format"] == "ogmbench-results"
+    assert res["format_version"] == 3 and res["format"] == "ogmbench-results"
     assert res["model"]["name"] == "last-frame" and res["model"]["parameters"] == 0
     assert res["model"]["checkpoint_sha256"] == digest
     assert res["store"]["path"] == str(store.path.resolve())
@@ -395,7 +398,7 @@ def test_bad_input_results_of_an_older_format(make_store, tmp_path):
                 ["plot", str(old_path), "--out", str(tmp_path / "p.png")],
                 ["visualize", "--results", str(old_path), "--out", str(tmp_path / "v.png")]):
         _one_line_error(CliRunner().invoke(_cli(), cmd),
-                        r"old\.json: results format version 0; this ogmbench .* reads version 2")
+                        r"old\.json: results format version 0; this ogmbench .* reads versions 2, 3")
     junk = tmp_path / "junk.json"
     junk.write_text("{not json")
     _one_line_error(CliRunner().invoke(_cli(), ["leaderboard", str(junk)]), "not a JSON results file")

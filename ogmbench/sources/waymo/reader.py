@@ -12,6 +12,7 @@ from ogmbench.grid import GridSpec, se2_from_se3
 from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
                                    check_sweep, decode_rgb, jpeg_reduction)
 from ogmbench.sources.map_raster import MapRaster
+from ogmbench.sources.waymo.boxes import FrameBoxLoader
 from ogmbench.sources.waymo.maps import rasterize_map_features
 from ogmbench.sources.waymo.protos import (CAMERA_ALIASES, FRAME_PERIOD_US, CAMERA_NAMES,
                                            LASER_NAMES, MAP_LAYERS, dataset_pb2)
@@ -136,7 +137,9 @@ class WaymoSceneReader:
             out.append(LidarSweep(timestamp_us=int(e.timestamp_us),
                                   points=_PointLoader(self.source, self.path, e),
                                   ego_from_sensor=ext.copy(), global_from_ego=e.pose.copy(),
-                                  path=f"{self.path}#record{e.index}"))
+                                  path=f"{self.path}#record{e.index}",
+                                  boxes=FrameBoxLoader(self.path, e.index, e.offset,
+                                                       self.source.check_crc)))
         return out
 
     # ----- cameras ---------------------------------------------------------------------------
