@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 
 VERSION = "v1.0-mini"
-ARRAYS = ("ogm", "camera", "map", "timestamp_us", "ego_pose")
+ARRAYS = ("ogm", "camera", "map", "timestamp_us", "ego_pose",
+          "boxes", "box_offsets", "box_instance", "box_category", "box_points")
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,8 @@ RECIPES = (BENCH, UNSEEN)
 
 
 def store_fingerprint(path: str | Path) -> dict:
-    """{scene: {split, frames, sha256 of each array's bytes}} of a store's complete scenes."""
+    """{scene: {split, frames, sha256 of each array's bytes}} of a store's complete scenes
+    (the grids, camera, map, timestamps, poses and, in format-2 stores, the agent boxes)."""
     from ogmbench.store import OgmStore
 
     store = OgmStore.open(path)
@@ -58,9 +60,9 @@ def store_fingerprint(path: str | Path) -> dict:
         scene = store.scene(name)
         entry = {"split": scene.split}
         for key in ARRAYS:
-            arr = getattr(scene, key, None)
-            if arr is None:
+            if key not in scene.group:
                 continue
+            arr = scene.group[key]
             data = np.ascontiguousarray(np.asarray(arr[:]))
             entry[key] = hashlib.sha256(data.tobytes()).hexdigest()
             if key == "ogm":
@@ -69,8 +71,10 @@ def store_fingerprint(path: str | Path) -> dict:
     return out
 
 
-def build(recipe: StoreRecipe, out: Path, workers: int = 2, progress: bool = True) -> Path:
-    """Simulate ``recipe`` into ``out/sim-<name>`` and build ``out/<name>.zarr`` (resumable)."""
+def build(recipe: StoreRecipe, out: Path, workers: int = 2, progress: bool = True,
+          overwrite: bool = False) -> Path:
+    """Simulate ``recipe`` into ``out/sim-<name>`` (unless there) and build ``out/<name>.zarr``
+    (resumed, or rebuilt with ``overwrite``)."""
     from ogmbench.build import BuildConfig, build_store
     from ogmbench.sim.run import SimConfig, simulate
     from ogmbench.sources.nuscenes import NuScenesSource
@@ -82,7 +86,7 @@ def build(recipe: StoreRecipe, out: Path, workers: int = 2, progress: bool = Tru
                            overwrite=True, version=VERSION), progress=progress)
     store = out / f"{recipe.name}.zarr"
     build_store(NuScenesSource(str(dataroot), VERSION), store, BuildConfig(), workers=workers,
-                progress=progress)
+                overwrite=overwrite, progress=progress)
     return store
 
 
@@ -91,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, type=Path)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--only", choices=[r.name for r in RECIPES])
+    parser.add_argument("--rebuild", action="store_true",
+                        help="rebuild the stores from the simulated data already in --out")
     parser.add_argument("--check", action="store_true",
                         help="compare with docs/benchmark_store.json (exit 1 on a difference)")
     args = parser.parse_args(argv)
@@ -101,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     for recipe in RECIPES:
         if args.only and recipe.name != args.only:
             continue
-        store = build(recipe, args.out, args.workers)
+        store = build(recipe, args.out, args.workers, overwrite=args.rebuild)
         fp = {"recipe": asdict(recipe), "scenes": store_fingerprint(store)}
         (args.out / f"{recipe.name}.fingerprint.json").write_text(json.dumps(fp, indent=1))
         if args.check:
