@@ -42,27 +42,44 @@ COUNT_NAMES = ("kept_static", "kept_slow", "kept_fast", "visible_static", "visib
 # Build side
 # --------------------------------------------------------------------------------------------
 
+@njit(cache=True, nogil=True)
+def count_points_in_boxes(xyz: np.ndarray, center: np.ndarray, half: np.ndarray,
+                          yaw: np.ndarray) -> np.ndarray:
+    """Points inside each yawed 3-D box, one pass over the points.
+
+    count[i] = #{j : |R(-yaw_i) (p_j - c_i)|_xy <= half_i[:2] and |p_j.z - c_i.z| <= half_i[2]}
+
+    :param xyz: <np.float64: 3, n> finite points; :param center, half: <np.float64: m, 3> box
+        centres and half sizes; :param yaw: <np.float64: m>. :return: <np.int32: m>.
+    """
+    m, n = center.shape[0], xyz.shape[1]
+    out = np.zeros(m, dtype=np.int32)
+    for i in range(m):
+        c, s = math.cos(yaw[i]), math.sin(yaw[i])
+        reach = math.hypot(half[i, 0], half[i, 1])
+        cx, cy, cz = center[i, 0], center[i, 1], center[i, 2]
+        for j in range(n):
+            dx, dy = xyz[0, j] - cx, xyz[1, j] - cy
+            if abs(dx) > reach or abs(dy) > reach or abs(xyz[2, j] - cz) > half[i, 2]:
+                continue
+            if abs(c * dx + s * dy) <= half[i, 0] and abs(-s * dx + c * dy) <= half[i, 1]:
+                out[i] += 1
+    return out
+
+
 def points_in_boxes(points_ego: np.ndarray, boxes: AgentBoxes) -> np.ndarray:
-    """Returns inside each (3-D, yawed) box.
+    """Returns inside each (3-D, yawed) box (:func:`count_points_in_boxes`).
 
     :param points_ego: <np.float: 3+, n> points in the ego frame (non-finite ones count nowhere).
     :return: <np.int32: n_boxes>.
     """
     xyz = np.asarray(points_ego, dtype=np.float64)[:3]
-    xyz = xyz[:, np.isfinite(xyz).all(axis=0)]
-    out = np.zeros(len(boxes), dtype=np.int32)
-    for i in range(len(boxes)):
-        half = boxes.size[i] / 2
-        reach = np.hypot(half[0], half[1])
-        d = xyz - boxes.center[i][:, None]
-        near = (np.abs(d[0]) <= reach) & (np.abs(d[1]) <= reach) & (np.abs(d[2]) <= half[2])
-        if not near.any():
-            continue
-        c, s = np.cos(boxes.yaw[i]), np.sin(boxes.yaw[i])
-        along = c * d[0, near] + s * d[1, near]
-        across = -s * d[0, near] + c * d[1, near]
-        out[i] = int(np.count_nonzero((np.abs(along) <= half[0]) & (np.abs(across) <= half[1])))
-    return out
+    xyz = np.ascontiguousarray(xyz[:, np.isfinite(xyz).all(axis=0)])
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=np.int32)
+    return count_points_in_boxes(xyz, np.ascontiguousarray(boxes.center, dtype=np.float64),
+                                 np.ascontiguousarray(boxes.size, dtype=np.float64) / 2,
+                                 np.ascontiguousarray(boxes.yaw, dtype=np.float64))
 
 
 def boxes_in_grid(boxes: AgentBoxes, grid: GridSpec) -> np.ndarray:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pyquaternion import Quaternion
 
 from ogmbench.agents import box_cells, points_in_boxes
@@ -154,13 +156,17 @@ def test_waymo_and_nuscenes_boxes_of_one_world_agree(sim_nuscenes_store, waymo_s
     assert matched > 50
 
 
-def test_points_in_boxes_matches_the_devkit():
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), n=st.integers(0, 8))
+def test_points_in_boxes_matches_the_devkit(seed, n):
+    """The numba kernel against the devkit's own points_in_box, non-finite points ignored."""
     from nuscenes.utils.data_classes import Box
     from nuscenes.utils.geometry_utils import points_in_box
 
-    rng = np.random.default_rng(3)
-    pts = rng.uniform(-10, 10, size=(3, 5000))
-    n = 6
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-10, 10, size=(3, 3000))
+    pts[:, :50][rng.random((3, 50)) < 0.3] = np.nan
+    finite = np.isfinite(pts).all(axis=0)
     boxes = AgentBoxes(center=rng.uniform(-6, 6, (n, 3)), size=rng.uniform(0.5, 5, (n, 3)),
                        yaw=rng.uniform(-np.pi, np.pi, n), velocity=np.zeros((n, 2)),
                        category=("c",) * n, instance=tuple(map(str, range(n))))
@@ -168,7 +174,8 @@ def test_points_in_boxes_matches_the_devkit():
     for i in range(n):
         box = Box(boxes.center[i], (boxes.size[i, 1], boxes.size[i, 0], boxes.size[i, 2]),
                   Quaternion(axis=(0, 0, 1), angle=boxes.yaw[i]))
-        assert got[i] == points_in_box(box, pts).sum()
+        assert got[i] == points_in_box(box, pts[:, finite]).sum()
+    assert got.shape == (n,)
 
 
 def test_box_cells_are_the_cells_whose_centres_lie_inside():
