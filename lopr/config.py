@@ -218,8 +218,10 @@ def replace(config, **changes):
 
 PAPER = LoprConfig()
 
-# Sized to converge on an otherwise idle 2-core CPU within the "Trained models that predict"
-# budget (autoencoders + both predictors <= 2 h; figures in docs/lopr.md and docs/results.md).
+# Sized for an otherwise idle 2-core CPU within the "Trained models that predict" budget
+# (autoencoders + both predictors <= 2 h). Measured idle (load 1.9, 15 Dec 2026): 0.6 s per
+# autoencoder iteration of all three modalities, 1.1 s per free-running lopr step and 2.1 s per
+# lopr-all step at batch 32 -> 2,500 + 1,500 + 1,500 steps = about 25 + 28 + 53 min.
 # Autoencoders: space-to-depth by 4 (patch), so the 128 x 128 OGM is convolved at 32 x 32 with
 # 48 channels, and a 8 x 16 x 16 latent (2,048 values; the paper's 64 x 4 x 4 holds 1,024)
 # that keeps 1-3 cell structure at this size. Camera and map are conditioning only (never
@@ -234,15 +236,15 @@ CPU = LoprConfig(
                              channel_mults=(1,), disc_channels=8, disc_scales=1, **_CPU_AE),
     map=AutoencoderConfig(in_channels=1, latent_channels=4, base_channels=16,
                           channel_mults=(1,), disc_channels=8, disc_scales=1, **_CPU_AE),
-    autoencoder=AutoencoderTraining(lr=1e-3, batch_size=16, max_steps=2000, kl_beta=0.01,
-                                    adv_weight=0.5, adv_start=800, fm_weight=1.0,
+    autoencoder=AutoencoderTraining(lr=1e-3, batch_size=16, max_steps=2500, kl_beta=0.01,
+                                    adv_weight=0.5, adv_start=1000, fm_weight=1.0,
                                     path_reg=2.0, path_every=16, r1_weight=10.0, r1_every=16,
                                     val_frames=256, val_every=250),
     predictor=PredictorConfig(d_embed=128, n_enc=2, n_dec=2, n_heads=4, d_ff=256,
                               dropout=0.0, z_stoch=64, quadrants=4),
-    predictor_training=PredictorTraining(lr=5e-4, batch_size=32, det_steps=1500,
-                                         low_steps=600, high_steps=600, ramp_steps=300,
-                                         mask_steps=1200, weight_decay=0.01, val_every=300,
+    predictor_training=PredictorTraining(lr=5e-4, batch_size=32, det_steps=800,
+                                         low_steps=350, high_steps=350, ramp_steps=150,
+                                         mask_steps=700, weight_decay=0.01, val_every=250,
                                          val_windows=16, val_samples=10),
 )
 
