@@ -141,3 +141,17 @@ def sim_nuscenes_store(sim_nuscenes_root, tmp_path_factory) -> Path:
                           BuildConfig(), workers=1, progress=False)
     assert not summary.failed
     return out
+
+
+def lidar_files(root: Path, scene_index: int = 0) -> list[Path]:
+    """The LIDAR_TOP sweep files of a scene of a (simulated) nuScenes dataroot, in order."""
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes("v1.0-mini", str(root), verbose=False)
+    scene = nusc.scene[scene_index]
+    sd = nusc.get("sample_data", nusc.get("sample", scene["first_sample_token"])["data"]["LIDAR_TOP"])
+    files = [root / sd["filename"]]
+    while sd["next"]:
+        sd = nusc.get("sample_data", sd["next"])
+        files.append(root / sd["filename"])
+    return files

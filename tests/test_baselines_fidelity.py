@@ -28,16 +28,8 @@ from conftest import SceneSpec
 from test_baselines import GRID, TINY, sequence, tiny
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(request):
-    """One torch thread; tests marked slow run only with ``-m slow`` (as in test_baselines)."""
-    if request.node.get_closest_marker("slow") and "slow" not in (request.config.option.markexpr
-                                                                  or ""):
-        pytest.skip("slow: run with -m slow")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# one torch thread and the `slow` gate, as in test_baselines (an autouse fixture)
+from tests.test_baselines import _one_thread_and_slow_gate  # noqa: E402,F401
 
 
 # ---------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from click.testing import CliRunner
 
 from cli.main import main
 from ogmbench.store import OgmStore
+from tests.conftest import lidar_files
 
 
 def build_cli(dataroot, out, *extra):
@@ -39,19 +40,6 @@ def dataroot_copy(sim_nuscenes_root, tmp_path) -> Path:
     dst = tmp_path / "dataroot"
     shutil.copytree(sim_nuscenes_root, dst)
     return dst
-
-
-def lidar_files(root: Path, scene_index: int = 0) -> list[Path]:
-    from nuscenes.nuscenes import NuScenes
-
-    nusc = NuScenes("v1.0-mini", str(root), verbose=False)
-    scene = nusc.scene[scene_index]
-    sd = nusc.get("sample_data", nusc.get("sample", scene["first_sample_token"])["data"]["LIDAR_TOP"])
-    files = [root / sd["filename"]]
-    while sd["next"]:
-        sd = nusc.get("sample_data", sd["next"])
-        files.append(root / sd["filename"])
-    return files
 
 
 def test_faulty_sweeps_are_skipped_counted_and_named(dataroot_copy, tmp_path):

@@ -26,6 +26,7 @@ from click.testing import CliRunner
 
 from cli.main import main
 from ogmbench.store import OgmStore
+from tests.conftest import lidar_files
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE_0 = "scene-sim00011-0000"   # the simulated dataroot's scenes (tests/conftest.py: seed 11)
@@ -114,19 +115,6 @@ def linked_copy(src: Path, dst: Path) -> Path:
 def replace_file(path: Path, data: bytes) -> None:
     path.unlink()
     path.write_bytes(data)
-
-
-def lidar_files(root: Path, scene_index: int = 0) -> list[Path]:
-    from nuscenes.nuscenes import NuScenes
-
-    nusc = NuScenes("v1.0-mini", str(root), verbose=False)
-    scene = nusc.scene[scene_index]
-    sd = nusc.get("sample_data", nusc.get("sample", scene["first_sample_token"])["data"]["LIDAR_TOP"])
-    files = [root / sd["filename"]]
-    while sd["next"]:
-        sd = nusc.get("sample_data", sd["next"])
-        files.append(root / sd["filename"])
-    return files
 
 
 @pytest.fixture()
