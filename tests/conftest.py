@@ -155,3 +155,16 @@ def lidar_files(root: Path, scene_index: int = 0) -> list[Path]:
         sd = nusc.get("sample_data", sd["next"])
         files.append(root / sd["filename"])
     return files
+
+
+def store_arrays(path) -> dict:
+    """{(scene, array name): array} of a store's grid, camera, map, time and pose arrays."""
+    store = OgmStore.open(path)
+    out = {}
+    for name in store.scene_names():
+        scene = store.scene(name)
+        for key in ("ogm", "camera", "map", "timestamp_us", "ego_pose"):
+            arr = getattr(scene, key)
+            if arr is not None:
+                out[(name, key)] = np.asarray(arr[...])
+    return out

@@ -15,23 +15,13 @@ from click.testing import CliRunner
 
 from cli.main import main
 from ogmbench.store import OgmStore
-from tests.conftest import lidar_files
+from tests.conftest import lidar_files, store_arrays
 
 
 def build_cli(dataroot, out, *extra):
     return CliRunner().invoke(main, ["build-grids", "--dataset", "nuscenes", "--dataroot",
                                      str(dataroot), "--version", "v1.0-mini", "--out", str(out),
                                      "--workers", "1", "--no-progress", *extra])
-
-
-def store_arrays(path) -> dict:
-    store = OgmStore.open(path)
-    out = {}
-    for name in store.scene_names():
-        scene = store.scene(name)
-        for key in ("ogm", "camera", "map", "timestamp_us", "ego_pose"):
-            out[(name, key)] = np.asarray(getattr(scene, key)[...])
-    return out
 
 
 @pytest.fixture()

@@ -26,7 +26,7 @@ from click.testing import CliRunner
 
 from cli.main import main
 from ogmbench.store import OgmStore
-from tests.conftest import lidar_files
+from tests.conftest import lidar_files, store_arrays
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE_0 = "scene-sim00011-0000"   # the simulated dataroot's scenes (tests/conftest.py: seed 11)
@@ -84,18 +84,6 @@ def tree_digest(root: Path) -> dict:
     for p in sorted(root.rglob("*")):
         rel = str(p.relative_to(root))
         out[rel] = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
-    return out
-
-
-def store_arrays(path) -> dict:
-    store = OgmStore.open(path)
-    out = {}
-    for name in store.scene_names():
-        scene = store.scene(name)
-        for key in ("ogm", "camera", "map", "timestamp_us", "ego_pose"):
-            arr = getattr(scene, key)
-            if arr is not None:
-                out[(name, key)] = np.asarray(arr[...])
     return out
 
 
