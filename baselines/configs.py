@@ -61,8 +61,8 @@ class TrainConfig:
     :param future: F, frames trained on (15; evaluation rolls out to 30).
     :param train_stride: Frames between training window starts.
     :param loss: "bce" (binary cross-entropy on occupancy probabilities) or "mse".
-    :param pos_weight: BCE weight of the occupied part of each target (``y log p``); > 1 counters
-        the rarity of occupied cells, which plain BCE (1.0) answers with a blur.
+    :param occupied_weight: BCE class weight of cells whose target is occupied (p >= 0.85); > 1
+        counters the rarity of occupied cells, which plain BCE (1.0) answers with a blur.
     :param gradient_clip: Clip the gradient norm at this value (None: no clipping).
     :param val_windows: Fixed val-split windows (evenly spaced) scored every ``val_every`` steps
         and at the end (0: no validation).
@@ -80,7 +80,7 @@ class TrainConfig:
     future: int = 15
     train_stride: int = 1
     loss: str = "bce"
-    pos_weight: float = 1.0
+    occupied_weight: float = 1.0
     gradient_clip: float | None = 1.0
     val_windows: int = 16
     val_frames: int = 15
@@ -93,8 +93,8 @@ class TrainConfig:
             raise ValueError("max_steps, batch_size and val_every must be positive")
         if self.loss not in ("bce", "mse"):
             raise ValueError(f"loss must be 'bce' or 'mse', got {self.loss!r}")
-        if not self.pos_weight > 0:
-            raise ValueError(f"pos_weight must be > 0, got {self.pos_weight}")
+        if not self.occupied_weight > 0:
+            raise ValueError(f"occupied_weight must be > 0, got {self.occupied_weight}")
         if not 1 <= self.val_frames <= self.future:
             raise ValueError(f"val_frames must lie in 1..future={self.future}")
 
@@ -293,38 +293,50 @@ class Preset:
                 "model_training": to_dict(self.model_training)}
 
 
-# cpu presets: one thread, 128x128 grids, batch 2. Far smaller than the published models and a
-# few hundred steps: a pipeline check, not a reproduction.
-_CPU = dict(batch_size=2, lr=2e-3, val_windows=8, checkpoint_every=100, num_threads=1,
-            train_stride=2)
-_CPU_PREDNET = dict(stack_sizes=(1, 8, 16, 32), r_stack_sizes=(1, 8, 16, 32))
+# cpu presets: sized from idle-machine step times (``python -m baselines.step_time``, both cores,
+# batch 8; table in docs/baselines.md) so each run trains in <= 45 min on this project's 2-core
+# machine. Far smaller than the published models.
+#
+# Occupied targets weigh 0.85 / 0.15: with that class weight the loss's optimum for a cell that
+# is occupied with probability q and free otherwise is p = w q / (w q + 1 - q), which reaches
+# the evaluator's occupied threshold 0.85 exactly at q = 1/2, so a cell is forecast occupied
+# when it is more likely occupied than free (plain BCE needs q >= 0.85 and blurs into free).
+CPU_OCCUPIED_WEIGHT = 0.85 / 0.15
+_CPU = dict(batch_size=8, lr=2e-3, val_windows=16, num_threads=2, train_stride=1,
+            occupied_weight=CPU_OCCUPIED_WEIGHT)
+_CPU_PREDNET = dict(stack_sizes=(1, 16, 32, 64), r_stack_sizes=(1, 16, 32, 64))
+
+
+def _cpu_train(max_steps: int) -> TrainConfig:
+    """Five validations per run; a resumable checkpoint every ~3-4 minutes."""
+    return TrainConfig(max_steps=max_steps, val_every=max_steps // 5,
+                       checkpoint_every=max(1, max_steps // 12), **_CPU)
+
 
 PRESETS: dict[str, dict[str, Preset]] = {
     "prednet": {
         "paper": Preset(PredNetConfig(), TrainConfig()),
-        "cpu": Preset(PredNetConfig(**_CPU_PREDNET),
-                      TrainConfig(max_steps=500, val_every=250, **_CPU)),
+        "cpu": Preset(PredNetConfig(**_CPU_PREDNET), _cpu_train(550)),
     },
     "taaconvlstm": {
         "paper": Preset(TAAConvLSTMConfig(), TrainConfig()),
-        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2),
-                      TrainConfig(max_steps=100, val_every=50, **_CPU)),
+        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2), _cpu_train(230)),
     },
     "simvp": {
         "paper": Preset(SimVPConfig(), TrainConfig(lr=1e-3)),
-        "cpu": Preset(SimVPConfig(hid_s=8, hid_t=64, n_t=4, mlp_ratio=4.0),
-                      TrainConfig(max_steps=700, val_every=350, **_CPU)),
+        "cpu": Preset(SimVPConfig(hid_s=16, hid_t=128, n_t=4, mlp_ratio=4.0),
+                      _cpu_train(650)),
     },
     "predrnn-v2": {
         "paper": Preset(PredRNNv2Config(), TrainConfig(lr=1e-4), PredRNNv2Training()),
-        "cpu": Preset(PredRNNv2Config(num_hidden=(16, 16), filter_size=3),
-                      TrainConfig(max_steps=800, val_every=400, **_CPU), PredRNNv2Training()),
+        "cpu": Preset(PredRNNv2Config(num_hidden=(32, 32, 32), filter_size=3),
+                      _cpu_train(850), PredRNNv2Training()),
     },
     "e3dlstm": {
         "paper": Preset(E3DLSTMConfig(), TrainConfig(lr=1e-4), E3DLSTMTraining()),
-        "cpu": Preset(E3DLSTMConfig(num_hidden=(16, 16), filter_size=(2, 3, 3), patch_size=8,
+        "cpu": Preset(E3DLSTMConfig(num_hidden=(32, 32), filter_size=(2, 3, 3), patch_size=8,
                                     recall_length=3),
-                      TrainConfig(max_steps=600, val_every=300, **_CPU), E3DLSTMTraining()),
+                      _cpu_train(300), E3DLSTMTraining()),
     },
 }
 

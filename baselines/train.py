@@ -14,7 +14,7 @@ name no model (a test greps it for every registered name).
 What all share: windows of P = 5 past and F = 15 future frames from the store's ``train`` split
 (batches built whole by ``WindowDataset``, loaded with a ``BatchSampler`` as the evaluator does),
 AdamW with cosine decay, the loss on the F predicted frames' occupancy probabilities
-(binary cross-entropy, optionally class-weighted with ``pos_weight`` on the occupied part; or
+(binary cross-entropy, optionally class-weighted with ``occupied_weight`` on cells whose target is occupied; or
 MSE), gradient clipping, and the project's Lightning set-up (``ogmbench.training``): CSV +
 TensorBoard logs, checkpoints, ``--resume``, DDP with ``--devices N``.
 
@@ -53,17 +53,23 @@ from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, r
 from ogmbench.windows import WindowConfig, WindowDataset
 
 RUN_CONFIG = "run_config.json"
+OCCUPIED_THRESHOLD = EvalConfig().occupied_threshold
 
 
 def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, kind: str,
-                   pos_weight: float = 1.0) -> torch.Tensor:
+                   occupied_weight: float = 1.0) -> torch.Tensor:
     """Loss on the predicted frames. :param logits, target: <B, F, H, W> (target: probabilities).
 
-    ``bce``: mean of -(w y log p + (1 - y) log(1 - p)), w = ``pos_weight`` (1: plain BCE).
+    ``bce``: mean over cells of -c (y log p + (1 - y) log(1 - p)), where the class weight c is
+    ``occupied_weight`` for cells whose target is occupied (y >= the evaluator's 0.85) and 1 for
+    the rest (1: plain BCE). Weighting by the target's class leaves an occluded target's
+    optimum at its own value (0.5 stays occluded), which a weight on ``y log p`` would not.
     """
     if kind == "bce":
-        weight = None if pos_weight == 1.0 else logits.new_tensor(pos_weight)
-        return F.binary_cross_entropy_with_logits(logits, target, pos_weight=weight)
+        weight = None
+        if occupied_weight != 1.0:
+            weight = torch.where(target >= OCCUPIED_THRESHOLD, occupied_weight, 1.0)
+        return F.binary_cross_entropy_with_logits(logits, target, weight=weight)
     if kind == "mse":
         return F.mse_loss(torch.sigmoid(logits), target)
     raise TrainingError(f"loss must be 'bce' or 'mse', got {kind!r}")
@@ -127,7 +133,7 @@ class BaselineModule(pl.LightningModule):
                                        future.shape[1], self._gen)
         out = self.model(past, future.shape[1], future=None if mask is None else future,
                          true_mask=None if mask is None else mask.to(past.device))
-        terms = {"frames": occupancy_loss(out["logits"], future, t.loss, t.pos_weight)}
+        terms = {"frames": occupancy_loss(out["logits"], future, t.loss, t.occupied_weight)}
         terms.update(self.model.extra_losses(extra_cfg, out))
         terms["loss"] = sum(terms.values())
         return terms
@@ -154,7 +160,7 @@ class BaselineModule(pl.LightningModule):
                             for p in self.val["past"].split(t.batch_size)])
         self.model.train(was_training)
         truth = self.val["future"]
-        loss = float(occupancy_loss(logits, truth, t.loss, t.pos_weight))
+        loss = float(occupancy_loss(logits, truth, t.loss, t.occupied_weight))
         score = validation_image_similarity(torch.sigmoid(logits).numpy(), truth.numpy())
         self.val_history.append((step, score))
         for logger in self.loggers:

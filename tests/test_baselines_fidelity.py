@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from baselines.configs import PRESETS, TrainConfig, preset_from_fields
+from baselines.configs import CPU_OCCUPIED_WEIGHT, PRESETS, TrainConfig, preset_from_fields
 from baselines.layers import ConvLSTMCell, hard_sigmoid
 from baselines.train import (BaselineModule, occupancy_loss, train, val_windows,
                              validation_image_similarity)
@@ -162,13 +162,33 @@ def test_class_weighted_bce_oracle():
     g = torch.Generator().manual_seed(0)
     logits = torch.randn(2, 3, 4, 4, generator=g)
     target = torch.rand(2, 3, 4, 4, generator=g)
+    target[0, 0, 0, :2] = torch.tensor([0.85, 0.5])  # on the occupied threshold; occluded
     p = torch.sigmoid(logits)
-    expect = -(3.0 * target * torch.log(p) + (1 - target) * torch.log(1 - p)).mean()
+    c = torch.where(target >= 0.85, 3.0, 1.0)
+    expect = -(c * (target * torch.log(p) + (1 - target) * torch.log(1 - p))).mean()
     assert torch.allclose(occupancy_loss(logits, target, "bce", 3.0), expect, atol=1e-6)
     plain = -(target * torch.log(p) + (1 - target) * torch.log(1 - p)).mean()
     assert torch.allclose(occupancy_loss(logits, target, "bce"), plain, atol=1e-6)
-    with pytest.raises(ValueError, match="pos_weight"):
-        TrainConfig(pos_weight=0.0)
+    with pytest.raises(ValueError, match="occupied_weight"):
+        TrainConfig(occupied_weight=0.0)
+
+
+def test_class_weight_keeps_occluded_optimum_and_moves_occupied_threshold_to_half():
+    """An occluded target (0.5) keeps its optimum at 0.5; a cell that is occupied with
+    probability 1/2 reaches the evaluator's 0.85 under the cpu presets' weight."""
+    w = CPU_OCCUPIED_WEIGHT
+    logits = torch.zeros(1, 1, 1, 1, requires_grad=True)  # p = 0.5
+    occupancy_loss(logits, torch.full((1, 1, 1, 1), 0.5), "bce", w).backward()
+    assert logits.grad.abs().item() < 1e-7
+    best = torch.zeros(1, requires_grad=True)
+    opt = torch.optim.SGD([best], lr=0.5)
+    for _ in range(400):  # expected loss of a cell that is occupied (1) or free (0) half the time
+        opt.zero_grad()
+        two = best.expand(2).reshape(2, 1, 1, 1)
+        loss = occupancy_loss(two, torch.tensor([1.0, 0.0]).reshape(2, 1, 1, 1), "bce", w)
+        loss.backward()
+        opt.step()
+    assert torch.sigmoid(best).item() == pytest.approx(0.85, abs=1e-3)
 
 
 def test_validation_is_is_window_mean_of_frame_means():
@@ -184,7 +204,7 @@ def test_training_scores_val_is_and_keeps_best(make_store, tmp_path):
     store = make_store({"tr": SceneSpec(frames=50, split="train"),
                         "va": SceneSpec(frames=40, split="val")}, grid=GRID)
     cfg = {**TINY["simvp"], "max_steps": 4, "batch_size": 2, "val_windows": 3, "val_every": 2,
-           "val_frames": 6, "checkpoint_every": 2, "num_threads": 1, "pos_weight": 4.0}
+           "val_frames": 6, "checkpoint_every": 2, "num_threads": 1, "occupied_weight": 4.0}
     cfg_path = tmp_path / "cfg.json"
     cfg_path.write_text(json.dumps(cfg))
     ckpt = train(TrainRequest(model="simvp", store=str(store.path), out=str(tmp_path / "run"),
@@ -306,3 +326,18 @@ def test_cli_train_bad_config_is_one_line(make_store, tmp_path, fields_, message
     assert message in result.output and str(cfg) in result.output
     assert len(result.output.strip().splitlines()) == 1
     assert not (tmp_path / "run" / "run_config.json").exists()
+
+
+def test_step_time_probe_times_the_training_step_of_a_config(make_store, tmp_path):
+    from baselines.step_time import step_seconds
+
+    store = make_store({"tr": SceneSpec(frames=30, split="train")}, grid=GRID)
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({**TINY["simvp"], "batch_size": 2, "max_steps": 10,
+                               "num_threads": 1}))
+    row = step_seconds("simvp", str(store.path), str(cfg), steps=2)
+    model = create_forecaster("simvp", grid=GRID, **TINY["simvp"])
+    assert row["parameters"] == sum(p.numel() for p in model.parameters())
+    assert row["steps_timed"] == 2 and row["s_per_step"] > 0
+    assert row["windows_per_s"] == pytest.approx(2 / row["s_per_step"], rel=0.01)
+    assert row["frames_per_s"] == pytest.approx(20 * row["windows_per_s"], rel=0.01)
