@@ -160,3 +160,25 @@ def test_labels_are_escaped_and_the_inputs_column_marks_ego_motion(make_store, t
         rows = list(csv.DictReader(f))
     assert rows[0]["model"] == "two\nlines | *bold* <b>"  # the CSV keeps the label as given
     assert rows[1]["inputs"] == "ogm+ego_pose"
+
+
+def test_leaderboard_run_scores_models_on_the_same_windows_and_skips_unweighted(make_store,
+                                                                                 tmp_path):
+    import json
+
+    from ogmbench.bench.leaderboard_run import run_leaderboard
+    from ogmbench.evaluate import read_results
+
+    store = make_store({"t0": SceneSpec(frames=45, split="test"),
+                        "t1": SceneSpec(frames=40, split="test")})
+    summary = run_leaderboard(str(store.path), tmp_path / "lb", stride=5,
+                              models=["cv-warp", "last-frame", "prednet"], progress=False)
+    runs = summary["runs"]
+    assert "no checkpoint" in runs["prednet"]["skipped"]
+    assert runs["last-frame"]["wall_s"] >= 0 and "load_1min_before" in runs["cv-warp"]
+    windows = [read_results(tmp_path / "lb" / f"{m}.json")["windows"]
+               for m in ("last-frame", "cv-warp")]
+    assert windows[0] == windows[1] and windows[0]["count"] == 5  # starts 0,5,10 and 0,5
+    rows = list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))
+    assert [r["model"] for r in rows] == ["last-frame", "cv-warp"]
+    assert json.loads((tmp_path / "lb" / "runs.json").read_text())["stride"] == 5
