@@ -48,8 +48,8 @@ from ogmbench import metrics
 from ogmbench.evaluate import EvalConfig
 from ogmbench.forecaster import ForecasterError, create_forecaster, save_checkpoint
 from ogmbench.train_report import write_train_report
-from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer, read_config_file,
-                               resume_path)
+from ogmbench.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
+                               read_config_file, resume_path)
 from ogmbench.windows import WindowConfig, WindowDataset
 
 RUN_CONFIG = "run_config.json"
@@ -325,5 +325,6 @@ def train(request: TrainRequest) -> Path:
             "val_metric": module.val_metric if module.val is not None else None,
             "best_val": module.best_val, "best_val_step": module.best_step,
             "val_history": module.val_history, "checkpoint": str(forecaster_ckpt),
-            "checkpoint_selected_by": "best val" if module.best_val is not None else "final"})
+            "checkpoint_selected_by": "best val" if module.best_val is not None else "final",
+            **clock_summary(trainer)})
     return forecaster_ckpt

@@ -35,7 +35,7 @@ from lopr.predictor import LoprPredictor
 from lopr.preprocess import MODALITIES
 from ogmbench.store import OgmStore
 from ogmbench.train_report import write_train_report
-from ogmbench.training import (TrainingError, TrainRequest, lightning_trainer,
+from ogmbench.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
                                read_config_file, resume_path)
 
 
@@ -114,7 +114,8 @@ def train_autoencoder(request: TrainRequest, cfg: LoprConfig) -> Path:
         "batch_size": t.batch_size, "modalities": module.modalities,
         "images_per_s_this_attempt": t.batch_size * len(module.modalities)
         * (trainer.global_step - module.start_step) / 2 / wall, "resumed": request.resume,
-        "reconstruction_IS": {s: r["IS_mean"] for s, r in report["held_out"].items()}})
+        "reconstruction_IS": {s: r["IS_mean"] for s, r in report["held_out"].items()},
+        **clock_summary(trainer)})
     print(json.dumps(report["held_out"]))
     return out / AE_FILE
 
@@ -208,6 +209,7 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                "wall_s": wall, "batch_size": t.batch_size,
                "windows_per_s_this_attempt": t.batch_size * (trainer.global_step
                                                              - module.start_step) / wall,
-               "resumed": resume, "selected": chosen, "last_val": module.last_scores}
+               "resumed": resume, "selected": chosen, "last_val": module.last_scores,
+               **clock_summary(trainer)}
     write_train_report(run_dir, summary)
     return written, summary

@@ -13,6 +13,7 @@ documents for the cluster at hand).
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -114,7 +115,8 @@ def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
         strategy="ddp" if many else "auto",
         logger=[CSVLogger(str(out_dir), name="logs"), TensorBoardLogger(str(out_dir), name="tb")],
         callbacks=[ModelCheckpoint(dirpath=str(out_dir / "checkpoints"), save_last=True,
-                                   every_n_train_steps=checkpoint_every, save_top_k=-1)],
+                                   every_n_train_steps=checkpoint_every, save_top_k=-1),
+                   train_clock()],
         val_check_interval=val_check_interval,
         check_val_every_n_epoch=None if val_check_interval else 1,
         gradient_clip_val=gradient_clip_val,
@@ -123,6 +125,56 @@ def lightning_trainer(request: TrainRequest, out_dir: Path, max_steps: int, *,
         enable_model_summary=False,
         deterministic=False,
     )
+
+
+def train_clock(sample_every: int = 25):
+    """A Lightning callback that keeps a run's training wall time and the machine's load
+    across its attempts: both travel in the run's Lightning checkpoints, so a resumed run
+    reports the time of all the steps it kept (what an interrupted attempt spent after its last
+    checkpoint is trained again and counted then). :func:`clock_summary` reads it."""
+    import time
+
+    from pytorch_lightning.callbacks import Callback
+
+    class TrainClock(Callback):
+        def __init__(self):
+            self.earlier_s, self.started, self.load_samples = 0.0, None, []
+
+        @property
+        def state_key(self) -> str:  # the key of its state in a checkpoint's "callbacks"
+            return "TrainClock"
+
+        @property
+        def wall_s(self) -> float:
+            return self.earlier_s + (time.perf_counter() - self.started if self.started else 0.0)
+
+        def on_train_start(self, trainer, pl_module):
+            self.started = time.perf_counter()
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            if trainer.global_step % sample_every == 0:
+                self.load_samples.append(round(os.getloadavg()[0], 2))
+
+        def state_dict(self):
+            return {"wall_s": self.wall_s, "load_samples": list(self.load_samples)}
+
+        def load_state_dict(self, state_dict):
+            self.earlier_s = float(state_dict.get("wall_s", 0.0))
+            self.load_samples = list(state_dict.get("load_samples", []))
+
+    return TrainClock()
+
+
+def clock_summary(trainer) -> dict:
+    """``{"wall_s_all_attempts", "load_1min_mean", "load_1min_max", "load_samples"}`` of the
+    run (see :func:`train_clock`); empty for a trainer without the clock."""
+    clock = next((c for c in trainer.callbacks if hasattr(c, "load_samples")), None)
+    if clock is None:
+        return {}
+    loads = clock.load_samples
+    return {"wall_s_all_attempts": round(clock.wall_s, 1),
+            "load_1min_mean": round(sum(loads) / len(loads), 2) if loads else None,
+            "load_1min_max": max(loads) if loads else None, "load_samples": len(loads)}
 
 
 def _safe_resume_trainer_class():

@@ -350,6 +350,12 @@ def test_resume_continues_same_schedule_and_steps(tiny_store, tmp_path):
     summary = json.loads((part / "train_summary.json").read_text())
     assert summary["steps"] == 4 and summary["resumed_from_step"] == 2
     assert summary["steps_this_attempt"] == 2
+    # the wall time counts the first attempt's steps too (kept in the step-2 checkpoint)
+    before = torch.load(step2, map_location="cpu", weights_only=True)["callbacks"]["TrainClock"]
+    assert before["wall_s"] > 0 and len(before["load_samples"]) >= 1
+    assert summary["wall_s_all_attempts"] == pytest.approx(before["wall_s"] + summary["wall_s"],
+                                                           abs=max(1.0, summary["wall_s"]))
+    assert summary["wall_s_all_attempts"] > before["wall_s"]
     a, b = load_file(str(full)), load_file(str(resumed))
     assert a.keys() == b.keys()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
