@@ -123,6 +123,10 @@ class PredictorConfig:
     :param quadrants: k, each c x 4 x 4 latent is cut into k x k spatial quadrants -> k*k tokens
         of c * (4/k)**2 values (OGM: 4 tokens of 256).
     :param inputs: modalities of the scene encoder; ("ogm",) for lopr/lopr-det, all for lopr-all.
+    :param context_frames: most input frames the causal decoder attends over in a rollout: the
+        P + F - 1 = 19 of training (5 past, 15 future). Past that, a rollout slides: each new
+        frame is predicted from the last ``context_frames`` frames at the positions training
+        used, instead of at positions it never saw (None: the whole sequence).
     """
 
     d_embed: int = 256
@@ -134,6 +138,7 @@ class PredictorConfig:
     z_stoch: int = 64
     quadrants: int = 2
     inputs: tuple[str, ...] = ("ogm",)
+    context_frames: int | None = 19
 
 
 @dataclass(frozen=True)

@@ -263,14 +263,23 @@ class LoprPredictor(nn.Module):
         x = x + self._pe(x.shape[1], x)
         cache = [None] * len(self.decoder.layers)
         h = self._decode_cached(x, mem_kv, cache, frames=p, memory_allow=mem_allow)
-        last = seq[:, -1:]
-        outs = []
+        last, fed = seq[:, -1:], seq
+        limit = self.cfg.context_frames
+        outs, windowed = [], None
         for step in range(horizon):
-            nxt = last + self.latents(self.head(self.norm_out(h[:, -q:])), 1)  # (B, 1, c, 4, 4)
+            if windowed is None:
+                nxt = last + self.latents(self.head(self.norm_out(h[:, -q:])), 1)  # (B,1,c,4,4)
+            else:
+                nxt = windowed
             outs.append(nxt)
             if step == horizon - 1:
                 break
             last = nxt if feed is None else feed(step, nxt)
+            fed = torch.cat([fed, last], dim=1)
+            if limit is not None and fed.shape[1] > limit:
+                # past the trained context: re-run the decoder on the last `limit` frames
+                windowed = self.decode(fed[:, -limit:], scene_emb, z, padding)[:, -1:]
+                continue
             x = self.dec_embed(self.tokens(last))
             x = x + self._pe((p + step + 1) * q, x)[-q:]
             h = self._decode_cached(x, mem_kv, cache, frames=1, memory_allow=mem_allow)
@@ -305,7 +314,8 @@ class LoprPredictor(nn.Module):
         """Rollout by re-running the full causal decoder each step (slow; for tests)."""
         scene_emb = self.encode_scene(past, padding)
         seq = past["ogm"]
+        limit = self.cfg.context_frames or None
         for _ in range(horizon):
-            nxt = self.decode(seq, scene_emb, z, padding)[:, -1:]
+            nxt = self.decode(seq[:, -limit:] if limit else seq, scene_emb, z, padding)[:, -1:]
             seq = torch.cat([seq, nxt], dim=1)
         return seq[:, past["ogm"].shape[1]:]

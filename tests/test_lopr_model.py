@@ -143,6 +143,25 @@ def test_incremental_rollout_equals_full_recompute():
         assert torch.allclose(fast, slow, atol=1e-4), (fast - slow).abs().max()
 
 
+def test_rollout_past_the_trained_context_slides_its_window():
+    """Past ``context_frames`` input frames the rollout predicts from the last ones at the
+    trained positions: the same as a full recompute on that window, identical to an unlimited
+    rollout until the window is reached, different after."""
+    torch.manual_seed(0)
+    past = _past()                                   # 5 frames
+    limited = _model(dataclasses.replace(SMALL, context_frames=7))
+    unlimited = LoprPredictor(dataclasses.replace(SMALL, context_frames=None)).eval()
+    unlimited.load_state_dict(limited.state_dict())
+    z = torch.randn(2, SMALL.z_stoch)
+    with torch.no_grad():
+        fast, slow = limited.rollout(past, 8, z), limited.rollout_reference(past, 8, z)
+        free = unlimited.rollout(past, 8, z)
+    assert torch.allclose(fast, slow, atol=1e-4), (fast - slow).abs().max()
+    # predictions 1-3 come from <= 7 input frames (5 past + 2 fed back): no window yet
+    assert torch.allclose(fast[:, :3], free[:, :3], atol=1e-5)
+    assert not torch.allclose(fast[:, 3:], free[:, 3:], atol=1e-4)
+
+
 def test_untrained_predictor_repeats_last_frame():
     model = LoprPredictor(SMALL).eval()
     past = _past()
