@@ -336,7 +336,7 @@ PRESETS: dict[str, dict[str, Preset]] = {
         "paper": Preset(E3DLSTMConfig(), TrainConfig(lr=1e-4), E3DLSTMTraining()),
         "cpu": Preset(E3DLSTMConfig(num_hidden=(32, 32), filter_size=(2, 3, 3), patch_size=8,
                                     recall_length=3),
-                      _cpu_train(300), E3DLSTMTraining()),
+                      _cpu_train(800), E3DLSTMTraining()),
     },
 }
 
