@@ -5,9 +5,11 @@
 Times what one optimizer step of ``ogmbench train`` does (the model's teacher mask, forward
 over P + F frames, the shared loss and the model's extra losses, backward, gradient clipping
 and AdamW) on real train windows of ``S``, after two warm-up steps, and prints one JSON line
-per model: parameters, median seconds per step and windows and frames per second. Data loading
-is left out (the window dataset caches decoded store chunks in memory). Used to size the ``cpu``
-presets to their time budget; run it on an otherwise idle machine and note the load.
+per model: parameters, median seconds per step and windows and frames per second, and apart
+from them the median seconds spent fetching a batch from the loader. A real run costs more per
+step than the sum (Lightning's logging, checkpoints, validation): docs/baselines.md gives both
+the probe's figures and the runs' own. Used to size the ``cpu`` presets to their time budget;
+run it on an otherwise idle machine and note the load.
 """
 from __future__ import annotations
 
@@ -38,8 +40,9 @@ def step_seconds(model: str, store: str, config: str = "cpu", steps: int = 6,
     module = BaselineModule(model, preset, data.grid, seed=seed)
     opt = torch.optim.AdamW(module.model.parameters(), lr=t.lr)
     batches = iter(train_loader(data, preset, seed))
-    times = []
+    times, data_times = [], []
     for i in range(steps + 2):
+        fetched = time.perf_counter()
         batch = next(batches)
         started = time.perf_counter()
         # a step late in the schedule: the sampling schedules feed no true frame then
@@ -51,11 +54,14 @@ def step_seconds(model: str, store: str, config: str = "cpu", steps: int = 6,
         opt.step()
         if i >= 2:
             times.append(time.perf_counter() - started)
+            data_times.append(started - fetched)
     sec = statistics.median(times)
     return {"model": model, "config": config,
             "parameters": sum(p.numel() for p in module.model.parameters()),
             "batch_size": t.batch_size, "threads": torch.get_num_threads(),
-            "s_per_step": round(sec, 4), "windows_per_s": round(t.batch_size / sec, 2),
+            "s_per_step": round(sec, 4),
+            "data_s_per_step": round(statistics.median(data_times), 4),
+            "windows_per_s": round(t.batch_size / sec, 2),
             "frames_per_s": round(t.batch_size * (t.past + t.future) / sec, 1),
             "steps_timed": len(times), "planned_steps": t.max_steps,
             "planned_train_min": round(t.max_steps * sec / 60, 1),
