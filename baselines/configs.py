@@ -316,27 +316,27 @@ def _cpu_train(max_steps: int) -> TrainConfig:
 PRESETS: dict[str, dict[str, Preset]] = {
     "prednet": {
         "paper": Preset(PredNetConfig(), TrainConfig()),
-        "cpu": Preset(PredNetConfig(**_CPU_PREDNET), _cpu_train(500)),
+        "cpu": Preset(PredNetConfig(**_CPU_PREDNET), _cpu_train(470)),
     },
     "taaconvlstm": {
         "paper": Preset(TAAConvLSTMConfig(), TrainConfig()),
-        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2), _cpu_train(220)),
+        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2), _cpu_train(215)),
     },
     "simvp": {
         "paper": Preset(SimVPConfig(), TrainConfig(lr=1e-3)),
         "cpu": Preset(SimVPConfig(hid_s=16, hid_t=128, n_t=4, mlp_ratio=4.0),
-                      _cpu_train(560)),
+                      _cpu_train(530)),
     },
     "predrnn-v2": {
         "paper": Preset(PredRNNv2Config(), TrainConfig(lr=1e-4), PredRNNv2Training()),
         "cpu": Preset(PredRNNv2Config(num_hidden=(32, 32, 32), filter_size=3),
-                      _cpu_train(700), PredRNNv2Training()),
+                      _cpu_train(620), PredRNNv2Training()),
     },
     "e3dlstm": {
         "paper": Preset(E3DLSTMConfig(), TrainConfig(lr=1e-4), E3DLSTMTraining()),
         "cpu": Preset(E3DLSTMConfig(num_hidden=(32, 32), filter_size=(2, 3, 3), patch_size=8,
                                     recall_length=3),
-                      _cpu_train(680), E3DLSTMTraining()),
+                      _cpu_train(620), E3DLSTMTraining()),
     },
 }
 
