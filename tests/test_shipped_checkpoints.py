@@ -139,3 +139,27 @@ def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_pa
                                   "--out", str(tmp_path / "r.json"), "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "shipped checkpoint" in r.output
+
+
+def test_ship_checkpoint_copies_into_the_package_and_records_the_run(plugin, tmp_path):
+    from ogmbench.bench.ship_checkpoint import ship
+
+    model = registry.create_forecaster("blur-test")
+    with torch.no_grad():
+        model.scale.fill_(0.5)
+    trained = tmp_path / "run" / "blur-test.safetensors"
+    trained.parent.mkdir()
+    save_checkpoint(trained, model, GRID, extra={"selected_by": "best val IS_5->15"})
+    (tmp_path / "run" / "train_summary.json").write_text(json.dumps(
+        {"steps": 12, "wall_s": 3.0, "wall_s_all_attempts": 5.5, "load_1min_mean": 1.9,
+         "machine": {"cpu_count": 2}}))
+    record = ship("blur-test", trained, tmp_path / "run", "ogmbench train --model blur-test",
+                  {"name": "bench", "seed": 26})
+    shipped = shipped_checkpoint("blur-test")
+    assert shipped.path.parent == tmp_path / "blurpkg" / "weights"
+    assert file_sha256(shipped.path) == shipped.sha256 == file_sha256(trained)
+    assert shipped.record == record
+    assert (record["steps"], record["train_wall_s"], record["load_1min_mean"]) == (12, 5.5, 1.9)
+    assert record["selected"] == "best val IS_5->15" and record["store_recipe"]["seed"] == 26
+    loaded, _ = load_forecaster("blur-test", checkpoint=shipped.path)
+    assert float(loaded.scale) == 0.5

@@ -1,0 +1,77 @@
+"""Add a trained checkpoint to the package that ships it: ``<package>/weights/`` + manifest.
+
+``python -m ogmbench.bench.ship_checkpoint --model NAME --checkpoint C.safetensors
+--run-dir DIR --command "ogmbench train ..." [--store-recipe bench]``
+
+Copies the checkpoint to ``<package>/weights/<model>.safetensors`` (the package of the model's
+entry point: ``lopr``, ``baselines``), checks it loads as that model and fits the 15 MB limit,
+and records it in ``<package>/weights/manifest.json`` (read by
+``ogmbench.forecaster.shipped_checkpoint``): sha256, the training command, the benchmark store
+recipe it was trained on (from ``docs/benchmark_store.json``), steps, wall seconds of all the
+run's attempts, the machine and its load, all read from ``DIR/train_summary.json``, and the
+val score the checkpoint was selected on.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from importlib.resources import files
+from pathlib import Path
+
+from ogmbench.forecaster import (MANIFEST, SHIPPED_DIR, _entry_points, file_sha256,
+                                 load_forecaster)
+
+MAX_BYTES = 15 * 2 ** 20
+
+
+def ship(model: str, checkpoint: str | Path, run_dir: str | Path, command: str,
+         store_recipe: dict, package_dir: Path | None = None) -> dict:
+    """Copy ``checkpoint`` into the shipping package and record it; return the record."""
+    checkpoint = Path(checkpoint)
+    if checkpoint.stat().st_size > MAX_BYTES:
+        raise SystemExit(f"{checkpoint}: {checkpoint.stat().st_size} bytes, over the 15 MB limit")
+    _, loaded = load_forecaster(model, checkpoint=checkpoint)  # refuses a foreign file
+    if package_dir is None:
+        package = _entry_points()[model].module.split(".")[0]
+        package_dir = Path(str(files(package)))
+    weights = package_dir / SHIPPED_DIR
+    weights.mkdir(parents=True, exist_ok=True)
+    target = weights / f"{model}.safetensors"
+    shutil.copyfile(checkpoint, target)
+    summary = json.loads((Path(run_dir) / "train_summary.json").read_text())
+    record = {"file": target.name, "sha256": file_sha256(target), "command": command,
+              "store_recipe": store_recipe,
+              "steps": summary.get("steps", summary.get("iterations")),
+              "train_wall_s": summary.get("wall_s_all_attempts", summary.get("wall_s")),
+              "machine": summary.get("machine"),
+              "load_1min_mean": summary.get("load_1min_mean"),
+              "selected": (loaded.extra or {}).get("selected_by")
+              or (loaded.extra or {}).get("selected_on_val"),
+              "bytes": target.stat().st_size}
+    manifest_path = weights / MANIFEST
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    manifest.setdefault("checkpoints", {})[model] = record
+    manifest_path.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    return record
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--run-dir", required=True, help="the run folder with train_summary.json")
+    ap.add_argument("--command", required=True, help="the training command, as run")
+    ap.add_argument("--store-recipe", default="bench",
+                    help="recipe name in docs/benchmark_store.json")
+    ap.add_argument("--fingerprints", default="docs/benchmark_store.json")
+    args = ap.parse_args(argv)
+    recipes = json.loads(Path(args.fingerprints).read_text())
+    recipe = {"name": args.store_recipe, **recipes[args.store_recipe]["recipe"],
+              "rebuild": "python -m ogmbench.bench.benchmark_store --out DIR --check"}
+    print(json.dumps(ship(args.model, args.checkpoint, args.run_dir, args.command, recipe),
+                     indent=1))
+
+
+if __name__ == "__main__":
+    main()
