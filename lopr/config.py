@@ -123,10 +123,11 @@ class PredictorConfig:
     :param quadrants: k, each c x 4 x 4 latent is cut into k x k spatial quadrants -> k*k tokens
         of c * (4/k)**2 values (OGM: 4 tokens of 256).
     :param inputs: modalities of the scene encoder; ("ogm",) for lopr/lopr-det, all for lopr-all.
-    :param context_frames: most input frames the causal decoder attends over in a rollout: the
-        P + F - 1 = 19 of training (5 past, 15 future). Past that, a rollout slides: each new
-        frame is predicted from the last ``context_frames`` frames at the positions training
-        used, instead of at positions it never saw (None: the whole sequence).
+    :param context_frames: if set, the most input frames the causal decoder attends over in a
+        rollout; past that, each new frame is predicted from the last ``context_frames`` frames
+        at the positions training used (19 = P + F - 1 of training). None (default): the whole
+        sequence. Measured on val (``python -m lopr.experiments.context_window``), the `cpu`
+        lopr-det scored IS_5->30 20.21 unlimited and 20.96 with 19, so the default is None.
     """
 
     d_embed: int = 256
@@ -138,7 +139,7 @@ class PredictorConfig:
     z_stoch: int = 64
     quadrants: int = 2
     inputs: tuple[str, ...] = ("ogm",)
-    context_frames: int | None = 19
+    context_frames: int | None = None
 
 
 @dataclass(frozen=True)

@@ -50,9 +50,13 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     assert r.exit_code == 0, r.output
     with open(out / "leaderboard.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [row["model"] for row in rows] == ["last-frame", "cv-warp"]
-    assert [row["inputs"] for row in rows] == ["ogm", "ogm+ego_pose"]
-    assert int(rows[0]["windows"]) == int(rows[1]["windows"]) == 6
+    from ogmbench.forecaster import available_forecasters, shipped_checkpoint
+    shipped = sorted(n for n in available_forecasters() if shipped_checkpoint(n) is not None)
+    assert [row["model"] for row in rows] == ["last-frame", *sorted(["cv-warp", *shipped])]
+    by_name = {row["model"]: row for row in rows}
+    assert (by_name["last-frame"]["inputs"], by_name["cv-warp"]["inputs"]) == ("ogm",
+                                                                               "ogm+ego_pose")
+    assert int(by_name["last-frame"]["windows"]) == int(by_name["cv-warp"]["windows"]) == 6
     board = (out / "leaderboard.md").read_text()
     assert board.count("| last-frame | ogm |") == 1 and board.count("| cv-warp | ogm+ego_pose |") == 1
     figures = sorted(p.name for p in (out / "figures").iterdir())
@@ -64,7 +68,6 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     assert "leaderboard:" in r.output and "done in" in r.output
     # learned models without a shipped or given checkpoint are skipped and said so, never
     # scored on random weights
-    from ogmbench.forecaster import available_forecasters, shipped_checkpoint
     for name in available_forecasters():
         if name not in ("last-frame", "cv-warp") and shipped_checkpoint(name) is None:
             assert f"note: {name}: skipped (no shipped checkpoint" in r.output
