@@ -152,7 +152,7 @@ def train_clock(sample_every: int = 25):
             self.started = time.perf_counter()
 
         def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-            if trainer.global_step % sample_every == 0:
+            if trainer.global_step % sample_every == 1 % sample_every:  # steps 1, 1 + n, ...
                 self.load_samples.append(round(os.getloadavg()[0], 2))
 
         def state_dict(self):
