@@ -31,8 +31,8 @@ class DemoConfig:
         (splits of simulated scenes follow ``hash_split`` of their names).
     :param checkpoints: folder searched for ``<model>.safetensors`` forecaster checkpoints
         (e.g. from ``ogmbench train``); they replace the shipped checkpoints.
-    :param learned_stride: window stride for models with parameters (their evaluation is the
-        costly part); training-free models are scored on every window.
+    :param learned_stride: window stride of every model when one with parameters is scored
+        (their evaluation is the costly part); with training-free models only, every window.
     """
 
     out: str = "ogmbench-demo"
@@ -72,8 +72,9 @@ def demo_models(config: DemoConfig, result: "DemoResult") -> list[tuple[str, Pat
 
     Weights come from ``config.checkpoints/<model>.safetensors`` if there, else from the
     checkpoint shipped with the model; a learned model with neither is skipped with a note
-    (it is never scored on random weights). Learned models are scored on every
-    ``config.learned_stride``-th window to keep the demo short; training-free ones on all.
+    (it is never scored on random weights). When a learned model is scored, every model is
+    scored on every ``config.learned_stride``-th window (the same windows, so the rows compare)
+    to keep the demo short; with training-free models only, on every window.
     """
     given = find_checkpoints(config.checkpoints)
     chosen = []
@@ -88,12 +89,12 @@ def demo_models(config: DemoConfig, result: "DemoResult") -> list[tuple[str, Pat
         if learned and checkpoint is None:
             result.notes.append(f"{name}: skipped (no shipped checkpoint; pass --checkpoints)")
             continue
-        stride = config.learned_stride if learned else 1
-        if stride > 1:
-            result.notes.append(f"{name}: scored on every {stride}th test window (stride "
-                                f"{stride}) to keep the demo short")
-        chosen.append((name, checkpoint, stride))
-    return chosen
+        chosen.append((name, checkpoint, learned))
+    stride = config.learned_stride if any(learned for *_, learned in chosen) else 1
+    if stride > 1:
+        result.notes.append(f"every model scored on every {stride}th test window (stride "
+                            f"{stride}) to keep the demo short")
+    return [(name, checkpoint, stride) for name, checkpoint, _ in chosen]
 
 
 def run_demo(config: DemoConfig = DemoConfig()) -> DemoResult:

@@ -56,7 +56,11 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     by_name = {row["model"]: row for row in rows}
     assert (by_name["last-frame"]["inputs"], by_name["cv-warp"]["inputs"]) == ("ogm",
                                                                                "ogm+ego_pose")
-    assert int(by_name["last-frame"]["windows"]) == int(by_name["cv-warp"]["windows"]) == 6
+    # every row on the same windows: all of them (capped at 6), or every 5th when a learned
+    # model is scored
+    assert {row["windows"] for row in rows} == {"6" if not shipped else "4"}
+    if shipped:
+        assert "every model scored on every 5th test window" in r.output
     board = (out / "leaderboard.md").read_text()
     assert board.count("| last-frame | ogm |") == 1 and board.count("| cv-warp | ogm+ego_pose |") == 1
     figures = sorted(p.name for p in (out / "figures").iterdir())
