@@ -33,7 +33,8 @@ class _LoprBase(nn.Module):
     :param grid: the store's GridSpec (recorded; the autoencoders fix the input size).
     :param ogm_autoencoder, camera_autoencoder, map_autoencoder: AutoencoderConfig fields.
     :param predictor: PredictorConfig fields.
-    :param decode_batch: frames per decoder call in predict (memory bound).
+    :param decode_batch: frames per decoder call in predict. Small batches in channels-last
+        layout keep the 48-channel activations in cache; see docs/lopr.md ("Latency").
     """
 
     name = "lopr-base"
@@ -41,7 +42,7 @@ class _LoprBase(nn.Module):
     inputs: tuple[str, ...] = ("ogm",)
 
     def __init__(self, grid=None, ogm_autoencoder=None, camera_autoencoder=None,
-                 map_autoencoder=None, predictor=None, decode_batch: int = 256):
+                 map_autoencoder=None, predictor=None, decode_batch: int = 16):
         super().__init__()
         self.grid = grid
         self.decode_batch = decode_batch
@@ -56,6 +57,9 @@ class _LoprBase(nn.Module):
             self.autoencoders[m] = VAE(_cfg(AutoencoderConfig, given[m], defaults[m]))
         self.predictor = LoprPredictor(
             pcfg, latent_shapes({m: ae.cfg for m, ae in self.autoencoders.items()}))
+        # the OGM decoder runs on every predicted frame (K * horizon per window): channels-last
+        # convolutions are the faster CPU path; loading weights copies into this layout
+        self.autoencoders["ogm"].decoder.to(memory_format=torch.channels_last)
 
     def parameter_groups(self) -> dict[str, int]:
         """Parameters of the predictor and of each autoencoder (encoder + decoder)."""
@@ -79,6 +83,7 @@ class _LoprBase(nn.Module):
         """Normalised OGM latents (N, T, c, 4, 4) -> probabilities (N, T, H, W)."""
         n, t = z.shape[:2]
         flat = self.predictor.denormalize("ogm", z).flatten(0, 1)
+        flat = flat.contiguous(memory_format=torch.channels_last)          # (N*T, c, 16, 16)
         frames = torch.cat([self.autoencoders["ogm"].decode(flat[i:i + self.decode_batch])
                             for i in range(0, len(flat), self.decode_batch)])[:, 0]
         if frames.shape[-2:] != tuple(hw):

@@ -247,6 +247,23 @@ def test_checkpoint_roundtrip(tmp_path):
         assert k == k2 and torch.equal(v, v2)
 
 
+def test_decode_ogm_batched_channels_last_equals_plain_decoder():
+    """predict's decoder path (channels-last, ``decode_batch`` frames a call) gives the plain
+    contiguous one-call decode of every frame."""
+    grid = GridSpec(32, 32, 1.0)
+    model = LoprDeterministic(grid=grid, ogm_autoencoder=dataclasses.asdict(TINY_AE),
+                              predictor=dataclasses.asdict(SMALL), decode_batch=3).eval()
+    ae = model.autoencoders["ogm"]
+    z = torch.randn(2, 5, *ae.cfg.latent_shape, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        got = model.decode_ogm(z, (32, 32))
+        plain = VAE(ae.cfg).eval()
+        plain.load_state_dict({k: v.contiguous() for k, v in ae.state_dict().items()})
+        want = plain.decode(model.predictor.denormalize("ogm", z).flatten(0, 1))[:, 0]
+    assert got.shape == (2, 5, 32, 32)
+    torch.testing.assert_close(got, want.reshape(2, 5, 32, 32).clamp(0, 1), atol=1e-5, rtol=1e-4)
+
+
 def test_config_presets_and_files(tmp_path):
     assert set(PRESETS) == {"paper", "cpu"}
     assert PAPER.predictor.d_embed == 256 and PAPER.predictor.n_enc == 2
