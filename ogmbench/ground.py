@@ -2,27 +2,41 @@
 
 Method (docs/kernels.md has the reasoning and the measured figures):
 
-1. **Vertical columns.** Points are binned on a fine polar grid (``column_sectors`` azimuth
-   sectors by ``column_size`` m of range). Among a cell's points up to ``column_height`` above
-   its lowest, a vertical spread over ``column_spread`` marks the cell *vertical*: a wall, a car's
-   side, a pedestrian's legs. A curb face (10-20 cm) or a rough verge is not vertical.
-2. **Zones.** Points are binned on a coarse polar grid whose radial bins widen with range
-   (``zone_edges``), ``n_sectors`` sectors. In every zone bin the seeds are its non-vertical points
-   within ``seed_band`` of its lowest non-vertical point.
-3. **Plane walk.** Each sector is walked outward from the plane z = -origin_height (slope 0). In
-   each bin a plane z = a + b u + c v (u, v from the bin centre) is fitted to the seeds by least
-   squares, ridge-regularised towards the previous bin's slope (``slope_prior`` m^2), so a bin whose
-   seeds lie on one ring arc keeps the slope it cannot see. The plane is accepted if its height at
-   the bin centre is within ``step_tolerance + slope_change * d`` of the previous plane's
-   extrapolation (``d`` the distance from the last bin whose own plane was accepted) and its slope is at most
-   ``max_slope``; otherwise (or with fewer than ``min_seeds`` seeds) the bin takes the previous
-   plane extended. Grades and ramps pass because the prediction carries the slope; a car body,
-   seen only by its (vertical) side, gives no seeds.
-4. **Labels.** A point of a vertical cell is ground if it lies at most ``vertical_threshold``
+1. **Cells.** Points are binned on a coarse polar zone grid (``n_sectors`` azimuth sectors, radial
+   bins that widen with range, ``zone_edges``) and on a fine column grid nested in it
+   (``column_sectors`` sectors by ``column_size`` m; every column cell lies in one zone bin). The
+   points are then sorted by zone bin once (a counting sort); every later step reads a bin's
+   points as one contiguous run.
+2. **Vertical columns.** Among a column cell's points up to ``column_height`` above its lowest, a
+   vertical spread over ``column_spread`` marks the cell *vertical*: a wall, a car's side, a
+   pedestrian's legs. A curb face (10-20 cm) or a rough verge is not vertical. ``column_height``
+   (3 m) spans two ring spacings on a wall at 50 m, so a wall whose middle rings are hidden (by a
+   tree or a car in front) is still vertical where its lowest visible ring is alone in 1.5 m.
+3. **Plane walk, ring by ring outward.** Every sector starts from the plane z = -origin_height
+   (slope 0). In each bin the seeds are its non-vertical points within ``seed_band`` of its
+   lowest one, heights measured from the *predicted* plane (the previous bin's, extended): on a
+   grade the seeds then come from the whole bin, not its near edge. A plane z = a + b u + c v (u,
+   v from the bin centre) is fitted to them by least squares, ridge-regularised towards the
+   previous slope (``slope_prior`` m^2), so a bin whose seeds lie on one ring arc keeps the slope
+   it cannot see. It is accepted if its slope is at most ``max_slope`` and its height at the bin
+   centre lies between ``prediction - (step_tolerance + slope_change * d)`` and ``prediction +
+   step_tolerance + min(slope_change * d, max_rise)`` (``d`` the distance from the last bin of the
+   sector whose own plane was accepted): a grade change over an unseen stretch explains a rise or
+   a fall growing with d, but a rise over ~1 m is an object's top (a car's bonnet, a wall's
+   lowest visible ring) seen past an occlusion, not the road. Else (or with fewer than
+   ``min_seeds`` seeds) the bin carries the previous plane, extended.
+4. **Cross-sector check** (after each ring). The ground is one smooth surface: a bin without an
+   accepted plane of its own whose carried plane is more than ``step_tolerance`` off the median of
+   its neighbours' accepted planes (the ``cross_sectors`` sectors each side, at least
+   ``cross_min`` of them, each evaluated at this bin's centre) takes that median neighbour's
+   plane. A sector that lost the ground (its extrapolation ran under a ramp or over a gap) picks
+   it up again from the sectors beside it. Last, a plane is lowered under its bin's lowest point
+   of any kind (nothing lies below the ground); the next ring predicts from these planes.
+5. **Labels.** A point of a vertical cell is ground if it lies at most ``vertical_threshold``
    above its bin's plane (the road at a car's side, not the wall's base above it). Any other point
-   is ground if it lies at most ``height_threshold`` above its bin's plane, or (curb-aware) at most ``curb_height`` above it and
-   within ``height_threshold`` of a neighbouring bin's plane (a sidewalk in a bin whose plane is the
-   road's).
+   is ground if it lies at most ``height_threshold`` above its bin's plane, or (curb-aware) at most
+   ``curb_height`` above it and within ``height_threshold`` of a neighbouring bin's plane (a
+   sidewalk in a bin whose plane is the road's).
 
 Works in any frame whose z axis points up and whose origin is ``origin_height`` above the ground
 directly below it (the LIDAR_TOP sensor frame, ~1.84 m up; its yaw does not matter).
@@ -31,7 +45,6 @@ from __future__ import annotations
 
 import functools
 import math
-import threading
 from dataclasses import dataclass
 
 import numba as nb
@@ -49,18 +62,20 @@ class GroundParams:
     zone_edges: tuple[float, ...] = (0.0, 2.0, 3.5, 5.0, 6.5, 8.0, 10.0, 12.5, 15.0, 17.5, 20.0,
                                      23.5, 27.0, 31.0, 35.0, 40.0, 45.0, 50.0, 60.0, 70.0, 85.0,
                                      100.0)
-    seed_band: float = 0.10          # seeds: within this of a bin's lowest non-vertical point
+    seed_band: float = 0.10          # seeds: within this of a bin's lowest non-vertical point (from the prediction)
     min_seeds: int = 2
     slope_prior: float = 2.0         # ridge weight (m^2) pulling a plane's slope to the last one
     step_tolerance: float = 0.25     # accepted height change between planes (curbs, noise)
     slope_change: float = 0.10       # plus this per metre between bin centres
     max_slope: float = 0.35          # steepest accepted plane
-    vertical_seeds: bool = False     # seeds may come from vertical cells (a wall's base is ground level)
+    max_rise: float = 1.0            # ... but a rise above the prediction at most step_tolerance + this
+    cross_sectors: int = 2           # cross-sector check: this many sectors each side,
+    cross_min: int = 2               # ... at least this many of them with an accepted plane
     height_threshold: float = 0.15   # points up to this above their plane are ground
     curb_height: float = 2.0         # neighbour test: up to this above, on a neighbour bin's plane
     column_sectors: int = 1080       # fine grid of the vertical-column test
     column_size: float = 0.25
-    column_height: float = 1.5
+    column_height: float = 3.0
     column_spread: float = 0.25
     vertical_threshold: float = 0.04  # points of vertical cells up to this above their plane are ground
     max_range: float = 100.0         # points beyond are binned into the last bins
@@ -74,122 +89,224 @@ class GroundParams:
         e = self.zone_edges
         if len(e) < 2 or e[0] != 0.0 or any(b <= a for a, b in zip(e[:-1], e[1:])):
             raise ValueError("GroundParams.zone_edges must start at 0 and increase")
-        if any(abs(v * 2 - round(v * 2)) > 1e-9 for v in e):
-            raise ValueError("GroundParams.zone_edges must be multiples of 0.5 m")
+        if any(abs(v / self.column_size - round(v / self.column_size)) > 1e-9 for v in e):
+            raise ValueError("GroundParams.zone_edges must be multiples of column_size")
+        if self.column_sectors % self.n_sectors:
+            raise ValueError("GroundParams.column_sectors must be a multiple of n_sectors")
+        if self.cross_sectors < 0:
+            raise ValueError("GroundParams.cross_sectors must be >= 0")
 
 
 @nb.njit(cache=True)
-def polar_cells(x, y, n_sectors, ring_lut, lut_res, column_sectors, column_size, n_columns):
-    """Zone bin and fine column cell of every point, from one atan2 and one sqrt per point.
-
-    NumPy equivalent::
-
-        a = (arctan2(y, x) + pi) / (2 pi); r = hypot(x, y)
-        zone = min(floor(a * n_sectors), n_sectors - 1) * n_rings
-               + ring_lut[minimum(floor(r / lut_res), len(ring_lut) - 1)]
-        column = min(floor(a * column_sectors), column_sectors - 1) * n_columns
-                 + minimum(floor(r / column_size), n_columns - 1)
-        return zone, column                      # <np.int64: n> each
-
-    (``ring_lut[k]`` is the zone ring of ranges in [k lut_res, (k + 1) lut_res); n_rings its max + 1.)
-    """
-    n = x.shape[0]
-    n_rings = ring_lut[-1] + 1
-    n_lut = ring_lut.shape[0]
-    zone = np.empty(n, np.int64)
-    column = np.empty(n, np.int64)
-    inv_two_pi = 1.0 / (2.0 * np.pi)
-    for i in range(n):
-        a = (math.atan2(y[i], x[i]) + np.pi) * inv_two_pi
-        r = math.sqrt(x[i] * x[i] + y[i] * y[i])
-        s = min(int(a * n_sectors), n_sectors - 1)
-        k = min(int(r / lut_res), n_lut - 1)
-        zone[i] = s * n_rings + ring_lut[k]
-        sc = min(int(a * column_sectors), column_sectors - 1)
-        rc = min(int(r / column_size), n_columns - 1)
-        column[i] = sc * n_columns + rc
-    return zone, column
-
-
-@nb.njit(cache=True)
-def vertical_cells(column, z, low, high, column_height, column_spread):
-    """Whether each point's fine column cell holds a vertical structure.
-
-    NumPy equivalent, per cell ``c``::
-
-        low = z[column == c].min(); high = z[(column == c) & (z <= low + column_height)].max()
-        vertical[column == c] = high - low > column_spread      # <np.bool: n>
-
-    ``low`` and ``high`` (<np.float64: n_cells>, any content) are scratch: only the cells that
-    hold points are touched, so a buffer kept between sweeps costs nothing to reuse.
-    """
-    n = z.shape[0]
-    for i in range(n):
-        low[column[i]] = np.inf
-        high[column[i]] = -np.inf
-    for i in range(n):
-        if z[i] < low[column[i]]:
-            low[column[i]] = z[i]
-    for i in range(n):
-        c = column[i]
-        if z[i] <= low[c] + column_height and z[i] > high[c]:
-            high[c] = z[i]
-    out = np.empty(n, np.bool_)
-    for i in range(n):
-        c = column[i]
-        out[i] = high[c] - low[c] > column_spread
-    return out
-
-
-def ring_lookup(edges: np.ndarray, lut_res: float = 0.5) -> np.ndarray:
-    """<np.int64: k> zone ring of ranges [k lut_res, (k + 1) lut_res); edges must be multiples of
-    lut_res (checked by GroundParams)."""
-    n = int(round(edges[-1] / lut_res))
-    centres = (np.arange(n) + 0.5) * lut_res
-    return np.ascontiguousarray(np.searchsorted(edges, centres, side="right") - 1, dtype=np.int64)
+def all_finite(x, y, z):
+    """``isfinite(x).all() and isfinite(y).all() and isfinite(z).all()``."""
+    for i in range(x.shape[0]):
+        if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(z[i])):
+            return False
+    return True
 
 
 @nb.njit(cache=True, inline="always")
-def _solve3(m, rhs):
-    """Cramer's rule for the 3 x 3 system ``m @ sol = rhs`` (symmetric positive definite here:
-    the ridge term keeps it so)."""
-    d = (m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]) - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
-         + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
-    sol = np.empty(3)
-    for j in range(3):
-        a00 = rhs[0] if j == 0 else m[0, 0]
-        a10 = rhs[1] if j == 0 else m[1, 0]
-        a20 = rhs[2] if j == 0 else m[2, 0]
-        a01 = rhs[0] if j == 1 else m[0, 1]
-        a11 = rhs[1] if j == 1 else m[1, 1]
-        a21 = rhs[2] if j == 1 else m[2, 1]
-        a02 = rhs[0] if j == 2 else m[0, 2]
-        a12 = rhs[1] if j == 2 else m[1, 2]
-        a22 = rhs[2] if j == 2 else m[2, 2]
-        sol[j] = (a00 * (a11 * a22 - a12 * a21) - a01 * (a10 * a22 - a12 * a20)
-                  + a02 * (a10 * a21 - a11 * a20)) / d
-    return sol
+def _turns(y, x):
+    """(atan2(y, x) + pi) / (2 pi) in [0, 1] (an 11th-order minimax arctangent on
+    [0, 1] and the octant symmetries: under 3e-7 turns, far below a 1/3 degree column sector)."""
+    ax, ay = abs(x), abs(y)
+    mx = max(ax, ay)
+    if mx == 0.0:
+        return 0.5
+    t = min(ax, ay) / mx
+    t2 = t * t
+    a = t * (0.99997726 + t2 * (-0.33262347 + t2 * (0.19354346 + t2 * (-0.11643287
+             + t2 * (0.05265332 + t2 * -0.01172120)))))
+    if ay > ax:
+        a = 0.5 * np.pi - a
+    if x < 0.0:
+        a = np.pi - a
+    if math.copysign(1.0, y) < 0.0:   # as arctan2: -0.0 is below the negative x axis
+        a = -a
+    return (a + np.pi) * (0.5 / np.pi)
 
 
 @nb.njit(cache=True)
-def fit_planes(x, y, z, vertical, zone, n_sectors, edges, start_height, seed_band, min_seeds,
-               slope_prior, step_tolerance, slope_change, max_slope, use_vertical):
-    """Ground plane of every zone bin by the outward walk (module docstring, steps 2-3).
+def polar_cells(x, y, column_sectors, column_size, n_columns, sector_ratio, ring_of_column,
+                first_column, ring_width):
+    """Zone bin of every point and its fine column cell within that bin, from one arctangent and
+    one sqrt per point.
 
-    :return: <np.float64: n_sectors * n_rings, 5>: (centre x, centre y, a, b, c) of each bin, the
-        plane being z = a + b (x - centre x) + c (y - centre y).
+    NumPy equivalent (up to 3e-7 turns of the arctangent, at sector edges)::
+
+        a = (arctan2(y, x) + pi) / (2 pi); r = hypot(x, y)
+        sc = minimum(floor(a * column_sectors), column_sectors - 1)     # column sector
+        rc = minimum(floor(r / column_size), n_columns - 1)             # column ring
+        ring = ring_of_column[rc]
+        zone = (sc // sector_ratio) * n_rings + ring
+        cell = (sc % sector_ratio) * ring_width + rc - first_column[ring]
+        return zone, cell                        # <np.int32: n> each
+
+    ``ring_of_column[rc]`` is the zone ring of column ring rc (n_rings its max + 1),
+    ``first_column[ring]`` that ring's first column ring and ``ring_width`` the widest ring's
+    column rings: the column cells nest in the zone bins, (zone, cell) names one column cell.
+    """
+    n = x.shape[0]
+    n_rings = ring_of_column[-1] + 1
+    zone = np.empty(n, np.int32)
+    cell = np.empty(n, np.int32)
+    inv_col = 1.0 / column_size
+    inv_ratio = 1.0 / sector_ratio
+    for i in range(n):
+        a = _turns(y[i], x[i])
+        r = math.sqrt(x[i] * x[i] + y[i] * y[i])
+        sc = min(int(a * column_sectors), column_sectors - 1)
+        rc = min(int(r * inv_col), n_columns - 1)
+        ring = ring_of_column[rc]
+        s = int((sc + 0.5) * inv_ratio)   # sc // sector_ratio, without an integer division
+        zone[i] = s * n_rings + ring
+        cell[i] = (sc - s * sector_ratio) * ring_width + rc - first_column[ring]
+    return zone, cell
+
+
+@nb.njit(cache=True)
+def sort_by_bin(zone, n_bins, x, y, z, cell):
+    """Counting sort of the points by zone bin.
+
+    NumPy equivalent::
+
+        order = argsort(zone, kind="stable")                          # <np.int32: n>
+        start = searchsorted(zone[order], arange(n_bins + 1))         # <np.int64: n_bins + 1>
+        return order, start, x[order], y[order], z[order], cell[order]
+
+    (bin b holds the sorted points start[b]:start[b + 1]).
+    """
+    n = zone.shape[0]
+    start = np.zeros(n_bins + 1, np.int64)
+    for i in range(n):
+        start[zone[i] + 1] += 1
+    for b in range(n_bins):
+        start[b + 1] += start[b]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int32)
+    xs = np.empty(n)
+    ys = np.empty(n)
+    zs = np.empty(n)
+    cells = np.empty(n, np.int32)
+    for i in range(n):
+        b = zone[i]
+        j = fill[b]
+        fill[b] = j + 1
+        order[j] = i
+        xs[j] = x[i]
+        ys[j] = y[i]
+        zs[j] = z[i]
+        cells[j] = cell[i]
+    return order, start, xs, ys, zs, cells
+
+
+@nb.njit(cache=True)
+def vertical_cells(start, cell, z, n_cells, column_height, column_spread):
+    """Whether each point's fine column cell holds a vertical structure.
+
+    NumPy equivalent, per column cell (zone bin ``b``, ``cell`` c)::
+
+        pts = (zone == b) & (cell == c)
+        low = z[pts].min(); high = z[pts & (z <= low + column_height)].max()
+        vertical[pts] = high - low > column_spread      # <np.bool: n>
+
+    The points come sorted by bin, bin ``b`` holding ``start[b]:start[b + 1]``
+    (:func:`sort_by_bin`); computed bin by bin in a scratch of one bin's ``n_cells`` cells.
+    """
+    out = np.empty(z.shape[0], np.bool_)
+    low = np.empty(n_cells)
+    high = np.empty(n_cells)
+    for b in range(start.shape[0] - 1):
+        lo, hi = start[b], start[b + 1]
+        for i in range(lo, hi):
+            low[cell[i]] = np.inf
+            high[cell[i]] = -np.inf
+        for i in range(lo, hi):
+            if z[i] < low[cell[i]]:
+                low[cell[i]] = z[i]
+        for i in range(lo, hi):
+            c = cell[i]
+            if z[i] <= low[c] + column_height and z[i] > high[c]:
+                high[c] = z[i]
+        for i in range(lo, hi):
+            c = cell[i]
+            out[i] = high[c] - low[c] > column_spread
+    return out
+
+
+def ring_lookup(edges: np.ndarray, column_size: float, n_columns: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Zone ring of each column ring [k column_size, (k + 1) column_size) (<np.int64: n_columns>;
+    rings past the last edge fall in the last zone ring), each zone ring's first column ring
+    (<np.int64: n_rings>) and the widest zone ring's number of column rings. Edges must be
+    multiples of column_size (checked by GroundParams)."""
+    centres = (np.arange(n_columns) + 0.5) * column_size
+    ring = np.minimum(np.searchsorted(edges, centres, side="right") - 1, len(edges) - 2)
+    n_rings = len(edges) - 1
+    first = np.searchsorted(ring, np.arange(n_rings), side="left")
+    counts = np.bincount(ring, minlength=n_rings)
+    return (np.ascontiguousarray(ring, dtype=np.int64), np.ascontiguousarray(first, dtype=np.int64),
+            int(max(counts.max(), 1)))
+
+
+@nb.njit(cache=True, inline="always")
+def _fit_band(x, y, z, vertical, lo, hi, cx, cy, a, b, c, band_lo, band_hi, lam, pb, pc):
+    """Ridge least-squares plane z = a' + b' u + c' v (u, v from (cx, cy)) through the points
+    ``lo:hi`` not ``vertical`` whose height above the plane (a, b, c) lies in [band_lo, band_hi], the slope
+    pulled towards (pb, pc) with weight ``lam``. :return: (n, a', b', c'), n the points used."""
+    n = su = sv = sz = suu = suv = svv = suz = svz = 0.0
+    for i in range(lo, hi):
+        if vertical[i]:
+            continue
+        u = x[i] - cx
+        v = y[i] - cy
+        e = z[i] - (a + b * u + c * v)
+        if e < band_lo or e > band_hi:
+            continue
+        n += 1.0
+        su += u
+        sv += v
+        sz += z[i]
+        suu += u * u
+        suv += u * v
+        svv += v * v
+        suz += u * z[i]
+        svz += v * z[i]
+    if n == 0.0:
+        return 0.0, a, b, c
+    # normal equations [[n, su, sv], [su, suu + lam, suv], [sv, suv, svv + lam]] (a', b', c')
+    # = (sz, suz + lam pb, svz + lam pc), symmetric positive definite: Cramer's rule
+    m11 = suu + lam
+    m22 = svv + lam
+    r1 = suz + lam * pb
+    r2 = svz + lam * pc
+    c00 = m11 * m22 - suv * suv
+    c01 = su * m22 - suv * sv
+    c02 = su * suv - m11 * sv
+    det = n * c00 - su * c01 + sv * c02
+    a_ = (sz * c00 - su * (r1 * m22 - suv * r2) + sv * (r1 * suv - m11 * r2)) / det
+    b_ = (n * (r1 * m22 - suv * r2) - sz * c01 + sv * (su * r2 - r1 * sv)) / det
+    c_ = (n * (m11 * r2 - r1 * suv) - su * (su * r2 - r1 * sv) + sz * c02) / det
+    return n, a_, b_, c_
+
+
+@nb.njit(cache=True)
+def fit_planes(x, y, z, vertical, start, n_sectors, edges, start_height, seed_band, min_seeds,
+               slope_prior, step_tolerance, slope_change, max_slope, max_rise, cross_sectors, cross_min):
+    """Ground plane of every zone bin by the outward walk (module docstring, steps 3-4).
+
+    The points come sorted by bin, bin ``b`` holding ``start[b]:start[b + 1]`` (:func:`sort_by_bin`).
+
+    :return: <np.float64: n_sectors * n_rings, 6>: (centre x, centre y, a, b, c, how) of each bin,
+        the plane being z = a + b (x - centre x) + c (y - centre y); ``how`` is 1 where the bin's
+        own fit was accepted, 3 where it took a neighbour sector's plane, 0 or 2 where it carries
+        the previous bin's plane (without seeds, or with its fit rejected).
     """
     n_rings = edges.shape[0] - 1
     n_bins = n_sectors * n_rings
-    low = np.full(n_bins, np.inf)
     lowest = np.full(n_bins, -1, np.int64)   # the bin's lowest point of any kind
-    for i in range(z.shape[0]):
-        b = zone[i]
-        if (use_vertical or not vertical[i]) and z[i] < low[b]:
-            low[b] = z[i]
-        if lowest[b] < 0 or z[i] < z[lowest[b]]:
-            lowest[b] = i
-    planes = np.empty((n_bins, 5))
+    fill = np.empty(n_sectors, np.int64)
+    planes = np.zeros((n_bins, 6))
     two_pi = 2.0 * np.pi
     for s in range(n_sectors):
         az = (s + 0.5) / n_sectors * two_pi - np.pi
@@ -198,112 +315,167 @@ def fit_planes(x, y, z, vertical, zone, n_sectors, edges, start_height, seed_ban
             rc = 0.5 * (edges[k] + edges[k + 1])
             planes[s * n_rings + k, 0] = rc * ca
             planes[s * n_rings + k, 1] = rc * sa
-    # seed sums per bin, coordinates relative to the bin centre: n, u, v, z, uu, uv, vv, uz, vz
-    sums = np.zeros((n_bins, 9))
-    for i in range(z.shape[0]):
-        b = zone[i]
-        if (vertical[i] and not use_vertical) or z[i] > low[b] + seed_band:
-            continue
-        u = x[i] - planes[b, 0]
-        v = y[i] - planes[b, 1]
-        sums[b, 0] += 1.0
-        sums[b, 1] += u
-        sums[b, 2] += v
-        sums[b, 3] += z[i]
-        sums[b, 4] += u * u
-        sums[b, 5] += u * v
-        sums[b, 6] += v * v
-        sums[b, 7] += u * z[i]
-        sums[b, 8] += v * z[i]
-    m = np.empty((3, 3))
-    rhs = np.empty(3)
-    for s in range(n_sectors):
-        px, py = 0.0, 0.0          # the previous plane: origin, height, slope
-        pa, pb, pc = start_height, 0.0, 0.0
-        ax, ay = 0.0, 0.0          # centre of the last bin whose own plane was accepted
-        for k in range(n_rings):
+    # the walk's state per sector: the previous plane (origin, height, slope) and the centre of
+    # the last bin whose own plane was accepted
+    px = np.zeros(n_sectors)
+    py = np.zeros(n_sectors)
+    pa = np.full(n_sectors, start_height)
+    pb = np.zeros(n_sectors)
+    pc = np.zeros(n_sectors)
+    ax = np.zeros(n_sectors)
+    ay = np.zeros(n_sectors)
+    hn = np.empty(max(2 * cross_sectors, 1))
+    hq = np.empty(max(2 * cross_sectors, 1), np.int64)
+    for k in range(n_rings):
+        for s in range(n_sectors):
             b = s * n_rings + k
             cx, cy = planes[b, 0], planes[b, 1]
-            pred = pa + pb * (cx - px) + pc * (cy - py)
-            a_new, b_new, c_new = pred, pb, pc
-            n = sums[b, 0]
-            if n >= min_seeds:
-                lam = slope_prior
-                m[0, 0], m[0, 1], m[0, 2] = n, sums[b, 1], sums[b, 2]
-                m[1, 0], m[1, 1], m[1, 2] = sums[b, 1], sums[b, 4] + lam, sums[b, 5]
-                m[2, 0], m[2, 1], m[2, 2] = sums[b, 2], sums[b, 5], sums[b, 6] + lam
-                rhs[0] = sums[b, 3]
-                rhs[1] = sums[b, 7] + lam * pb
-                rhs[2] = sums[b, 8] + lam * pc
-                sol = _solve3(m, rhs)
-                d = math.sqrt((cx - ax) ** 2 + (cy - ay) ** 2)
-                if (abs(sol[0] - pred) <= step_tolerance + slope_change * d
-                        and sol[1] * sol[1] + sol[2] * sol[2] <= max_slope * max_slope):
-                    a_new, b_new, c_new = sol[0], sol[1], sol[2]
-                    ax, ay = cx, cy
-            j = lowest[b]
-            if j >= 0:
-                # nothing lies below the ground: lower the plane under the bin's lowest point
-                over = a_new + b_new * (x[j] - cx) + c_new * (y[j] - cy) - z[j]
-                if over > 0.0:
-                    a_new -= over
+            pred = pa[s] + pb[s] * (cx - px[s]) + pc[s] * (cy - py[s])
+            a_new, b_new, c_new = pred, pb[s], pc[s]
+            planes[b, 5] = 0.0
+            lo, hi = start[b], start[b + 1]
+            # seeds: within seed_band of the lowest non-vertical point, heights taken from the
+            # predicted plane (so a grade does not confine them to the bin's near edge)
+            emin = np.inf
+            low = np.inf
+            for i in range(lo, hi):
+                if z[i] < low:
+                    low = z[i]
+                    lowest[b] = i
+                if vertical[i]:
+                    continue
+                e = z[i] - (pred + pb[s] * (x[i] - cx) + pc[s] * (y[i] - cy))
+                if e < emin:
+                    emin = e
+            if hi - lo < min_seeds:
+                emin = np.inf
+            if emin < np.inf:
+                n, fa, fb, fc = _fit_band(x, y, z, vertical, lo, hi, cx, cy, pred, pb[s], pc[s],
+                                          emin, emin + seed_band, slope_prior, pb[s], pc[s])
+                d = math.sqrt((cx - ax[s]) ** 2 + (cy - ay[s]) ** 2)
+                # the ground may rise above the prediction by a bounded amount, fall by any
+                # that a grade change over the unseen stretch d explains
+                allow = step_tolerance + slope_change * d
+                if (n >= min_seeds and pred - allow <= fa <= pred + min(allow, step_tolerance + max_rise)
+                        and fb * fb + fc * fc <= max_slope * max_slope):
+                    a_new, b_new, c_new = fa, fb, fc
+                    ax[s], ay[s] = cx, cy
+                    planes[b, 5] = 1.0
+                else:
+                    planes[b, 5] = 2.0
             planes[b, 2] = a_new
             planes[b, 3] = b_new
             planes[b, 4] = c_new
-            px, py, pa, pb, pc = cx, cy, a_new, b_new, c_new
+        # cross-sector check: the ground is one smooth surface. A bin without an accepted plane
+        # of its own whose carried plane is more than step_tolerance off the median of its
+        # neighbours' accepted planes (at least cross_min of the 2 cross_sectors nearest
+        # sectors, each evaluated at this bin's centre) takes the median neighbour's plane.
+        for s in range(n_sectors):
+            b = s * n_rings + k
+            fill[s] = -1
+            if planes[b, 5] == 1.0:
+                continue
+            cx, cy = planes[b, 0], planes[b, 1]
+            m = 0
+            for j in range(-cross_sectors, cross_sectors + 1):
+                q = ((s + j) % n_sectors) * n_rings + k
+                if j == 0 or planes[q, 5] != 1.0:
+                    continue
+                h = planes[q, 2] + planes[q, 3] * (cx - planes[q, 0]) + planes[q, 4] * (cy - planes[q, 1])
+                t = m   # insertion sort, keeping the bin index alongside
+                while t > 0 and hn[t - 1] > h:
+                    hn[t] = hn[t - 1]
+                    hq[t] = hq[t - 1]
+                    t -= 1
+                hn[t] = h
+                hq[t] = q
+                m += 1
+            if m >= cross_min and m > 0 and abs(hn[(m - 1) // 2] - planes[b, 2]) > step_tolerance:
+                fill[s] = hq[(m - 1) // 2]
+        for s in range(n_sectors):
+            b = s * n_rings + k
+            q = fill[s]
+            if q >= 0:
+                cx, cy = planes[b, 0], planes[b, 1]
+                planes[b, 2] = planes[q, 2] + planes[q, 3] * (cx - planes[q, 0]) + planes[q, 4] * (cy - planes[q, 1])
+                planes[b, 3] = planes[q, 3]
+                planes[b, 4] = planes[q, 4]
+                planes[b, 5] = 3.0
+        for s in range(n_sectors):
+            b = s * n_rings + k
+            cx, cy = planes[b, 0], planes[b, 1]
+            j = lowest[b]
+            if j >= 0:
+                # nothing lies below the ground: lower the plane under the bin's lowest point
+                over = planes[b, 2] + planes[b, 3] * (x[j] - cx) + planes[b, 4] * (y[j] - cy) - z[j]
+                if over > 0.0:
+                    planes[b, 2] -= over
+            px[s], py[s], pa[s], pb[s], pc[s] = cx, cy, planes[b, 2], planes[b, 3], planes[b, 4]
     return planes
 
 
 @nb.njit(cache=True)
-def label_points(x, y, z, vertical, zone, planes, n_sectors, n_rings, height_threshold, curb_height,
-                 vertical_threshold):
-    """Step 4 of the module docstring. :return: <np.bool: n>, True for ground."""
-    n = z.shape[0]
-    out = np.empty(n, np.bool_)
-    for i in range(n):
-        b = zone[i]
-        h = z[i] - (planes[b, 2] + planes[b, 3] * (x[i] - planes[b, 0]) + planes[b, 4] * (y[i] - planes[b, 1]))
-        if vertical[i]:
-            out[i] = h <= vertical_threshold
-            continue
-        if h <= height_threshold:
-            out[i] = True
-            continue
-        # a raised flat surface (sidewalk, verge) in a bin whose plane is the road's: its cell
-        # is not vertical, so up to curb_height is ground
-        ground = False
-        if h <= curb_height:
-            s = b // n_rings
-            k = b - s * n_rings
-            for ds, dk in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-                kk = k + dk
-                if kk < 0 or kk >= n_rings:
-                    continue
-                q = ((s + ds) % n_sectors) * n_rings + kk
-                hq = z[i] - (planes[q, 2] + planes[q, 3] * (x[i] - planes[q, 0])
-                             + planes[q, 4] * (y[i] - planes[q, 1]))
-                if abs(hq) <= height_threshold:
-                    ground = True
-                    break
-        out[i] = ground
+def label_points(x, y, z, vertical, start, order, planes, n_sectors, n_rings, height_threshold,
+                 curb_height, vertical_threshold):
+    """Step 5 of the module docstring, on the points sorted by bin (:func:`sort_by_bin`).
+
+    :return: <np.bool: n> in the original point order (sorted point j is point ``order[j]``),
+        True for ground.
+    """
+    out = np.empty(z.shape[0], np.bool_)
+    for b in range(n_sectors * n_rings):
+        s = b // n_rings
+        k = b - s * n_rings
+        cx, cy, pa, pb, pc = planes[b, 0], planes[b, 1], planes[b, 2], planes[b, 3], planes[b, 4]
+        for i in range(start[b], start[b + 1]):
+            h = z[i] - (pa + pb * (x[i] - cx) + pc * (y[i] - cy))
+            if vertical[i]:
+                out[order[i]] = h <= vertical_threshold
+                continue
+            if h <= height_threshold:
+                out[order[i]] = True
+                continue
+            # a raised flat surface (sidewalk, verge) in a bin whose plane is the road's: its
+            # cell is not vertical, so up to curb_height is ground
+            ground = False
+            if h <= curb_height:
+                for ds, dk in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+                    kk = k + dk
+                    if kk < 0 or kk >= n_rings:
+                        continue
+                    q = ((s + ds) % n_sectors) * n_rings + kk
+                    hq = z[i] - (planes[q, 2] + planes[q, 3] * (x[i] - planes[q, 0])
+                                 + planes[q, 4] * (y[i] - planes[q, 1]))
+                    if abs(hq) <= height_threshold:
+                        ground = True
+                        break
+            out[order[i]] = ground
     return out
 
 
-_SCRATCH = threading.local()
-
-
-def _scratch(n_cells: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-thread scratch for :func:`vertical_cells` (a fresh 3 MB pair per sweep costs page
-    faults that dominated the segmenter's time)."""
-    buf = getattr(_SCRATCH, "buf", None)
-    if buf is None or buf[0].shape[0] != n_cells:
-        buf = _SCRATCH.buf = (np.empty(n_cells), np.empty(n_cells))
-    return buf
+@nb.njit(cache=True)
+def _segment(x, y, z, column_sectors, column_size, n_columns, sector_ratio, ring_of_column,
+             first_column, width, n_sectors, edges, start_height, column_height, column_spread,
+             seed_band, min_seeds, slope_prior, step_tolerance, slope_change, max_slope, max_rise,
+             cross_sectors, cross_min, height_threshold, curb_height, vertical_threshold):
+    """The five kernels in a row (one compiled call per sweep): :return: <np.bool: n> ground."""
+    n_rings = edges.shape[0] - 1
+    zone, cell = polar_cells(x, y, column_sectors, column_size, n_columns, sector_ratio,
+                             ring_of_column, first_column, width)
+    # every kernel after this one reads the points bin by bin: sort them once
+    order, start, xs, ys, zs, cells = sort_by_bin(zone, n_sectors * n_rings, x, y, z, cell)
+    vertical = vertical_cells(start, cells, zs, sector_ratio * width, column_height, column_spread)
+    planes = fit_planes(xs, ys, zs, vertical, start, n_sectors, edges, start_height, seed_band,
+                        min_seeds, slope_prior, step_tolerance, slope_change, max_slope, max_rise,
+                        cross_sectors, cross_min)
+    return label_points(xs, ys, zs, vertical, start, order, planes, n_sectors, n_rings,
+                        height_threshold, curb_height, vertical_threshold)
 
 
 @functools.lru_cache(maxsize=8)
-def _ring_lut(edges: tuple[float, ...]) -> np.ndarray:
-    return ring_lookup(np.asarray(edges, dtype=np.float64))
+def _ring_lut(edges: tuple[float, ...], column_size: float, n_columns: int):
+    e = np.asarray(edges, dtype=np.float64)
+    return (e,) + ring_lookup(e, column_size, n_columns)
 
 
 def segment_ground(points: np.ndarray, params: GroundParams = GroundParams()) -> np.ndarray:
@@ -314,18 +486,17 @@ def segment_ground(points: np.ndarray, params: GroundParams = GroundParams()) ->
         Must be finite (see :func:`ogmbench.validation.drop_nonfinite`).
     :return: <np.bool: n>, True for ground returns.
     """
-    pts = as_points(points, "points", finite=True)
+    pts = as_points(points, "points")
     x, y, z = (np.ascontiguousarray(pts[k], dtype=np.float64) for k in range(3))
+    if not all_finite(x, y, z):
+        raise ValueError("points contains NaN or Inf; drop them first (drop_nonfinite)")
     if x.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    n_col = max(1, int(np.ceil(params.max_range / params.column_size)))
-    edges = np.asarray(params.zone_edges, dtype=np.float64)
-    zone, column = polar_cells(x, y, params.n_sectors, _ring_lut(params.zone_edges), 0.5,
-                               params.column_sectors, params.column_size, n_col)
-    low, high = _scratch(params.column_sectors * n_col)
-    vertical = vertical_cells(column, z, low, high, params.column_height, params.column_spread)
-    planes = fit_planes(x, y, z, vertical, zone, params.n_sectors, edges, -params.origin_height,
-                        params.seed_band, params.min_seeds, params.slope_prior, params.step_tolerance,
-                        params.slope_change, params.max_slope, params.vertical_seeds)
-    return label_points(x, y, z, vertical, zone, planes, params.n_sectors, len(edges) - 1,
-                        params.height_threshold, params.curb_height, params.vertical_threshold)
+    p = params
+    n_col = max(1, int(np.ceil(p.max_range / p.column_size)))
+    edges, ring_of_column, first_column, width = _ring_lut(p.zone_edges, p.column_size, n_col)
+    return _segment(x, y, z, p.column_sectors, p.column_size, n_col, p.column_sectors // p.n_sectors,
+                    ring_of_column, first_column, width, p.n_sectors, edges, -p.origin_height,
+                    p.column_height, p.column_spread, p.seed_band, p.min_seeds, p.slope_prior,
+                    p.step_tolerance, p.slope_change, p.max_slope, p.max_rise, p.cross_sectors,
+                    p.cross_min, p.height_threshold, p.curb_height, p.vertical_threshold)

@@ -118,3 +118,14 @@ def test_curb_is_not_an_obstacle_but_a_car_side_is_on_a_grade_at_40m(grade):
     on_curb = (cloud[1, keep] > 5.5) & (cloud[1, keep] < 7.0) & (np.hypot(cloud[0, keep], cloud[1, keep]) > 30)
     assert ground[on_curb].mean() > 0.99 and ground.mean() > 0.99
     assert not found_car.any()
+
+
+def test_wall_seen_past_an_occlusion_by_its_lowest_ring_alone_is_not_ground():
+    # Road up to 10 m, nothing between 10 and 38 m (occluded), then a wall of which only one ring
+    # 1.7 m up and two rings above 6.5 m are visible (a tree hides its middle): that lowest ring
+    # is alone in its column, so not vertical; a rise that large is not the road's.
+    road = ring_cloud(lambda x, y: 0 * x, ranges=np.arange(3.0, 10.0, 0.5))
+    wall = np.concatenate([ring_cloud(lambda x, y, h=h: h + 0 * x, ranges=np.array([38.0]))
+                           for h in (1.7, 6.8, 7.6)], axis=1)
+    labels = segment_ground(np.concatenate([road, wall], axis=1))
+    assert labels[:road.shape[1]].all() and not labels[road.shape[1]:].any()

@@ -5,7 +5,8 @@ nuScenes-lidarseg labels key frames). Points go through the same selection as th
 pipeline (finite, beyond ``min_range``, off the ego body); ``noise`` and ``vehicle.ego`` points
 are left out; ``flat.*`` classes are ground. Reported, per method and per range band (horizontal
 distance from the sensor) and over all: precision and recall of each of the two classes (ground,
-non-ground), the share of every lidarseg class labelled right, and the time per sweep. With
+non-ground), the share of every lidarseg class labelled right, and the time per sweep (wall and
+process CPU time). With
 ``compare=("patchworkpp",)`` Patchwork++ (``pypatchworkpp``, the ``patchworkpp`` extra) runs on
 the very same selected points, its time measured the same way.
 """
@@ -86,12 +87,21 @@ def bench_ground(dataroots, version: str, max_sweeps: int = 400,
     unknown = [m for m in compare if m not in METHODS[1:]]
     if unknown:
         raise ValueError(f"--compare: unknown method {unknown[0]!r}; choose from {', '.join(METHODS[1:])}")
-    methods = {"ogmbench": lambda sensor, h: segment_ground(sensor, replace(params.ground, origin_height=h))}
+    by_height = {}   # the parameters per sensor height, made once (as Patchwork++'s instances)
+
+    def ours(sensor, h):
+        p = by_height.get(h)
+        if p is None:
+            p = by_height[h] = replace(params.ground, origin_height=h)
+        return segment_ground(sensor, p)
+
+    methods = {"ogmbench": ours}
     if "patchworkpp" in compare:
         methods["patchworkpp"] = _Patchwork()
     conf = {m: defaultdict(_empty) for m in methods}
     by_class = {m: defaultdict(lambda: [0, 0]) for m in methods}
     seconds = dict.fromkeys(methods, 0.0)
+    cpu_seconds = dict.fromkeys(methods, 0.0)
     sweeps = 0
     for dataroot in dataroots:
         nusc = load_nuscenes(dataroot, version)
@@ -123,9 +133,10 @@ def bench_ground(dataroots, version: str, max_sweeps: int = 400,
             for m, fn in methods.items():
                 if sweeps == 0:
                     fn(sensor, height)  # compile / initialise outside the timing
-                start = time.perf_counter()
+                start, cpu = time.perf_counter(), time.process_time()
                 found = fn(sensor, height)
                 seconds[m] += time.perf_counter() - start
+                cpu_seconds[m] += time.process_time() - cpu
                 found = found[valid]
                 _add(conf[m]["all"], truth, found)
                 for k, (lo, hi) in enumerate(BANDS):
@@ -144,6 +155,7 @@ def bench_ground(dataroots, version: str, max_sweeps: int = 400,
         bands = {band_name(lo, hi): _scores(conf[m][band_name(lo, hi)]) for lo, hi in BANDS}
         out["methods"][m] = {
             "ms_per_sweep": 1e3 * seconds[m] / max(sweeps, 1),
+            "cpu_ms_per_sweep": 1e3 * cpu_seconds[m] / max(sweeps, 1),
             "all": _scores(conf[m]["all"]),
             "bands": bands,
             "class_correct": {k: round(v[0] / max(v[1], 1), 4) for k, v in sorted(by_class[m].items())},
@@ -164,6 +176,6 @@ def format_ground_report(res: dict) -> str:
                          f"{s['nonground_precision']:7.4f} {s['nonground_recall']:7.4f} "
                          f"{s['ground_points']:8d} {s['nonground_points']:9d}")
     for m, r in res["methods"].items():
-        lines.append(f"{m}: {r['ms_per_sweep']:.2f} ms per sweep; share right per class: "
+        lines.append(f"{m}: {r['ms_per_sweep']:.2f} ms per sweep ({r['cpu_ms_per_sweep']:.2f} ms CPU); share right per class: "
                      + ", ".join(f"{k} {v:.3f}" for k, v in r["class_correct"].items()))
     return "\n".join(lines)
