@@ -97,41 +97,28 @@ class GroundParams:
             raise ValueError("GroundParams.cross_sectors must be >= 0")
 
 
-@nb.njit(cache=True)
-def all_finite(x, y, z):
-    """``isfinite(x).all() and isfinite(y).all() and isfinite(z).all()``."""
-    for i in range(x.shape[0]):
-        if not (math.isfinite(x[i]) and math.isfinite(y[i]) and math.isfinite(z[i])):
-            return False
-    return True
-
-
 @nb.njit(cache=True, inline="always")
 def _turns(y, x):
     """(atan2(y, x) + pi) / (2 pi) in [0, 1] (an 11th-order minimax arctangent on
-    [0, 1] and the octant symmetries: under 3e-7 turns, far below a 1/3 degree column sector)."""
+    [0, 1] and the octant symmetries: under 3e-7 turns, far below a 1/3 degree column sector).
+    Branch-free (selects only, no division check), so a loop over points vectorises."""
     ax, ay = abs(x), abs(y)
     mx = max(ax, ay)
-    if mx == 0.0:
-        return 0.5
-    t = min(ax, ay) / mx
+    t = min(ax, ay) / mx              # nan at the origin, replaced below
     t2 = t * t
     a = t * (0.99997726 + t2 * (-0.33262347 + t2 * (0.19354346 + t2 * (-0.11643287
              + t2 * (0.05265332 + t2 * -0.01172120)))))
-    if ay > ax:
-        a = 0.5 * np.pi - a
-    if x < 0.0:
-        a = np.pi - a
-    if math.copysign(1.0, y) < 0.0:   # as arctan2: -0.0 is below the negative x axis
-        a = -a
-    return (a + np.pi) * (0.5 / np.pi)
+    a = 0.5 * np.pi - a if ay > ax else a
+    a = np.pi - a if x < 0.0 else a
+    a = -a if math.copysign(1.0, y) < 0.0 else a   # as arctan2: -0.0 is below the negative x axis
+    return 0.5 if mx == 0.0 else (a + np.pi) * (0.5 / np.pi)
 
 
-@nb.njit(cache=True)
-def polar_cells(x, y, column_sectors, column_size, n_columns, sector_ratio, ring_of_column,
+@nb.njit(cache=True, error_model="numpy")
+def polar_cells(x, y, z, column_sectors, column_size, n_columns, sector_ratio, ring_of_column,
                 first_column, ring_width):
     """Zone bin of every point and its fine column cell within that bin, from one arctangent and
-    one sqrt per point.
+    one sqrt per point; the number of points in each bin; whether every coordinate is finite.
 
     NumPy equivalent (up to 3e-7 turns of the arctangent, at sector edges)::
 
@@ -141,49 +128,61 @@ def polar_cells(x, y, column_sectors, column_size, n_columns, sector_ratio, ring
         ring = ring_of_column[rc]
         zone = (sc // sector_ratio) * n_rings + ring
         cell = (sc % sector_ratio) * ring_width + rc - first_column[ring]
-        return zone, cell                        # <np.int32: n> each
+        count = bincount(zone, minlength=column_sectors // sector_ratio * n_rings)
+        return zone, cell, count, isfinite([x, y, z]).all()   # <np.int32: n> twice, <np.int64>, bool
 
     ``ring_of_column[rc]`` is the zone ring of column ring rc (n_rings its max + 1),
     ``first_column[ring]`` that ring's first column ring and ``ring_width`` the widest ring's
     column rings: the column cells nest in the zone bins, (zone, cell) names one column cell.
+    Zone and cell of a non-finite point are in range but meaningless.
     """
     n = x.shape[0]
     n_rings = ring_of_column[-1] + 1
-    zone = np.empty(n, np.int32)
-    cell = np.empty(n, np.int32)
+    zone = np.empty(n, np.int32)   # the column sector first,
+    cell = np.empty(n, np.int32)   # the column ring first
+    count = np.zeros(column_sectors // sector_ratio * n_rings, np.int64)
     inv_col = 1.0 / column_size
     inv_ratio = 1.0 / sector_ratio
+    finite = True
+    for i in range(n):   # without a branch or a table: this loop vectorises
+        xi, yi = x[i], y[i]
+        finite &= math.isfinite(xi) & math.isfinite(yi) & math.isfinite(z[i])
+        a = _turns(yi, xi)
+        r = math.sqrt(xi * xi + yi * yi)
+        # max(., 0) only keeps a non-finite point's (meaningless) indices in range
+        zone[i] = max(min(int(a * column_sectors), column_sectors - 1), 0)
+        cell[i] = max(min(int(r * inv_col), n_columns - 1), 0)
     for i in range(n):
-        a = _turns(y[i], x[i])
-        r = math.sqrt(x[i] * x[i] + y[i] * y[i])
-        sc = min(int(a * column_sectors), column_sectors - 1)
-        rc = min(int(r * inv_col), n_columns - 1)
+        sc, rc = zone[i], cell[i]
         ring = ring_of_column[rc]
         s = int((sc + 0.5) * inv_ratio)   # sc // sector_ratio, without an integer division
-        zone[i] = s * n_rings + ring
+        b = s * n_rings + ring
+        zone[i] = b
         cell[i] = (sc - s * sector_ratio) * ring_width + rc - first_column[ring]
-    return zone, cell
+        count[b] += 1
+    return zone, cell, count, finite
 
 
 @nb.njit(cache=True)
-def sort_by_bin(zone, n_bins, x, y, z, cell):
-    """Counting sort of the points by zone bin.
+def sort_by_bin(zone, count, x, y, z, cell):
+    """Counting sort of the points by zone bin (``count``: the points in each bin).
 
     NumPy equivalent::
 
         order = argsort(zone, kind="stable")                          # <np.int32: n>
-        start = searchsorted(zone[order], arange(n_bins + 1))         # <np.int64: n_bins + 1>
+        start = concatenate([[0], cumsum(count)])                     # <np.int64: n_bins + 1>
         return order, start, x[order], y[order], z[order], cell[order]
 
     (bin b holds the sorted points start[b]:start[b + 1]).
     """
     n = zone.shape[0]
-    start = np.zeros(n_bins + 1, np.int64)
-    for i in range(n):
-        start[zone[i] + 1] += 1
+    n_bins = count.shape[0]
+    start = np.empty(n_bins + 1, np.int64)
+    fill = np.empty(n_bins, np.int64)
+    start[0] = 0
     for b in range(n_bins):
-        start[b + 1] += start[b]
-    fill = start[:-1].copy()
+        fill[b] = start[b]
+        start[b + 1] = start[b] + count[b]
     order = np.empty(n, np.int32)
     xs = np.empty(n)
     ys = np.empty(n)
@@ -201,38 +200,39 @@ def sort_by_bin(zone, n_bins, x, y, z, cell):
     return order, start, xs, ys, zs, cells
 
 
-@nb.njit(cache=True)
-def vertical_cells(start, cell, z, n_cells, column_height, column_spread):
-    """Whether each point's fine column cell holds a vertical structure.
+@nb.njit(cache=True, inline="always")
+def _tall_cells(lo, hi, cell, z, low, tall, column_height, column_spread):
+    """The vertical-column test of one zone bin (sorted points ``lo:hi``, their fine
+    column cells ``cell``): sets ``tall[c]`` for each column cell c of the bin and returns the
+    index of the bin's lowest point (the first of equals; -1 for an empty bin).
 
-    NumPy equivalent, per column cell (zone bin ``b``, ``cell`` c)::
+    NumPy equivalent, per column cell c of the bin::
 
-        pts = (zone == b) & (cell == c)
-        low = z[pts].min(); high = z[pts & (z <= low + column_height)].max()
-        vertical[pts] = high - low > column_spread      # <np.bool: n>
+        pts = cell[lo:hi] == c; zc = z[lo:hi][pts]
+        low = zc.min(); high = zc[zc <= low + column_height].max()
+        tall[c] = high - low > column_spread
 
-    The points come sorted by bin, bin ``b`` holding ``start[b]:start[b + 1]``
-    (:func:`sort_by_bin`); computed bin by bin in a scratch of one bin's ``n_cells`` cells.
+    computed as ``any((zc <= low + column_height) & (zc - low > column_spread))`` (the same: z -
+    low rounds monotonically in z). ``low``, ``tall`` and ``seen`` (the bin that last wrote a
+    cell; distinct bins, distinct ``b``) are one bin's scratch.
     """
-    out = np.empty(z.shape[0], np.bool_)
-    low = np.empty(n_cells)
-    high = np.empty(n_cells)
-    for b in range(start.shape[0] - 1):
-        lo, hi = start[b], start[b + 1]
-        for i in range(lo, hi):
-            low[cell[i]] = np.inf
-            high[cell[i]] = -np.inf
-        for i in range(lo, hi):
-            if z[i] < low[cell[i]]:
-                low[cell[i]] = z[i]
-        for i in range(lo, hi):
-            c = cell[i]
-            if z[i] <= low[c] + column_height and z[i] > high[c]:
-                high[c] = z[i]
-        for i in range(lo, hi):
-            c = cell[i]
-            out[i] = high[c] - low[c] > column_spread
-    return out
+    lowest = -1
+    zmin = np.inf
+    for i in range(lo, hi):
+        low[cell[i]] = np.inf
+        tall[cell[i]] = False
+    # selects, not branches, from here on: which way a point goes is a coin flip
+    for i in range(lo, hi):
+        c = cell[i]
+        zi = z[i]
+        lowest = i if zi < zmin else lowest
+        zmin = min(zmin, zi)
+        low[c] = min(low[c], zi)
+    for i in range(lo, hi):
+        c = cell[i]
+        zi = z[i]
+        tall[c] |= (zi <= low[c] + column_height) & (zi - low[c] > column_spread)
+    return lowest
 
 
 def ring_lookup(edges: np.ndarray, column_size: float, n_columns: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -256,22 +256,22 @@ def _fit_band(x, y, z, vertical, lo, hi, cx, cy, a, b, c, band_lo, band_hi, lam,
     pulled towards (pb, pc) with weight ``lam``. :return: (n, a', b', c'), n the points used."""
     n = su = sv = sz = suu = suv = svv = suz = svz = 0.0
     for i in range(lo, hi):
-        if vertical[i]:
-            continue
         u = x[i] - cx
         v = y[i] - cy
-        e = z[i] - (a + b * u + c * v)
-        if e < band_lo or e > band_hi:
-            continue
-        n += 1.0
-        su += u
-        sv += v
-        sz += z[i]
-        suu += u * u
-        suv += u * v
-        svv += v * v
-        suz += u * z[i]
-        svz += v * z[i]
+        zi = z[i]
+        e = zi - (a + b * u + c * v)
+        # a select, not a branch (a seed or not is a coin flip); adding 0.0 to a sum that
+        # started at 0.0 leaves it exactly as it was
+        w = (not vertical[i]) & (e >= band_lo) & (e <= band_hi)
+        n += 1.0 if w else 0.0
+        su += u if w else 0.0
+        sv += v if w else 0.0
+        sz += zi if w else 0.0
+        suu += u * u if w else 0.0
+        suv += u * v if w else 0.0
+        svv += v * v if w else 0.0
+        suz += u * zi if w else 0.0
+        svz += v * zi if w else 0.0
     if n == 0.0:
         return 0.0, a, b, c
     # normal equations [[n, su, sv], [su, suu + lam, suv], [sv, suv, svv + lam]] (a', b', c')
@@ -291,30 +291,55 @@ def _fit_band(x, y, z, vertical, lo, hi, cx, cy, a, b, c, band_lo, band_hi, lam,
 
 
 @nb.njit(cache=True)
-def fit_planes(x, y, z, vertical, start, n_sectors, edges, start_height, seed_band, min_seeds,
-               slope_prior, step_tolerance, slope_change, max_slope, max_rise, cross_sectors, cross_min):
-    """Ground plane of every zone bin by the outward walk (module docstring, steps 3-4).
+def bin_centres(n_sectors, edges):
+    """Centre (x, y) of every zone bin (sector-major: bin s * n_rings + k is sector s, ring k).
 
-    The points come sorted by bin, bin ``b`` holding ``start[b]:start[b + 1]`` (:func:`sort_by_bin`).
+    NumPy equivalent::
 
-    :return: <np.float64: n_sectors * n_rings, 6>: (centre x, centre y, a, b, c, how) of each bin,
-        the plane being z = a + b (x - centre x) + c (y - centre y); ``how`` is 1 where the bin's
-        own fit was accepted, 3 where it took a neighbour sector's plane, 0 or 2 where it carries
-        the previous bin's plane (without seeds, or with its fit rejected).
+        az = (arange(n_sectors) + 0.5) / n_sectors * 2 pi - pi; rc = (edges[:-1] + edges[1:]) / 2
+        return stack([outer(cos(az), rc), outer(sin(az), rc)], -1).reshape(-1, 2)   # <np.float64>
     """
     n_rings = edges.shape[0] - 1
-    n_bins = n_sectors * n_rings
-    lowest = np.full(n_bins, -1, np.int64)   # the bin's lowest point of any kind
-    fill = np.empty(n_sectors, np.int64)
-    planes = np.zeros((n_bins, 6))
+    out = np.empty((n_sectors * n_rings, 2))
     two_pi = 2.0 * np.pi
     for s in range(n_sectors):
         az = (s + 0.5) / n_sectors * two_pi - np.pi
         ca, sa = math.cos(az), math.sin(az)
         for k in range(n_rings):
             rc = 0.5 * (edges[k] + edges[k + 1])
-            planes[s * n_rings + k, 0] = rc * ca
-            planes[s * n_rings + k, 1] = rc * sa
+            out[s * n_rings + k, 0] = rc * ca
+            out[s * n_rings + k, 1] = rc * sa
+    return out
+
+
+@nb.njit(cache=True)
+def fit_planes(x, y, z, cell, start, n_cells, column_height, column_spread, n_sectors, centres,
+               start_height, seed_band, min_seeds, slope_prior, step_tolerance, slope_change,
+               max_slope, max_rise, cross_sectors, cross_min):
+    """Vertical cells (module docstring, step 2) and the ground plane of every zone bin by the
+    outward walk (steps 3-4), bin by bin: a bin's column test runs as the walk reaches it, on
+    points still in cache.
+
+    The points come sorted by bin, bin ``b`` holding ``start[b]:start[b + 1]`` (:func:`sort_by_bin`),
+    ``cell`` their fine column cells within the bin (``n_cells`` per bin, :func:`polar_cells`);
+    ``centres`` the bins' centres (:func:`bin_centres`).
+
+    :return: (planes, vertical). planes <np.float64: n_sectors * n_rings, 6>: (centre x, centre
+        y, a, b, c, how) of each bin, the plane being z = a + b (x - centre x) + c (y - centre y);
+        ``how`` is 1 where the bin's own fit was accepted, 3 where it took a neighbour sector's
+        plane, 0 or 2 where it carries the previous bin's plane (without seeds, or with its fit
+        rejected). vertical <np.bool: n>: whether each point's column cell is vertical
+        (:func:`_tall_cells`).
+    """
+    n_bins = centres.shape[0]
+    n_rings = n_bins // n_sectors
+    lowest = np.full(n_bins, -1, np.int64)   # the bin's lowest point of any kind
+    vertical = np.empty(z.shape[0], np.bool_)
+    low = np.empty(n_cells)                 # one bin's column-cell scratch
+    tall = np.empty(n_cells, np.bool_)
+    fill = np.empty(n_sectors, np.int64)
+    planes = np.empty((n_bins, 6))   # every entry is written below
+    planes[:, :2] = centres
     # the walk's state per sector: the previous plane (origin, height, slope) and the centre of
     # the last bin whose own plane was accepted
     px = np.zeros(n_sectors)
@@ -336,17 +361,13 @@ def fit_planes(x, y, z, vertical, start, n_sectors, edges, start_height, seed_ba
             lo, hi = start[b], start[b + 1]
             # seeds: within seed_band of the lowest non-vertical point, heights taken from the
             # predicted plane (so a grade does not confine them to the bin's near edge)
+            lowest[b] = _tall_cells(lo, hi, cell, z, low, tall, column_height, column_spread)
             emin = np.inf
-            low = np.inf
             for i in range(lo, hi):
-                if z[i] < low:
-                    low = z[i]
-                    lowest[b] = i
-                if vertical[i]:
-                    continue
+                v = tall[cell[i]]
+                vertical[i] = v
                 e = z[i] - (pred + pb[s] * (x[i] - cx) + pc[s] * (y[i] - cy))
-                if e < emin:
-                    emin = e
+                emin = emin if v else min(emin, e)
             if hi - lo < min_seeds:
                 emin = np.inf
             if emin < np.inf:
@@ -378,8 +399,10 @@ def fit_planes(x, y, z, vertical, start, n_sectors, edges, start_height, seed_ba
             cx, cy = planes[b, 0], planes[b, 1]
             m = 0
             for j in range(-cross_sectors, cross_sectors + 1):
-                q = ((s + j) % n_sectors) * n_rings + k
-                if j == 0 or planes[q, 5] != 1.0:
+                if j == 0:
+                    continue
+                q = _wrap(s + j, n_sectors) * n_rings + k
+                if planes[q, 5] != 1.0:
                     continue
                 h = planes[q, 2] + planes[q, 3] * (cx - planes[q, 0]) + planes[q, 4] * (cy - planes[q, 1])
                 t = m   # insertion sort, keeping the bin index alongside
@@ -390,8 +413,8 @@ def fit_planes(x, y, z, vertical, start, n_sectors, edges, start_height, seed_ba
                 hn[t] = h
                 hq[t] = q
                 m += 1
-            if m >= cross_min and m > 0 and abs(hn[(m - 1) // 2] - planes[b, 2]) > step_tolerance:
-                fill[s] = hq[(m - 1) // 2]
+            if m >= cross_min and m > 0 and abs(hn[(m - 1) >> 1] - planes[b, 2]) > step_tolerance:
+                fill[s] = hq[(m - 1) >> 1]
         for s in range(n_sectors):
             b = s * n_rings + k
             q = fill[s]
@@ -411,7 +434,23 @@ def fit_planes(x, y, z, vertical, start, n_sectors, edges, start_height, seed_ba
                 if over > 0.0:
                     planes[b, 2] -= over
             px[s], py[s], pa[s], pb[s], pc[s] = cx, cy, planes[b, 2], planes[b, 3], planes[b, 4]
-    return planes
+    return planes, vertical
+
+
+@nb.njit(cache=True, inline="always")
+def _wrap(s, n):
+    """``s % n`` (n > 0) by adding or subtracting n: no integer division for s near [0, n)."""
+    while s < 0:
+        s += n
+    while s >= n:
+        s -= n
+    return s
+
+
+@nb.njit(cache=True, inline="always")
+def _height_over(planes, q, x, y, z):
+    """Height of (x, y, z) above bin q's plane (rows of :func:`fit_planes`)."""
+    return z - (planes[q, 2] + planes[q, 3] * (x - planes[q, 0]) + planes[q, 4] * (y - planes[q, 1]))
 
 
 @nb.njit(cache=True)
@@ -423,53 +462,61 @@ def label_points(x, y, z, vertical, start, order, planes, n_sectors, n_rings, he
         True for ground.
     """
     out = np.empty(z.shape[0], np.bool_)
-    for b in range(n_sectors * n_rings):
-        s = b // n_rings
-        k = b - s * n_rings
-        cx, cy, pa, pb, pc = planes[b, 0], planes[b, 1], planes[b, 2], planes[b, 3], planes[b, 4]
-        for i in range(start[b], start[b + 1]):
-            h = z[i] - (pa + pb * (x[i] - cx) + pc * (y[i] - cy))
-            if vertical[i]:
-                out[order[i]] = h <= vertical_threshold
+    nb4 = np.empty(4, np.int64)   # the bin's neighbours: next and previous ring, next and previous sector
+    for s in range(n_sectors):
+        s_next = _wrap(s + 1, n_sectors)
+        s_prev = _wrap(s - 1, n_sectors)
+        for k in range(n_rings):
+            b = s * n_rings + k
+            lo, hi = start[b], start[b + 1]
+            if lo == hi:
                 continue
-            if h <= height_threshold:
-                out[order[i]] = True
-                continue
-            # a raised flat surface (sidewalk, verge) in a bin whose plane is the road's: its
-            # cell is not vertical, so up to curb_height is ground
-            ground = False
-            if h <= curb_height:
-                for ds, dk in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-                    kk = k + dk
-                    if kk < 0 or kk >= n_rings:
-                        continue
-                    q = ((s + ds) % n_sectors) * n_rings + kk
-                    hq = z[i] - (planes[q, 2] + planes[q, 3] * (x[i] - planes[q, 0])
-                                 + planes[q, 4] * (y[i] - planes[q, 1]))
-                    if abs(hq) <= height_threshold:
-                        ground = True
-                        break
-            out[order[i]] = ground
+            m = 0
+            if k + 1 < n_rings:
+                nb4[m] = b + 1
+                m += 1
+            if k > 0:
+                nb4[m] = b - 1
+                m += 1
+            nb4[m] = s_next * n_rings + k
+            nb4[m + 1] = s_prev * n_rings + k
+            m += 2
+            for i in range(lo, hi):
+                xi, yi, zi = x[i], y[i], z[i]
+                h = _height_over(planes, b, xi, yi, zi)
+                v = vertical[i]
+                ground = (h <= vertical_threshold) if v else (h <= height_threshold)
+                if not (v or ground) and h <= curb_height:
+                    # a raised flat surface (sidewalk, verge) in a bin whose plane is the road's:
+                    # its cell is not vertical, so up to curb_height is ground
+                    for t in range(m):
+                        if abs(_height_over(planes, nb4[t], xi, yi, zi)) <= height_threshold:
+                            ground = True
+                            break
+                out[order[i]] = ground
     return out
 
 
 @nb.njit(cache=True)
 def _segment(x, y, z, column_sectors, column_size, n_columns, sector_ratio, ring_of_column,
-             first_column, width, n_sectors, edges, start_height, column_height, column_spread,
+             first_column, width, n_sectors, centres, start_height, column_height, column_spread,
              seed_band, min_seeds, slope_prior, step_tolerance, slope_change, max_slope, max_rise,
              cross_sectors, cross_min, height_threshold, curb_height, vertical_threshold):
-    """The five kernels in a row (one compiled call per sweep): :return: <np.bool: n> ground."""
-    n_rings = edges.shape[0] - 1
-    zone, cell = polar_cells(x, y, column_sectors, column_size, n_columns, sector_ratio,
-                             ring_of_column, first_column, width)
+    """The four kernels in a row (one compiled call per sweep): :return: (<np.bool: n> ground,
+    whether every coordinate was finite; when not, the mask is empty)."""
+    n_rings = first_column.shape[0]
+    zone, cell, count, finite = polar_cells(x, y, z, column_sectors, column_size, n_columns,
+                                            sector_ratio, ring_of_column, first_column, width)
+    if not finite:
+        return np.empty(0, np.bool_), False
     # every kernel after this one reads the points bin by bin: sort them once
-    order, start, xs, ys, zs, cells = sort_by_bin(zone, n_sectors * n_rings, x, y, z, cell)
-    vertical = vertical_cells(start, cells, zs, sector_ratio * width, column_height, column_spread)
-    planes = fit_planes(xs, ys, zs, vertical, start, n_sectors, edges, start_height, seed_band,
-                        min_seeds, slope_prior, step_tolerance, slope_change, max_slope, max_rise,
-                        cross_sectors, cross_min)
+    order, start, xs, ys, zs, cells = sort_by_bin(zone, count, x, y, z, cell)
+    planes, vertical = fit_planes(xs, ys, zs, cells, start, sector_ratio * width, column_height,
+                                  column_spread, n_sectors, centres, start_height, seed_band,
+                                  min_seeds, slope_prior, step_tolerance, slope_change, max_slope,
+                                  max_rise, cross_sectors, cross_min)
     return label_points(xs, ys, zs, vertical, start, order, planes, n_sectors, n_rings,
-                        height_threshold, curb_height, vertical_threshold)
+                        height_threshold, curb_height, vertical_threshold), True
 
 
 @functools.lru_cache(maxsize=8)
@@ -486,17 +533,27 @@ def segment_ground(points: np.ndarray, params: GroundParams = GroundParams()) ->
         Must be finite (see :func:`ogmbench.validation.drop_nonfinite`).
     :return: <np.bool: n>, True for ground returns.
     """
-    pts = as_points(points, "points")
-    x, y, z = (np.ascontiguousarray(pts[k], dtype=np.float64) for k in range(3))
-    if not all_finite(x, y, z):
-        raise ValueError("points contains NaN or Inf; drop them first (drop_nonfinite)")
+    pts = np.asarray(points)
+    if pts.dtype != np.float64 or pts.ndim != 2 or pts.shape[0] < 3:
+        pts = as_points(pts, "points")    # checks (and converts) anything else
+    # the three rows as they are where contiguous (a slice of a wider array is): no copy
+    x, y, z = (np.ascontiguousarray(pts[k]) for k in range(3))
     if x.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    p = params
+    ground, finite = _segment(x, y, z, *_kernel_args(params))
+    if not finite:
+        raise ValueError("points contains NaN or Inf; drop them first (drop_nonfinite)")
+    return ground
+
+
+@functools.lru_cache(maxsize=32)
+def _kernel_args(p: GroundParams) -> tuple:
+    """The parameters as :func:`_segment` takes them (after ``x, y, z``), made once per params."""
     n_col = max(1, int(np.ceil(p.max_range / p.column_size)))
     edges, ring_of_column, first_column, width = _ring_lut(p.zone_edges, p.column_size, n_col)
-    return _segment(x, y, z, p.column_sectors, p.column_size, n_col, p.column_sectors // p.n_sectors,
-                    ring_of_column, first_column, width, p.n_sectors, edges, -p.origin_height,
-                    p.column_height, p.column_spread, p.seed_band, p.min_seeds, p.slope_prior,
-                    p.step_tolerance, p.slope_change, p.max_slope, p.max_rise, p.cross_sectors,
-                    p.cross_min, p.height_threshold, p.curb_height, p.vertical_threshold)
+    return (p.column_sectors, p.column_size, n_col, p.column_sectors // p.n_sectors,
+            ring_of_column, first_column, width, p.n_sectors, bin_centres(p.n_sectors, edges),
+            -p.origin_height,
+            p.column_height, p.column_spread, p.seed_band, p.min_seeds, p.slope_prior,
+            p.step_tolerance, p.slope_change, p.max_slope, p.max_rise, p.cross_sectors,
+            p.cross_min, p.height_threshold, p.curb_height, p.vertical_threshold)
