@@ -19,9 +19,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 
-from ogmbench.sim.geometry import obb_overlaps_many
+from ogmbench.sim.geometry import Path, obb_overlaps_many
 from ogmbench.sim.world import PedRoute, VehicleRoute, World
 
 DT = 0.05  # s: the LIDAR_TOP rate; cameras and the 10 Hz Waymo frames interpolate/subsample
@@ -99,10 +100,10 @@ class _Agent:
     lat_goal: float = 0.0
     lat_for: int = -1        # the pedestrian it steps aside for
     lat_hold_until: float = -1.0  # keep the sidestep until then (s), so it lasts while passing
+    is_ped: bool = field(init=False)
 
-    @property
-    def is_ped(self) -> bool:
-        return self.spec.kind == "pedestrian"
+    def __post_init__(self):
+        self.is_ped = self.spec.kind == "pedestrian"
 
 
 @dataclass
@@ -168,6 +169,110 @@ class _Ego:
         return v
 
 
+@nb.njit(cache=True)
+def first_touch_on_paths(boxes, active, agent, s_from, n_samples, spacing, lat, margin_sq, reach,
+                         path, points, heading, path_start, path_count, path_ds, path_length):
+    """The first other agent's box each querying agent's path sweep touches.
+
+    Querying agent q (row ``agent[q]`` of ``boxes``) samples its path ``path[q]`` at arc lengths
+    ``s_k = s_from[q] + k * spacing[q]``, k = 0 .. n_samples[q] - 1, keeping those with
+    s_k <= path_length[path[q]] + 5; a sample is the path's position at s_k (:meth:`Path.xy`)
+    or, where ``lat[q]`` != 0, that position moved ``lat[q]`` to the left of the path's heading
+    there (:meth:`Path.pose`). Sample k touches box j when the squared distance from it to j's
+    rectangle is < ``margin_sq[q]``; only boxes with ``active[j]``, j != agent[q] and centres
+    less than ``reach[q]`` apart (``np.hypot``) are tested. The arithmetic is that of the numpy
+    version (``TrafficSim._leaders`` before this kernel), operation for operation.
+
+    :param boxes: <np.float64: n, 5> (x, y, yaw, length, width). :param active: <bool: n>.
+    :param agent, n_samples, path: <np.int64: Q>. :param s_from, spacing, lat, margin_sq, reach:
+        <np.float64: Q>. :param points: <np.float64: P, 2> the vertices of every path, path p's
+        ``points[path_start[p]:path_start[p] + path_count[p]]``; ``heading`` <np.float64: P> their
+        headings; ``path_ds``, ``path_length`` <np.float64: n_paths> vertex spacing and length.
+    :return: (first <np.int64: Q> the first touching sample k, -1 where none touches or no
+        box is a candidate; leader <np.int64: Q> the lowest-numbered box touched by sample k).
+    """
+    n = boxes.shape[0]
+    Q = agent.shape[0]
+    first = np.full(Q, -1, np.int64)
+    leader = np.full(Q, -1, np.int64)
+    cos_b = np.empty(n)
+    sin_b = np.empty(n)
+    for j in range(n):
+        cos_b[j] = math.cos(boxes[j, 2])
+        sin_b[j] = math.sin(boxes[j, 2])
+    cand = np.empty(n, np.int64)
+    for q in range(Q):
+        i = agent[q]
+        m = 0
+        for j in range(n):
+            if active[j] and j != i and math.hypot(boxes[i, 0] - boxes[j, 0], boxes[i, 1] - boxes[j, 1]) < reach[q]:
+                cand[m] = j
+                m += 1
+        if m == 0:
+            continue
+        p = path[q]
+        p0 = path_start[p]
+        hi = path_count[p] - 1.0
+        ds = path_ds[p]
+        for k in range(n_samples[q]):
+            s = s_from[q] + k * spacing[q]
+            if not s <= path_length[p] + 5.0:
+                break  # samples only grow along the path
+            f = min(max(s / ds, 0.0), hi)
+            v = min(int(f), path_count[p] - 2)
+            w = f - v
+            x = points[p0 + v, 0] * (1 - w) + points[p0 + v + 1, 0] * w
+            y = points[p0 + v, 1] * (1 - w) + points[p0 + v + 1, 1] * w
+            if lat[q] != 0.0:
+                h = heading[p0 + v] * (1 - w) + heading[p0 + v + 1] * w
+                h = (h + math.pi) % (2 * math.pi) - math.pi
+                x = x - lat[q] * math.sin(h)
+                y = y + lat[q] * math.cos(h)
+            for r in range(m):
+                j = cand[r]
+                c = cos_b[j]
+                sn = sin_b[j]
+                dx = x - boxes[j, 0]
+                dy = y - boxes[j, 1]
+                lx = max(abs(c * dx + sn * dy) - boxes[j, 3] / 2, 0.0)
+                ly = max(abs(-sn * dx + c * dy) - boxes[j, 4] / 2, 0.0)
+                if lx * lx + ly * ly < margin_sq[q]:
+                    first[q] = k
+                    leader[q] = j
+                    break
+            if first[q] >= 0:
+                break
+    return first, leader
+
+
+class _PathTable:
+    """Every path agents follow, packed for :func:`first_touch_on_paths` (vertices of all paths
+    in one array; a path's number is its order of first use)."""
+
+    def __init__(self):
+        self.number: dict[int, int] = {}
+        self.paths: list[Path] = []
+        self.arrays = None
+
+    def index(self, path: Path) -> int:
+        k = self.number.get(id(path))
+        if k is None:
+            k = self.number[id(path)] = len(self.paths)
+            self.paths.append(path)
+            self.arrays = None
+        return k
+
+    def packed(self):
+        """(points, heading, start, count, ds, length) as the kernel wants them."""
+        if self.arrays is None:
+            count = np.array([len(p.points) for p in self.paths], np.int64)
+            start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+            self.arrays = (np.ascontiguousarray(np.concatenate([p.points for p in self.paths])),
+                           np.concatenate([p._heading for p in self.paths]), start, count,
+                           np.array([p.ds for p in self.paths]), np.array([p.length for p in self.paths]))
+        return self.arrays
+
+
 class TrafficSim:
     """One scene's agents (see the module docstring)."""
 
@@ -192,6 +297,7 @@ class TrafficSim:
         self.guard_events = 0
         self.guard_max_speed = 0.0  # fastest speed (m/s) an agent had when the guard stopped it
         self.sidesteps = 0  # lateral steps pedestrians took away from their paths
+        self._paths = _PathTable()
         self._seed_population()
 
     # -- population ---------------------------------------------------------------------------
@@ -211,7 +317,7 @@ class TrafficSim:
     @staticmethod
     def _place(a: _Agent, s: float) -> tuple[float, float, float]:
         """Box centre (x, y, yaw) of ``a`` at arc length ``s``, shifted by its sidestep."""
-        x, y, h = a.route.path.pose(s)
+        x, y, h = a.route.path.pose_at(s)
         x, y, h = float(x), float(y), float(h)
         if a.lat != 0.0:
             x, y = x - a.lat * math.sin(h), y + a.lat * math.cos(h)
@@ -388,47 +494,33 @@ class TrafficSim:
 
     def _leaders(self, boxes: np.ndarray, active: np.ndarray) -> dict[int, tuple[float, float, int]]:
         out = {}
-        xy = boxes[:, :2]
-        dist = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
-        dist[~active] = np.inf
-        dist[:, ~active] = np.inf
-        np.fill_diagonal(dist, np.inf)
-        for a in self.agents:
-            if not a.active or a.route is None:
-                continue
+        query = [a for a in self.agents if a.active and a.route is not None]
+        Q = len(query)
+        agent, n_samples, path = np.empty(Q, np.int64), np.empty(Q, np.int64), np.empty(Q, np.int64)
+        s_from, spacing, lat, margin_sq, reach = (np.empty(Q) for _ in range(5))
+        starts = []
+        for q, a in enumerate(query):
             step = 0.5 if a.is_ped else 1.0
             look = (6.0 if a.is_ped else 12.0) + a.v * 3.0 + a.v ** 2 / (2 * max(a.spec.b, 0.5))
-            cand = np.where(dist[a.idx] < look + 8.0)[0]
-            if len(cand) == 0:
-                continue
             # pedestrians sweep from their centre: on a turn, a neighbour beside the body counts
             start = 0.0 if a.is_ped else a.spec.length / 2
-            ss = a.s + start + np.arange(0.0, look, step)
-            ss = ss[ss <= a.route.path.length + 5]
-            if len(ss) == 0:
-                continue
-            if a.lat != 0.0:
-                px, py, ph = a.route.path.pose(ss)
-                pts = np.stack([px - a.lat * np.sin(ph), py + a.lat * np.cos(ph)], axis=1)
-            else:
-                pts = a.route.path.xy(ss)
             # pedestrians turn on the spot and pass at angles: sweep their whole footprint circle
             margin = (math.hypot(a.spec.length, a.spec.width) / 2 + 0.1) if a.is_ped else a.spec.width / 2 + 0.35
-            bx = boxes[cand]                               # <J, 5>
-            c, s = np.cos(bx[:, 2])[:, None], np.sin(bx[:, 2])[:, None]
-            dx = pts[None, :, 0] - bx[:, 0:1]
-            dy = pts[None, :, 1] - bx[:, 1:2]
-            lx = np.maximum(np.abs(c * dx + s * dy) - bx[:, 3:4] / 2, 0.0)
-            ly = np.maximum(np.abs(-s * dx + c * dy) - bx[:, 4:5] / 2, 0.0)
-            hit = (lx * lx + ly * ly) < margin * margin     # <J, K>: path point k touches box j
-            rows = np.where(hit.any(axis=1))[0]
-            if len(rows):
-                first = hit[rows].argmax(axis=1)
-                r = rows[int(np.argmin(first))]
-                j = int(cand[r])
+            agent[q], path[q] = a.idx, self._paths.index(a.route.path)
+            s_from[q], spacing[q], lat[q] = a.s + start, step, a.lat
+            n_samples[q] = max(0, math.ceil(look / step))   # len(np.arange(0.0, look, step))
+            margin_sq[q], reach[q] = margin * margin, look + 8.0
+            starts.append(start)
+        if Q:
+            first, leader = first_touch_on_paths(boxes, active, agent, s_from, n_samples, spacing, lat,
+                                                 margin_sq, reach, path, *self._paths.packed())
+            for q, a in enumerate(query):
+                if first[q] < 0:
+                    continue
+                j = int(leader[q])
                 b = self.agents[j]
                 vl = max(0.0, b.v * math.cos(b.pose[2] - a.pose[2]))
-                out[a.idx] = (max(float(first.min() * step) + start - a.spec.length / 2, 0.0), vl, j)
+                out[a.idx] = (max(float(first[q] * spacing[q]) + starts[q] - a.spec.length / 2, 0.0), vl, j)
         # mutual blocking (crossing paths): the one nearer the conflict goes first, unless a stop
         # line or curb holds it anyway (then the other keeps waiting behind it)
         for i in list(out):

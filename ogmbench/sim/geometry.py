@@ -90,6 +90,9 @@ class Path:
         # heading at vertices (mean of the adjacent segments), interpolated like the position,
         # so yaw turns smoothly instead of stepping at every vertex
         self._heading = np.concatenate([seg[:1], 0.5 * (seg[1:] + seg[:-1]), seg[-1:]])
+        # the same vertices as Python floats, for :meth:`pose_at` (scalar lookups without numpy)
+        self._x, self._y = self.points[:, 0].tolist(), self.points[:, 1].tolist()
+        self._h = self._heading.tolist()
 
     def pose(self, s) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(x, y, heading) at arc lengths ``s`` (clamped to the path). Each <np.float64: k>
@@ -100,6 +103,18 @@ class Path:
         p = self.points[i] * (1 - w)[..., None] + self.points[i + 1] * w[..., None]
         h = self._heading[i] * (1 - w) + self._heading[i + 1] * w
         return p[..., 0], p[..., 1], (h + np.pi) % (2 * np.pi) - np.pi
+
+    def pose_at(self, s: float) -> tuple[float, float, float]:
+        """(x, y, heading) at one arc length ``s``, as Python floats: :meth:`pose` for a scalar,
+        with the same operations in the same order (so the same bits), without numpy's
+        per-call overhead."""
+        f = min(max(s / self.ds, 0.0), len(self._x) - 1.0)
+        i = min(int(f), len(self._x) - 2)
+        w = f - i
+        x = self._x[i] * (1 - w) + self._x[i + 1] * w
+        y = self._y[i] * (1 - w) + self._y[i + 1] * w
+        h = self._h[i] * (1 - w) + self._h[i + 1] * w
+        return x, y, (h + math.pi) % (2 * math.pi) - math.pi
 
     def curvature(self, s: float) -> float:
         """Signed curvature (1/m, left turns positive) at arc length ``s``."""

@@ -104,5 +104,6 @@ def write_map_json(dataroot: str, location: str, scenes_geometry: list[dict]) ->
     os.makedirs(d, exist_ok=True)
     path = os.path.join(d, f"{location}.json")
     with open(path, "w") as f:
-        json.dump(build_map_json(location, scenes_geometry), f, separators=(",", ":"))
+        # dumps, not dump: the same text, from the C encoder (dump always takes the Python one)
+        f.write(json.dumps(build_map_json(location, scenes_geometry), separators=(",", ":")))
     return path

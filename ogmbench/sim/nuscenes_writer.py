@@ -103,7 +103,7 @@ def write_scene(sc: SceneSim, dataroot: str, version: str, seconds: float, cam_s
                     _annotate(sc, T, tok, sample_i, t, ret, ann_counts)
             else:
                 rgb, _, _, _ = S.render(spec, g_from_ego_local, boxes, sc.world, exclude=ego_box)
-                ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1].copy(), [cv2.IMWRITE_JPEG_QUALITY, 90])
+                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
                 with open(os.path.join(dataroot, fname), "wb") as f:
                     f.write(buf.tobytes())
                 width, height = spec.width, spec.height

@@ -5,15 +5,19 @@ The ground is the plane z = 0 (``--terrain flat``) or a bilinear height raster
 
 Culling: boxes are binned by the azimuth interval their footprint subtends from the sensor, each
 bin's list sorted by the footprint's nearest horizontal distance; a ray walks only its own bin and
-stops as soon as the next box cannot be nearer than the hit it already has. One set of bins
-serves every ray of a sweep or image from the same origin.
+stops as soon as the next box cannot be nearer than the hit it already has, and skips the boxes it
+passes over (or under) before it reaches their footprint. One set of bins serves every ray of a
+sweep or image from the same origin.
 """
 from __future__ import annotations
 
 import math
 
+import llvmlite.ir as llvm_ir
 import numba as nb
 import numpy as np
+from numba.core import types as nb_types
+from numba.core.extending import intrinsic
 
 from ogmbench.sim.terrain import TILE_CELLS, march_ground
 
@@ -86,6 +90,30 @@ def build_bins(ox, oy, centre, half, cos_y, sin_y, max_range, n_bins):
     return start, items, dmin
 
 
+@intrinsic
+def fused_multiply_add(typingctx, a, b, c):
+    """a * b + c rounded once (IEEE fma, LLVM's ``llvm.fma.f64``) for float64 a, b, c."""
+    sig = nb_types.float64(nb_types.float64, nb_types.float64, nb_types.float64)
+
+    def codegen(context, builder, signature, args):
+        f64 = llvm_ir.DoubleType()
+        fn = builder.module.declare_intrinsic("llvm.fma", [f64], llvm_ir.FunctionType(f64, [f64, f64, f64]))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@nb.njit(cache=True, inline="always")
+def rotate_row(p, r, m, j):
+    """Component j of row r of ``p @ m.T`` (p <n, 3>, m <3, 3>) with the arithmetic of numpy's
+    matmul (OpenBLAS dgemm, FMA kernels: fma(p2, m[j, 2], fma(p1, m[j, 1], p0 * m[j, 0]))), so the
+    same bits as the product numpy takes for n >= 2 rows (checked when this was written on 230
+    million values of camera rays of sizes 16x16 to 1920x1080 and 20 million of lidar
+    directions, and by the simulator's pinned digests; a single row takes another path in numpy
+    and can differ, so this is used for camera images only)."""
+    return fused_multiply_add(p[r, 2], m[j, 2], fused_multiply_add(p[r, 1], m[j, 1], p[r, 0] * m[j, 0]))
+
+
 @nb.njit(cache=True, inline="always")
 def _slab(p, d, h, tn, tf, ax, sg, a):
     """One axis of the slab test: the ray p + t d against |x| <= h, narrowing (tn, tf) and
@@ -106,12 +134,23 @@ def _slab(p, d, h, tn, tf, ax, sg, a):
     return tn, tf, ax, sg, True
 
 
+@nb.njit(cache=True, inline="always")
+def _inside_bin(edge_c, edge_s, b, dx, dy, hxy):
+    """Whether direction (dx, dy) (length hxy) lies inside azimuth bin b, between its edges
+    b and b + 1 (unit vectors ``edge_c``, ``edge_s``), by more than 1e-9 rad."""
+    return (edge_c[b] * dy - edge_s[b] * dx > 1e-9 * hxy
+            and dx * edge_s[b + 1] - dy * edge_c[b + 1] > 1e-9 * hxy)
+
+
 @nb.njit(cache=True)
 def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bins,
-              ground, g_x0, g_y0, g_res, max_range, exclude, height, bounds):
+              ground, g_x0, g_y0, g_res, max_range, exclude, height, bounds, want_normal, rotation):
     """First hit of each ray from ``origin`` (world frame).
 
-    :param origin: <np.float64: 3>. :param dirs: <np.float64: n, 3> unit directions.
+    :param origin: <np.float64: 3>. :param dirs: <np.float64: n, 3> unit directions, in the world
+        frame, or in a sensor frame when ``rotation`` <np.float64: 3, 3> (world from sensor) is
+        given: each ray is then rotated as it is cast, to the bits of ``dirs @ rotation.T``
+        (:func:`rotate_row`), instead of in a pass of its own. <0, 0>: no rotation.
     :param ground: <np.uint8: H, W> ground codes; cell (r, c) covers x in g_x0 + c*g_res.., y in
         g_y0 + r*g_res..; outside it the ground is code 0 (terrain).
     :param exclude: rays ignore boxes with index >= exclude (the ego's body, kept last, for a
@@ -119,18 +158,21 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
     :param height: <np.float32: H, W> ground heights on the ``ground`` raster's cells, or an
         empty <0, 0> array for the plane z = 0; ``bounds`` <np.float32: 2, Ht, Wt> its marching
         bounds (terrain.tile_bounds).
+    :param want_normal: False leaves ``normal`` empty (<0, 3>; cameras colour by ``face``).
     :return: (t <np.float64: n> hit distance, inf for none; hit <np.int64: n> box index, -1 ground,
-        -2 nothing; normal <np.float64: n, 3> world unit normal at the hit; code <np.uint8: n>
+        -2 nothing; normal <np.float64: n, 3> world unit normal at the hit (zeros for nothing);
+        code <np.uint8: n>
         ground code of ground hits; face <np.int64: n> the face hit, 6 * box + 2 * axis +
         (1 if its normal points along +axis in the box frame), see :func:`face_normals`; -1 for
         ground and nothing).
     """
     n = dirs.shape[0]
-    t_out = np.full(n, np.inf)
-    hit = np.full(n, -2, np.int64)
-    normal = np.zeros((n, 3))
-    code = np.zeros(n, np.uint8)
-    face = np.full(n, -1, np.int64)
+    # every element is written below (no fill pass over the outputs)
+    t_out = np.empty(n)
+    hit = np.empty(n, np.int64)
+    normal = np.zeros((n if want_normal else 0, 3))
+    code = np.empty(n, np.uint8)
+    face = np.empty(n, np.int64)
     two_pi = 2.0 * math.pi
     bw = two_pi / n_bins
     H, W = ground.shape
@@ -144,6 +186,16 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
         lp[i, 0] = c * px + s * py
         lp[i, 1] = -s * px + c * py
         lp[i, 2] = origin[2] - centre[i, 2]
+    # the farthest horizontal distance of every footprint from the origin (its farthest corner)
+    dmax = np.empty(m)
+    for i in range(m):
+        far = 0.0
+        for cx in (-1.0, 1.0):
+            for cy in (-1.0, 1.0):
+                ex = abs(lp[i, 0] - cx * half[i, 0])
+                ey = abs(lp[i, 1] - cy * half[i, 1])
+                far = max(far, ex * ex + ey * ey)
+        dmax[i] = math.sqrt(far)
     edge_c = np.empty(n_bins + 1)  # unit vectors of the bin edges: bin b spans edges b, b + 1
     edge_s = np.empty(n_bins + 1)
     for k in range(n_bins + 1):
@@ -160,8 +212,12 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
             if ex * ex + ey * ey <= (max_range + 3.0 * tile_m) ** 2:
                 top_all = max(top_all, bounds[1, tr, tc])
     b = -1
+    rotate = rotation.shape[0] == 3
     for r in range(n):
-        dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        if rotate:
+            dx, dy, dz = rotate_row(dirs, r, rotation, 0), rotate_row(dirs, r, rotation, 1), rotate_row(dirs, r, rotation, 2)
+        else:
+            dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
         best = max_range
         best_i = -2
         best_ax = 0
@@ -177,11 +233,15 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
                     best_i = -1
                     nz = 1.0
         hxy = math.sqrt(dx * dx + dy * dy)
-        # neighbouring rays mostly share a bin: reuse the last one when the ray lies inside it
-        # by a margin (1e-9 rad) far beyond atan2's rounding, so the bin is the one atan2 gives
-        if (b >= 0 and edge_c[b] * dy - edge_s[b] * dx > 1e-9 * hxy
-                and dx * edge_s[b + 1] - dy * edge_c[b + 1] > 1e-9 * hxy):
+        # neighbouring rays mostly share a bin, or lie in the next one: take the last bin or a
+        # neighbour of it when the ray lies inside that by a margin (1e-9 rad) far beyond
+        # atan2's rounding, so the bin is the one atan2 gives; atan2 only otherwise
+        if b >= 0 and _inside_bin(edge_c, edge_s, b, dx, dy, hxy):
             pass
+        elif b >= 0 and _inside_bin(edge_c, edge_s, (b + 1) % n_bins, dx, dy, hxy):
+            b = (b + 1) % n_bins
+        elif b >= 0 and _inside_bin(edge_c, edge_s, (b - 1) % n_bins, dx, dy, hxy):
+            b = (b - 1) % n_bins
         else:
             b = int(math.floor((math.atan2(dy, dx) + math.pi) / bw)) % n_bins
         for k in range(start[b], start[b + 1]):
@@ -189,6 +249,17 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
             if dmin[i] > best * hxy + 1e-9:
                 break  # every later box in this bin is farther than the hit we have
             if exclude >= 0 and i >= exclude:
+                continue
+            # over the footprint (horizontal distances dmin..dmax) the ray's height, relative to
+            # the box centre and times hxy, runs from z_near to z_far: it misses the box when that
+            # range lies wholly above the box top or below its bottom (rising over a box, falling
+            # under a tree crown, leaving the ego's body above its roof). The margins (1e-6 m,
+            # and 1e-9 for near-vertical rays) are far beyond the rounding of dmin, dmax and the
+            # slab test, so every box skipped here is one the slab test rejects: same hits.
+            z_near = lp[i, 2] * hxy + dz * dmin[i]
+            z_far = lp[i, 2] * hxy + dz * dmax[i]
+            z_lim = (half[i, 2] + 1e-6) * hxy + 1e-9
+            if min(z_near, z_far) > z_lim or max(z_near, z_far) < -z_lim:
                 continue
             c, s = cos_y[i], sin_y[i]
             ldx = c * dx + s * dy
@@ -221,13 +292,17 @@ def cast_rays(origin, dirs, centre, half, cos_y, sin_y, start, items, dmin, n_bi
                 best = tg
                 best_i = -1
                 nx, ny, nz = gnx, gny, gnz
+        hit[r] = best_i
+        code[r] = 0
+        face[r] = -1
         if best_i == -2:
+            t_out[r] = np.inf
             continue
         t_out[r] = best
-        hit[r] = best_i
-        normal[r, 0] = nx
-        normal[r, 1] = ny
-        normal[r, 2] = nz
+        if want_normal:
+            normal[r, 0] = nx
+            normal[r, 1] = ny
+            normal[r, 2] = nz
         if best_i >= 0:
             face[r] = 6 * best_i + 2 * best_ax + (1 if best_sg > 0 else 0)
         if best_i == -1:
@@ -255,6 +330,9 @@ def face_normals(cos_y: np.ndarray, sin_y: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 3)
 
 
+_NO_ROTATION = np.zeros((0, 0))
+
+
 class BoxScene:
     """The boxes of one instant (statics + agents present) in the arrays the kernels want.
 
@@ -279,12 +357,16 @@ class BoxScene:
         (returns its first four outputs; :meth:`cast_faces` all five)."""
         return self.cast_faces(origin, dirs, world, max_range, exclude)[:4]
 
-    def cast_faces(self, origin, dirs, world, max_range: float, exclude: int = -1):
-        """As :meth:`cast`, plus the face index of every box hit."""
+    def cast_faces(self, origin, dirs, world, max_range: float, exclude: int = -1, normals: bool = True,
+                   rotation=None):
+        """As :meth:`cast`, plus the face index of every box hit; ``normals=False`` returns an
+        empty <0, 3> ``normal`` (faster where only the faces matter); with ``rotation`` (<3, 3>
+        world from sensor) ``dirs`` are sensor-frame directions, rotated in the kernel."""
         origin = np.asarray(origin, dtype=np.float64)
         start, items, dmin = build_bins(origin[0], origin[1], self.centre, self.half, self.cos, self.sin,
                                         max_range, N_BINS)
         return cast_rays(origin, np.ascontiguousarray(dirs, dtype=np.float64), self.centre, self.half,
                          self.cos, self.sin, start, items, dmin, N_BINS, world.ground,
                          world.ground_origin[0], world.ground_origin[1], world.ground_res,
-                         max_range, exclude, world.height_raster(), world.height_bounds_raster())
+                         max_range, exclude, world.height_raster(), world.height_bounds_raster(), normals,
+                         _NO_ROTATION if rotation is None else np.ascontiguousarray(rotation, dtype=np.float64))

@@ -16,7 +16,7 @@ import numpy as np
 
 from ogmbench.grid import transform_matrix
 from ogmbench.sim import labels as L
-from ogmbench.sim.raycast import BoxScene, face_normals
+from ogmbench.sim.raycast import BoxScene, face_normals, rotate_row
 
 
 def yaw_quaternion(yaw: float) -> list[float]:
@@ -164,19 +164,72 @@ class LidarReturn:
     col: np.ndarray
 
 
-def _reflectivity(boxes: BoxScene, hit: np.ndarray, code: np.ndarray) -> np.ndarray:
-    refl = np.full(hit.shape, 0.3)
-    g = hit == -1
-    refl[g] = np.asarray(L.GROUND_REFLECTIVITY)[code[g]]
-    b = hit >= 0
-    lab = boxes.label[hit[b]]
-    refl[b] = np.where(lab == L.VEGETATION, 0.35, np.where(lab == L.MANMADE, 0.3, 0.45))
-    return refl
+@nb.njit(cache=True, inline="always")
+def _clip(x, lo, hi):
+    """``np.clip`` of one float64 as numpy computes it (NaN passes, ties keep the bound)."""
+    if x != x:
+        return x
+    x = x if x > lo else lo
+    return x if x < hi else hi
+
+
+@nb.njit(cache=True)
+def lidar_returns(dirs, t, hit, normal, code, u_dropout, u_grazing, range_noise, box_label, box_instance,
+                  ground_reflectivity, ground_class, min_range, max_range, dropout):
+    """The lidar noise model on cast rays, per ray (the numpy expressions it replaces, in the
+    same order: same bits).
+
+    cos_inc = |dir . normal| (summed x, y, z in that order); a return is valid when something
+    was hit beyond ``min_range``, ``u_dropout >= dropout``, not (cos_inc < 0.08 and
+    ``u_grazing`` < 0.7), and t + ``range_noise`` < ``max_range``; its range is
+    t + range_noise (0 where not valid). Intensity = clip(reflectivity * (0.3 + 0.7 cos_inc) *
+    (1 - 0.5 t / max_range), 0, 1) with reflectivity 0.3 for no hit, ``ground_reflectivity[code]``
+    for the ground, 0.35 / 0.3 / 0.45 for vegetation / man-made / other boxes.
+
+    :param dirs: <np.float64: n, 3> world unit directions; ``t``, ``hit``, ``normal``, ``code``
+        as :func:`ogmbench.sim.raycast.cast_rays` returns them. :param u_dropout, u_grazing:
+        <np.float64: n> uniform draws; ``range_noise`` <np.float64: n> Gaussian draws (m).
+    :param box_label, box_instance: <np.int64: m> per box. :param ground_reflectivity:
+        <np.float64: k>, ``ground_class`` <np.uint8: k> per ground code.
+    :return: (range <np.float64: n>, intensity <np.float64: n>, label <np.uint8: n> lidarseg
+        class of the hit, instance <np.int64: n> agent of a box hit else -1, valid <bool: n>).
+    """
+    n = t.shape[0]
+    rng_m = np.empty(n)
+    intensity = np.empty(n)
+    label = np.zeros(n, np.uint8)
+    instance = np.full(n, -1, np.int64)
+    valid = np.empty(n, np.bool_)
+    for r in range(n):
+        cos_inc = abs(dirs[r, 0] * normal[r, 0] + dirs[r, 1] * normal[r, 1] + dirs[r, 2] * normal[r, 2])
+        h = hit[r]
+        ok = h != -2 and t[r] > min_range
+        ok = ok and u_dropout[r] >= dropout
+        ok = ok and not (cos_inc < 0.08 and u_grazing[r] < 0.7)
+        noisy = t[r] + range_noise[r] if ok else 0.0
+        ok = ok and noisy < max_range
+        valid[r] = ok
+        rng_m[r] = noisy if ok else 0.0
+        refl = 0.3
+        if h == -1:
+            refl = ground_reflectivity[code[r]]
+            label[r] = ground_class[code[r]]
+        elif h >= 0:
+            lab = box_label[h]
+            refl = 0.35 if lab == L.VEGETATION else (0.3 if lab == L.MANMADE else 0.45)
+            label[r] = np.uint8(lab)
+            instance[r] = box_instance[h]
+        intensity[r] = _clip(refl * (0.3 + 0.7 * cos_inc) * (1.0 - 0.5 * t[r] / max_range), 0.0, 1.0)
+    return rng_m, intensity, label, instance, valid
+
+
+_GROUND_REFLECTIVITY = np.asarray(L.GROUND_REFLECTIVITY, np.float64)
+_GROUND_CLASS = np.asarray(L.GROUND_LIDARSEG, np.uint8)
 
 
 def scan(spec: LidarSpec, dirs_sensor: np.ndarray, global_from_sensor: np.ndarray, boxes: BoxScene,
          world, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Cast a lidar pattern and apply the sensor's noise model.
+    """Cast a lidar pattern and apply the sensor's noise model (:func:`lidar_returns`).
 
     :param dirs_sensor: <np.float64: n, 3> unit beam directions in the sensor frame.
     :return: (range <np.float64: n> with 0 where no return, intensity <np.float64: n> in [0, 1],
@@ -186,51 +239,81 @@ def scan(spec: LidarSpec, dirs_sensor: np.ndarray, global_from_sensor: np.ndarra
     dirs = dirs_sensor @ r.T
     t, hit, normal, code = boxes.cast(global_from_sensor[:3, 3], dirs, world, spec.max_range)
     n = len(t)
-    cos_inc = np.abs(np.sum(dirs * normal, axis=1))
-    valid = (hit != -2) & (t > spec.min_range)
-    # dropout: random, plus grazing returns that come back too weak
-    valid &= rng.random(n) >= spec.dropout
-    valid &= ~((cos_inc < 0.08) & (rng.random(n) < 0.7))
-    rng_noisy = np.where(valid, t + rng.normal(0.0, spec.range_noise, n), 0.0)
-    valid &= rng_noisy < spec.max_range
-    refl = _reflectivity(boxes, hit, code)
-    intensity = np.clip(refl * (0.3 + 0.7 * cos_inc) * (1.0 - 0.5 * t / spec.max_range), 0, 1)
-    label = np.zeros(n, np.uint8)
-    g = hit == -1
-    label[g] = np.asarray(L.GROUND_LIDARSEG, np.uint8)[code[g]]
-    b = hit >= 0
-    label[b] = boxes.label[hit[b]].astype(np.uint8)
-    instance = np.full(n, -1, np.int64)
-    instance[b] = boxes.instance[hit[b]]
-    return np.where(valid, rng_noisy, 0.0), intensity, label, instance, valid
+    # dropout (random, plus grazing returns that come back too weak) and range noise: drawn in
+    # this order, for every ray
+    u_dropout = rng.random(n)
+    u_grazing = rng.random(n)
+    noise = rng.normal(0.0, spec.range_noise, n)
+    return lidar_returns(dirs, t, hit, normal, code, u_dropout, u_grazing, noise, boxes.label, boxes.instance,
+                         _GROUND_REFLECTIVITY, _GROUND_CLASS, spec.min_range, spec.max_range, spec.dropout)
 
 
 def hdl32e_directions(spec: LidarSpec, phase: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Beam directions of one sweep in the sensor frame.
 
+    (cos E cos A, cos E sin A, sin E) for every firing azimuth A and beam elevation E; the
+    cosines and sines are taken once per azimuth and per elevation (the same values as per ray).
+
     :return: (dirs <np.float64: n, 3>, ring <np.int64: n>, col <np.int64: n>), firing-major.
     """
     el = np.radians(np.asarray(spec.elevations_deg))
     az = phase + np.arange(spec.azimuth_steps) * (2 * math.pi / spec.azimuth_steps)
-    A, E = np.meshgrid(az, el, indexing="ij")        # <steps, beams>
-    dirs = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
-    ring = np.tile(np.arange(len(el)), spec.azimuth_steps)
-    col = np.repeat(np.arange(spec.azimuth_steps), len(el))
-    return dirs, ring, col
+    cos_e, sin_e, cos_a, sin_a = np.cos(el), np.sin(el), np.cos(az), np.sin(az)
+    dirs = np.empty((spec.azimuth_steps, len(el), 3))
+    np.multiply(cos_e[None, :], cos_a[:, None], out=dirs[:, :, 0])
+    np.multiply(cos_e[None, :], sin_a[:, None], out=dirs[:, :, 1])
+    dirs[:, :, 2] = sin_e[None, :]
+    ring, col = _ring_col(len(el), spec.azimuth_steps)
+    return dirs.reshape(-1, 3), ring, col
+
+
+@functools.lru_cache(maxsize=8)
+def _ring_col(beams: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ring and firing index of every ray, firing-major (read-only, shared by every sweep)."""
+    ring = np.tile(np.arange(beams), steps)
+    col = np.repeat(np.arange(steps), beams)
+    ring.setflags(write=False)
+    col.setflags(write=False)
+    return ring, col
+
+
+@nb.njit(cache=True)
+def nuscenes_points(dirs, rng_m, intensity, ring, valid):
+    """The valid returns as nuScenes ``.pcd.bin`` rows: (x, y, z) = dirs * range, intensity
+    round(intensity * 255) (half to even), ring, each cast to float32 (as numpy's
+    ``dirs[valid] * rng_m[valid, None]`` and ``np.round`` assigned into a float32 array).
+
+    :param dirs: <np.float64: n, 3> sensor-frame unit directions. :param rng_m, intensity:
+        <np.float64: n>. :param ring: <np.int64: n>. :param valid: <bool: n>.
+    :return: (points <np.float32: k, 5>, index <np.int64: k> of the valid rays, in order).
+    """
+    n = valid.shape[0]
+    index = np.empty(n, np.int64)
+    k = 0
+    for r in range(n):
+        if valid[r]:
+            index[k] = r
+            k += 1
+    pts = np.empty((k, 5), np.float32)
+    for q in range(k):
+        r = index[q]
+        pts[q, 0] = np.float32(dirs[r, 0] * rng_m[r])
+        pts[q, 1] = np.float32(dirs[r, 1] * rng_m[r])
+        pts[q, 2] = np.float32(dirs[r, 2] * rng_m[r])
+        pts[q, 3] = np.float32(np.rint(intensity[r] * 255.0))
+        pts[q, 4] = np.float32(ring[r])
+    return pts, index[:k]
 
 
 def nuscenes_sweep(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
                    rng: np.random.Generator) -> LidarReturn:
-    """One LIDAR_TOP sweep as nuScenes stores it (points in the sensor frame)."""
+    """One LIDAR_TOP sweep as nuScenes stores it (points in the sensor frame; nuScenes
+    intensities are 0..255)."""
     dirs, ring, col = hdl32e_directions(spec, float(rng.uniform(0, 2 * math.pi / spec.azimuth_steps)))
     rng_m, inten, label, inst, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, boxes,
                                             world, rng)
-    p = dirs[valid] * rng_m[valid, None]
-    pts = np.empty((p.shape[0], 5), np.float32)
-    pts[:, :3] = p
-    pts[:, 3] = np.round(inten[valid] * 255.0)  # nuScenes intensities are 0..255
-    pts[:, 4] = ring[valid]
-    return LidarReturn(pts, label[valid], inst[valid], ring[valid], col[valid])
+    pts, index = nuscenes_points(dirs, rng_m, inten, ring, valid)
+    return LidarReturn(pts, label[index], inst[index], ring[index], col[index])
 
 
 @functools.lru_cache(maxsize=8)
@@ -347,11 +430,13 @@ def shade(base_rgb: np.ndarray, normal: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _compose(hit, face, code, dirs, table, ground_row, sky_horizon, sky_zenith):
+def _compose(hit, face, code, rays, rotation, table, ground_row, sky_horizon, sky_zenith):
     """Pixel colours: the face's or ground code's row of ``table``; sky pixels the gradient
     sky_horizon * (1 - e) + sky_zenith * e with e = sqrt(clip(dir_z, 0, 1)), rounded half to
     even and clipped to 0..255 (the same operations, in the same order, as numpy's
-    ``np.clip(np.round(...))``). :return: <np.uint8: n, 3>."""
+    ``np.clip(np.round(...))``), where dir_z is the world z of the camera-frame ray ``rays[r]``
+    rotated by ``rotation`` (:func:`~ogmbench.sim.raycast.rotate_row`, the bits of
+    ``(rays @ rotation.T)[r, 2]``). :return: <np.uint8: n, 3>."""
     n = hit.shape[0]
     rgb = np.empty((n, 3), np.uint8)
     for r in range(n):
@@ -360,7 +445,7 @@ def _compose(hit, face, code, dirs, table, ground_row, sky_horizon, sky_zenith):
         elif hit[r] == -1:
             row = ground_row + code[r]
         else:
-            e = math.sqrt(min(max(dirs[r, 2], 0.0), 1.0))
+            e = math.sqrt(min(max(rotate_row(rays, r, rotation, 2), 0.0), 1.0))
             for ch in range(3):
                 v = np.rint(sky_horizon[ch] * (1 - e) + sky_zenith[ch] * e)
                 rgb[r, ch] = np.uint8(min(max(v, 0.0), 255.0))
@@ -371,22 +456,35 @@ def _compose(hit, face, code, dirs, table, ground_row, sky_horizon, sky_zenith):
 
 
 def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world, exclude: int = -1,
-           max_range: float = 150.0):
-    """Render one image by casting a ray per pixel.
+           max_range: float = 150.0, world_dirs: bool = False):
+    """Render one image by casting a ray per pixel (each rotated into the world frame as it is
+    cast: no <H*W, 3> array of world directions unless ``world_dirs``).
 
     :return: (rgb <np.uint8: H, W, 3>, hit <np.int64: H, W> box index / -1 ground / -2 sky,
-        depth <np.float64: H, W> ray length, world_dirs <np.float64: H*W, 3>).
+        depth <np.float64: H, W> ray length, world_dirs <np.float64: H*W, 3> with
+        ``world_dirs=True``, else None).
     """
     g_from_c = global_from_ego @ cam.ego_from_sensor
-    dirs = cam.pixel_rays() @ g_from_c[:3, :3].T
-    t, hit, normal, code, face = boxes.cast_faces(g_from_c[:3, 3], dirs, world, max_range, exclude)
+    rotation = np.ascontiguousarray(g_from_c[:3, :3])
+    rays = cam.pixel_rays()
+    t, hit, _, code, face = boxes.cast_faces(g_from_c[:3, 3], rays, world, max_range, exclude, normals=False,
+                                             rotation=rotation)
     # A pixel's colour depends only on the face it hits (boxes) or its ground code, so shade
     # every face and ground code once, exactly as per pixel, and look the colours up.
     m = len(boxes.yaw)
     face_rgb = np.repeat(boxes.rgb.astype(np.float64), 6, axis=0)                   # <6 m, 3>
     face_col = shade(face_rgb, face_normals(boxes.cos, boxes.sin)) if m else np.zeros((0, 3))
+    table = np.concatenate([np.clip(np.round(face_col), 0, 255).astype(np.uint8), _GROUND_COLOURS])
+    rgb = _compose(hit, face, code, rays, rotation, table, 6 * m, SKY_HORIZON, SKY_ZENITH).reshape(cam.height, cam.width, 3)
+    dirs = rays @ g_from_c[:3, :3].T if world_dirs else None
+    return rgb, hit.reshape(cam.height, cam.width), t.reshape(cam.height, cam.width), dirs
+
+
+def _ground_colours() -> np.ndarray:
+    """<np.uint8: k, 3> the shaded colour of every ground code (lit from straight above)."""
     ground_rgb = np.asarray(L.GROUND_RGB, np.float64)
     ground_col = shade(ground_rgb, np.tile([0.0, 0.0, 1.0], (len(ground_rgb), 1)))
-    table = np.clip(np.round(np.concatenate([face_col, ground_col])), 0, 255).astype(np.uint8)
-    rgb = _compose(hit, face, code, dirs, table, 6 * m, SKY_HORIZON, SKY_ZENITH).reshape(cam.height, cam.width, 3)
-    return rgb, hit.reshape(cam.height, cam.width), t.reshape(cam.height, cam.width), dirs
+    return np.clip(np.round(ground_col), 0, 255).astype(np.uint8)
+
+
+_GROUND_COLOURS = _ground_colours()

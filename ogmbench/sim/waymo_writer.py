@@ -200,7 +200,7 @@ def write_scene(sc: SceneSim, out_dir: str, seconds: float, cam_size=(800, 450),
             rgb, _, _, _ = S.render(cam, g_local, boxes, sc.world, exclude=ego_box)
             ci = fr.images.add()
             ci.name = dataset_pb2.CameraName.FRONT
-            ci.image = cv2.imencode(".jpg", rgb[:, :, ::-1].copy(), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+            ci.image = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
             ci.pose.transform.extend(g_map.ravel().tolist())
             ci.pose_timestamp = ts / 1e6
             _labels(sc, fr, t, g_local, inst)
