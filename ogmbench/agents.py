@@ -307,6 +307,32 @@ def _segment_sums(hit: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     return cs[:, bounds[1:]] - cs[:, bounds[:-1]]
 
 
+@njit(cache=True, nogil=True)
+def count_at_least(pred, idx, bounds, threshold):  # pragma: no cover - numba
+    """Per sample and segment, how many indexed predictions reach ``threshold``.
+
+    Equal to ``_segment_sums(pred[:, idx] >= threshold, bounds)`` without the (K, m) gather
+    and cumulative sum (the evaluator calls it three times per window).
+
+    :param pred: <np.float32: K, n> predictions.
+    :param idx: <np.int64: m> columns of ``pred``.
+    :param bounds: <np.int64: s + 1> nondecreasing, ``bounds[0] = 0``, ``bounds[-1] <= m``.
+    :param threshold: np.float32.
+    :return: <np.int64: K, s>.
+    """
+    k = pred.shape[0]
+    s = bounds.size - 1
+    out = np.zeros((k, s), np.int64)
+    for i in range(k):
+        for j in range(s):
+            c = 0
+            for t in range(bounds[j], bounds[j + 1]):
+                if pred[i, idx[t]] >= threshold:
+                    c += 1
+            out[i, j] = c
+    return out
+
+
 @dataclass(frozen=True)
 class SceneAgents:
     """The :class:`FrameAgents` of every frame of a scene, concatenated frame after frame, so
@@ -372,7 +398,7 @@ class SceneAgents:
             c0, c1 = self.cell_bounds[first], self.cell_bounds[first + f]
             idx = self.cells[c0:c1] + (self.cell_frame[c0:c1] - first) * hw
             bounds = np.append(self.agent_start[a0:a1] - c0, c1 - c0)
-            kept = _segment_sums(pred[:, idx] >= thr, bounds) >= self.need[a0:a1]
+            kept = count_at_least(pred, idx, bounds, thr) >= self.need[a0:a1]
             group = self.group[a0:a1]
             frame_bounds = self.agent_bounds[first:first + f + 1] - a0
             for g in range(3):
@@ -386,7 +412,7 @@ class SceneAgents:
             lo, hi = bounds[0], bounds[-1]
             if hi > lo:
                 idx = values[lo:hi] + (frame[lo:hi] - first) * hw
-                out[:, :, col] = _segment_sums(pred[:, idx] >= thr, bounds - lo)
+                out[:, :, col] = count_at_least(pred, idx, bounds - lo, thr)
             out[:, :, col + 1] = np.diff(bounds)
         return out
 

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 import torch
 
 from baselines.last_frame import LastFrame
@@ -323,3 +324,22 @@ def test_scene_slices_count_what_each_frame_counts_alone(sim_nuscenes_store):
             for t in range(f):
                 want = frames[first + t].counts(pred[:, t].reshape(3, -1), 0.85)
                 np.testing.assert_array_equal(got[:, t], want)
+
+
+@settings(max_examples=60, deadline=None)
+@given(k=st.integers(1, 3), n=st.integers(1, 40), m=st.integers(0, 60),
+       cuts=st.lists(st.integers(0, 60), max_size=8), seed=st.integers(0, 2**16))
+def test_count_at_least_equals_numpy_gather_and_segment_sums(k, n, m, cuts, seed):
+    """The numba segmented count equals the NumPy gather + cumulative-sum oracle, including
+    empty segments, repeated indices and values exactly at the threshold."""
+    from ogmbench.agents import _segment_sums, count_at_least
+
+    rng = np.random.default_rng(seed)
+    thr = np.float32(0.85)
+    pred = rng.choice(np.array([0.1, 0.85, 0.9], np.float32), size=(k, n))
+    idx = rng.integers(0, n, size=m).astype(np.int64)
+    bounds = np.array(sorted({0, m, *[c for c in cuts if c <= m]}), dtype=np.int64)
+    want = _segment_sums(pred[:, idx] >= thr, bounds)
+    got = count_at_least(pred, idx, bounds, thr)
+    np.testing.assert_array_equal(got, want)
+    assert got.sum() == (pred[:, idx] >= thr).sum()
