@@ -248,30 +248,32 @@ class FrameAgents:
                 occupied_threshold: float) -> "FrameAgents":
         """:param boxes: <np.float32: n, 9> the frame's boxes; truth: <np.float32: H, W>."""
         occupied = (np.asarray(truth).ravel() >= np.float32(occupied_threshold))
-        groups = speed_group(np.hypot(boxes[:, 7], boxes[:, 8])) if len(boxes) else np.zeros(0, np.int8)
-        cells, starts, need, group = [], [], [], []
+        n = len(boxes)
+        groups = speed_group(np.hypot(boxes[:, 7], boxes[:, 8])) if n else np.zeros(0, np.int8)
+        if n:
+            all_cells, sizes = _frame_box_cells(np.ascontiguousarray(boxes, dtype=np.float64),
+                                                float(BOX_MARGIN_CELLS * grid.resolution),
+                                                float(grid.resolution), grid.height, grid.width)
+        else:
+            all_cells, sizes = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        cell_group = np.repeat(groups, sizes)                  # the group of each box cell
+        bounds = np.concatenate([[0], np.cumsum(sizes)])
+        occupied_sum = np.concatenate([[0], np.cumsum(occupied[all_cells], dtype=np.int64)])
+        truth_occupied = occupied_sum[bounds[1:]] - occupied_sum[bounds[:-1]]   # per box
+        # scored: a known speed and visible in the truth grid (boxes with no truth-occupied
+        # cell are not scored)
+        scored = (groups >= 0) & (truth_occupied > 0)
+        scored_cell = np.repeat(scored, sizes)
         moving_union = np.zeros(occupied.size, dtype=bool)
+        moving_union[all_cells[cell_group >= 1]] = True
         visible_moving = np.zeros(occupied.size, dtype=bool)
-        total = 0
-        margin = BOX_MARGIN_CELLS * grid.resolution
-        for inside, g in zip(frame_box_cells(boxes, grid, margin), groups):
-            if g >= 1:
-                moving_union[inside] = True
-            if g < 0:
-                continue
-            truth_occupied = int(np.count_nonzero(occupied[inside]))
-            if truth_occupied == 0:  # not visible in the truth grid: not scored
-                continue
-            cells.append(inside)
-            starts.append(total)
-            total += inside.size
-            need.append(KEEP_SHARE * truth_occupied)
-            group.append(g)
-            if g >= 1:
-                visible_moving[inside] = True
-        return cls(cells=np.concatenate(cells) if cells else np.zeros(0, np.int64),
-                   starts=np.asarray(starts, dtype=np.int64), need=np.asarray(need, np.float64),
-                   group=np.asarray(group, dtype=np.int8),
+        visible_moving[all_cells[scored_cell & (cell_group >= 1)]] = True
+        kept_sizes = sizes[scored]
+        return cls(cells=all_cells[scored_cell],
+                   starts=np.concatenate([[0], np.cumsum(kept_sizes)[:-1]]).astype(np.int64)
+                   if kept_sizes.size else np.zeros(0, np.int64),
+                   need=KEEP_SHARE * truth_occupied[scored].astype(np.float64),
+                   group=groups[scored].astype(np.int8),
                    agent_cells=np.flatnonzero(visible_moving & occupied),
                    static_cells=np.flatnonzero(occupied & ~moving_union))
 
@@ -299,20 +301,13 @@ class FrameAgents:
         return out
 
 
-def _segment_sums(hit: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Sums of ``hit`` (K, m) over the column segments ``bounds[i]:bounds[i+1]`` (empty ones
-    give 0): <np.int64: K, len(bounds) - 1>."""
-    cs = np.zeros((hit.shape[0], hit.shape[1] + 1), dtype=np.int64)
-    np.cumsum(hit, axis=1, out=cs[:, 1:])
-    return cs[:, bounds[1:]] - cs[:, bounds[:-1]]
-
-
 @njit(cache=True, nogil=True)
 def count_at_least(pred, idx, bounds, threshold):  # pragma: no cover - numba
     """Per sample and segment, how many indexed predictions reach ``threshold``.
 
-    Equal to ``_segment_sums(pred[:, idx] >= threshold, bounds)`` without the (K, m) gather
-    and cumulative sum (the evaluator calls it three times per window).
+    Equal to ``hit = pred[:, idx] >= threshold`` summed over each column segment
+    ``bounds[j]:bounds[j+1]`` (empty segments give 0), without the (K, m) gather (the evaluator
+    calls it three times per window).
 
     :param pred: <np.float32: K, n> predictions.
     :param idx: <np.int64: m> columns of ``pred``.
@@ -331,6 +326,33 @@ def count_at_least(pred, idx, bounds, threshold):  # pragma: no cover - numba
                     c += 1
             out[i, j] = c
     return out
+
+
+@njit(cache=True, nogil=True)
+def kept_by_group(kept, group, frame_bounds, out):  # pragma: no cover - numba
+    """Per sample and frame, the agents kept and visible in each speed group.
+
+    For frame t (agents ``frame_bounds[t]:frame_bounds[t+1]``) and group g in 0..2:
+    ``out[:, t, g] = (kept & (group == g))[:, frame agents].sum(1)`` and
+    ``out[:, t, 3 + g] = (group == g)[frame agents].sum()``.
+
+    :param kept: <bool: K, a>. :param group: <np.int8: a>.
+    :param frame_bounds: <np.int64: f + 1>. :param out: <np.float64: K, f, >= 6>, written.
+    """
+    k = kept.shape[0]
+    for t in range(frame_bounds.size - 1):
+        for g in range(3):
+            visible = 0
+            for j in range(frame_bounds[t], frame_bounds[t + 1]):
+                if group[j] == g:
+                    visible += 1
+            for i in range(k):
+                c = 0
+                for j in range(frame_bounds[t], frame_bounds[t + 1]):
+                    if group[j] == g and kept[i, j]:
+                        c += 1
+                out[i, t, g] = c
+                out[i, t, 3 + g] = visible
 
 
 @dataclass(frozen=True)
@@ -401,10 +423,7 @@ class SceneAgents:
             kept = count_at_least(pred, idx, bounds, thr) >= self.need[a0:a1]
             group = self.group[a0:a1]
             frame_bounds = self.agent_bounds[first:first + f + 1] - a0
-            for g in range(3):
-                mine = group == g
-                out[:, :, g] = _segment_sums(kept & mine, frame_bounds)
-                out[:, :, 3 + g] = _segment_sums(mine[None], frame_bounds)[0]
+            kept_by_group(kept, group, frame_bounds, out)
         for col, values, frame, bounds in (
                 (6, self.agent_cells, self.agent_cell_frame, self.agent_cell_bounds),
                 (8, self.static_cells, self.static_cell_frame, self.static_cell_bounds)):

@@ -332,14 +332,19 @@ def test_scene_slices_count_what_each_frame_counts_alone(sim_nuscenes_store):
 def test_count_at_least_equals_numpy_gather_and_segment_sums(k, n, m, cuts, seed):
     """The numba segmented count equals the NumPy gather + cumulative-sum oracle, including
     empty segments, repeated indices and values exactly at the threshold."""
-    from ogmbench.agents import _segment_sums, count_at_least
+    from ogmbench.agents import count_at_least
+
+    def segment_sums(hit, bounds):  # the NumPy oracle: cumulative sums at the bounds
+        cs = np.zeros((hit.shape[0], hit.shape[1] + 1), dtype=np.int64)
+        np.cumsum(hit, axis=1, out=cs[:, 1:])
+        return cs[:, bounds[1:]] - cs[:, bounds[:-1]]
 
     rng = np.random.default_rng(seed)
     thr = np.float32(0.85)
     pred = rng.choice(np.array([0.1, 0.85, 0.9], np.float32), size=(k, n))
     idx = rng.integers(0, n, size=m).astype(np.int64)
     bounds = np.array(sorted({0, m, *[c for c in cuts if c <= m]}), dtype=np.int64)
-    want = _segment_sums(pred[:, idx] >= thr, bounds)
+    want = segment_sums(pred[:, idx] >= thr, bounds)
     got = count_at_least(pred, idx, bounds, thr)
     np.testing.assert_array_equal(got, want)
     assert got.sum() == (pred[:, idx] >= thr).sum()
