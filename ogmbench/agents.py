@@ -203,10 +203,18 @@ def frame_box_cells(boxes: np.ndarray, grid: GridSpec, margin: float = 0.0) -> l
     :param boxes: <np.float: n, 9>. :return: n arrays <np.int64: m_i>, each sorted."""
     if not len(boxes):
         return []
-    cells, counts = _frame_box_cells(np.ascontiguousarray(boxes, dtype=np.float64),
-                                     float(margin), float(grid.resolution), grid.height,
-                                     grid.width)
+    cells, counts = frame_box_cells_flat(boxes, grid, margin)
     return np.split(cells, np.cumsum(counts)[:-1])
+
+
+def frame_box_cells_flat(boxes: np.ndarray, grid: GridSpec, margin: float = 0.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`frame_box_cells` unsplit: (cells <np.int64: m> box after box, counts
+    <np.int64: n> cells per box)."""
+    if not len(boxes):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return _frame_box_cells(np.ascontiguousarray(boxes, dtype=np.float64), float(margin),
+                            float(grid.resolution), grid.height, grid.width)
 
 
 def speed_group(speed: np.ndarray) -> np.ndarray:
@@ -248,14 +256,8 @@ class FrameAgents:
                 occupied_threshold: float) -> "FrameAgents":
         """:param boxes: <np.float32: n, 9> the frame's boxes; truth: <np.float32: H, W>."""
         occupied = (np.asarray(truth).ravel() >= np.float32(occupied_threshold))
-        n = len(boxes)
-        groups = speed_group(np.hypot(boxes[:, 7], boxes[:, 8])) if n else np.zeros(0, np.int8)
-        if n:
-            all_cells, sizes = _frame_box_cells(np.ascontiguousarray(boxes, dtype=np.float64),
-                                                float(BOX_MARGIN_CELLS * grid.resolution),
-                                                float(grid.resolution), grid.height, grid.width)
-        else:
-            all_cells, sizes = np.zeros(0, np.int64), np.zeros(0, np.int64)
+        groups = speed_group(np.hypot(boxes[:, 7], boxes[:, 8])) if len(boxes) else np.zeros(0, np.int8)
+        all_cells, sizes = frame_box_cells_flat(boxes, grid, BOX_MARGIN_CELLS * grid.resolution)
         cell_group = np.repeat(groups, sizes)                  # the group of each box cell
         bounds = np.concatenate([[0], np.cumsum(sizes)])
         occupied_sum = np.concatenate([[0], np.cumsum(occupied[all_cells], dtype=np.int64)])
