@@ -304,7 +304,10 @@ class Preset:
 CPU_OCCUPIED_WEIGHT = 0.85 / 0.15
 _CPU = dict(batch_size=8, lr=2e-3, val_windows=16, num_threads=2, train_stride=1,
             occupied_weight=CPU_OCCUPIED_WEIGHT)
-_CPU_PREDNET = dict(stack_sizes=(1, 16, 32, 64), r_stack_sizes=(1, 16, 32, 64))
+# R_0 has 8 channels, not the input's 1: a 1-channel layer-0 representation (tanh-bounded,
+# read out by one 3x3 conv) left the output stuck at p ~ 0.5, never occupied, for a whole
+# 470-step run (docs/baselines.md, "PredNet's layer-0 representation").
+_CPU_PREDNET = dict(stack_sizes=(1, 16, 32, 64), r_stack_sizes=(8, 16, 32, 64))
 
 
 def _cpu_train(max_steps: int) -> TrainConfig:
@@ -320,7 +323,7 @@ PRESETS: dict[str, dict[str, Preset]] = {
     },
     "taaconvlstm": {
         "paper": Preset(TAAConvLSTMConfig(), TrainConfig()),
-        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2), _cpu_train(215)),
+        "cpu": Preset(TAAConvLSTMConfig(**_CPU_PREDNET, heads=2), _cpu_train(300)),
     },
     "simvp": {
         "paper": Preset(SimVPConfig(), TrainConfig(lr=1e-3)),

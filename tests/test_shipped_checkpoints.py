@@ -123,6 +123,10 @@ def test_models_lists_shipped_checkpoints(plugin):
 SHIPPED = [n for n in available_forecasters() if shipped_checkpoint(n) is not None]
 
 
+def test_shipped_checkpoints_stay_within_80_mb_in_all():
+    assert sum(shipped_checkpoint(n).path.stat().st_size for n in SHIPPED) <= 80 * 2 ** 20
+
+
 @pytest.mark.skipif(not SHIPPED, reason="this installation ships no trained checkpoint yet")
 @pytest.mark.parametrize("name", SHIPPED)
 def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_path):
@@ -132,8 +136,9 @@ def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_pa
     for key in ("command", "store_recipe", "steps", "train_wall_s", "machine"):
         assert key in shipped.record, key
     _, ckpt = load_forecaster(name, checkpoint=shipped.path)
+    # camera and map too: lopr-all reads them (one camera, three map layers, as the benchmark store)
     store = write_synthetic_store(tmp_path / "s.zarr", {"a": SceneSpec(frames=40, split="test")},
-                                  grid=ckpt.grid)
+                                  grid=ckpt.grid, camera=True, map=True)
     r = CliRunner().invoke(main, ["evaluate", "--model", name, "--store", str(store.path),
                                   "--max-windows", "2", "--samples", "2",
                                   "--out", str(tmp_path / "r.json"), "--no-progress"])
@@ -163,3 +168,23 @@ def test_ship_checkpoint_copies_into_the_package_and_records_the_run(plugin, tmp
     assert record["selected"] == "best val IS_5->15" and record["store_recipe"]["seed"] == 26
     loaded, _ = load_forecaster("blur-test", checkpoint=shipped.path)
     assert float(loaded.scale) == 0.5
+
+
+def test_ship_checkpoint_of_two_stages_records_each_and_sums_their_wall(plugin, tmp_path):
+    from ogmbench.bench.ship_checkpoint import ship
+
+    trained = tmp_path / "pred" / "blur-test.safetensors"
+    for name, summary in {"ae": {"stage": "autoencoder", "iterations": 40, "wall_s": 7.0,
+                                 "resumed": True},
+                          "pred": {"stage": "predictor", "steps": 12, "wall_s": 3.0,
+                                   "resumed": False, "machine": {"cpu_count": 2}}}.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "train_summary.json").write_text(json.dumps(summary))
+    save_checkpoint(trained, registry.create_forecaster("blur-test"), GRID)
+    record = ship("blur-test", trained, [tmp_path / "ae", tmp_path / "pred"], "two stages",
+                  {"name": "bench"})
+    assert record["steps"] == 12 and record["machine"] == {"cpu_count": 2}
+    assert [(s["stage"], s["steps"], s["wall_s"], s["wall_covers"]) for s in record["stages"]] \
+        == [("autoencoder", 40, 7.0, "the last attempt only"), ("predictor", 12, 3.0, "all attempts")]
+    assert record["train_wall_s"] == 10.0
+    assert shipped_checkpoint("blur-test").record == record

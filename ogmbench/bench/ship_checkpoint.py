@@ -25,9 +25,13 @@ from ogmbench.forecaster import (MANIFEST, SHIPPED_DIR, _entry_points, file_sha2
 MAX_BYTES = 15 * 2 ** 20
 
 
-def ship(model: str, checkpoint: str | Path, run_dir: str | Path, command: str,
+def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command: str,
          store_recipe: dict, package_dir: Path | None = None) -> dict:
-    """Copy ``checkpoint`` into the shipping package and record it; return the record."""
+    """Copy ``checkpoint`` into the shipping package and record it; return the record.
+
+    ``run_dir`` may be a list of the run folders of every stage the checkpoint came from
+    (LOPR: the autoencoder's, then the predictor's); steps, machine and load are the last
+    one's, and ``stages`` records each folder's own summary."""
     checkpoint = Path(checkpoint)
     if checkpoint.stat().st_size > MAX_BYTES:
         raise SystemExit(f"{checkpoint}: {checkpoint.stat().st_size} bytes, over the 15 MB limit")
@@ -39,7 +43,9 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path, command: str,
     weights.mkdir(parents=True, exist_ok=True)
     target = weights / f"{model}.safetensors"
     shutil.copyfile(checkpoint, target)
-    summary = json.loads((Path(run_dir) / "train_summary.json").read_text())
+    run_dirs = [Path(d) for d in (run_dir if isinstance(run_dir, (list, tuple)) else [run_dir])]
+    summaries = [json.loads((d / "train_summary.json").read_text()) for d in run_dirs]
+    summary = summaries[-1]
     record = {"file": target.name, "sha256": file_sha256(target), "command": command,
               "store_recipe": store_recipe,
               "steps": summary.get("steps", summary.get("iterations")),
@@ -49,6 +55,9 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path, command: str,
               "selected": (loaded.extra or {}).get("selected_by")
               or (loaded.extra or {}).get("selected_on_val"),
               "bytes": target.stat().st_size}
+    if len(summaries) > 1:
+        record["stages"] = [_stage(d, sm) for d, sm in zip(run_dirs, summaries)]
+        record["train_wall_s"] = sum(st["wall_s"] for st in record["stages"])
     manifest_path = weights / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     manifest.setdefault("checkpoints", {})[model] = record
@@ -56,11 +65,24 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path, command: str,
     return record
 
 
+def _stage(run_dir: Path, summary: dict) -> dict:
+    """One stage's figures as its ``train_summary.json`` has them (a resumed stage's wall
+    is of its last attempt unless the summary holds all attempts')."""
+    wall_all = summary.get("wall_s_all_attempts")
+    return {"run": run_dir.name, "stage": summary.get("stage"),
+            "steps": summary.get("steps", summary.get("iterations")),
+            "wall_s": wall_all if wall_all is not None else summary.get("wall_s"),
+            "wall_covers": "all attempts" if wall_all is not None or not summary.get("resumed")
+            else "the last attempt only",
+            "load_average_1_5_15": (summary.get("machine") or {}).get("load_average_1_5_15")}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", required=True)
     ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--run-dir", required=True, help="the run folder with train_summary.json")
+    ap.add_argument("--run-dir", required=True, action="append",
+                    help="the run folder with train_summary.json (repeat for each stage)")
     ap.add_argument("--command", required=True, help="the training command, as run")
     ap.add_argument("--store-recipe", default="bench",
                     help="recipe name in docs/benchmark_store.json")
