@@ -52,6 +52,7 @@ from ogmbench.forecaster import (Checkpoint, Forecaster, ForecasterError, check_
 from ogmbench.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION, AccStat, AgentSummary,
                               Curve, Latency, Metrics, ModelInfo, Protocol, Results,
                               ResultsFormatError, Stat, StoreInfo, Summary, Timing, WindowsInfo)
+from ogmbench.machine import cpu_model
 from ogmbench.store import OgmStore
 from ogmbench.windows import WindowConfig, WindowDataset
 
@@ -424,7 +425,8 @@ def _check_prediction(pred: Any, model: Forecaster, b: int, k: int, f: int,
 
 def _machine(device: str) -> dict:
     info = {"platform": platform.platform(), "machine": platform.machine(),
-            "processor": platform.processor(), "cpu_count": os.cpu_count(),
+            "processor": platform.processor(), "cpu_model": cpu_model(),
+            "cpu_count": os.cpu_count(),
             "python": platform.python_version(), "numpy": np.__version__,
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "device": device}

@@ -19,6 +19,8 @@ import os
 import platform
 from pathlib import Path
 
+from ogmbench.machine import cpu_model
+
 CURVES_CSV = "loss_curves.csv"
 CURVES_PNG = "loss_curves.png"
 SUMMARY_JSON = "train_summary.json"
@@ -53,7 +55,7 @@ def read_lightning_logs(run_dir: Path) -> dict[int, dict[str, float]]:
 def machine_facts() -> dict:
     """Cores, load average and torch threads at the time of the call."""
     facts = {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-             "processor": platform.processor() or platform.machine()}
+             "processor": platform.processor() or platform.machine(), "cpu_model": cpu_model()}
     try:
         facts["load_average_1_5_15"] = [round(x, 2) for x in os.getloadavg()]
     except OSError:

@@ -163,11 +163,16 @@ def test_labels_are_escaped_and_the_inputs_column_marks_ego_motion(make_store, t
 
 
 def test_leaderboard_run_scores_models_on_the_same_windows_and_skips_unweighted(make_store,
-                                                                                 tmp_path):
+                                                                                 tmp_path,
+                                                                                 monkeypatch):
     import json
 
+    from ogmbench import forecaster
     from ogmbench.bench.leaderboard_run import run_leaderboard
     from ogmbench.evaluate import read_results
+
+    # as an installation that ships no weights (prednet's shipped ones are for 128x128 grids)
+    monkeypatch.setattr(forecaster, "shipped_checkpoint", lambda name: None)
 
     store = make_store({"t0": SceneSpec(frames=45, split="test"),
                         "t1": SceneSpec(frames=40, split="test")})

@@ -32,3 +32,24 @@ def test_resumed_attempts_merge_and_the_later_attempt_wins(tmp_path):
     lines = (tmp_path / "loss_curves.csv").read_text().splitlines()
     assert lines[0] == "step,train/loss,val/IS" and lines[3] == "29,0.5,"
     assert (tmp_path / "loss_curves.png").stat().st_size > 1000
+
+
+def test_cpu_model_is_the_cpuinfo_model_name_and_falls_back_to_platform(monkeypatch, tmp_path):
+    import builtins
+    import platform
+
+    from ogmbench import machine
+
+    real_open = builtins.open
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: X\nmodel name\t: Test CPU 9000 @ 1GHz\n")
+    monkeypatch.setattr(builtins, "open",
+                        lambda p, *a, **k: real_open(info if p == "/proc/cpuinfo" else p, *a, **k))
+    assert machine.cpu_model() == "Test CPU 9000 @ 1GHz"
+
+    def missing(p, *a, **k):
+        if p == "/proc/cpuinfo":
+            raise FileNotFoundError(p)
+        return real_open(p, *a, **k)
+    monkeypatch.setattr(builtins, "open", missing)
+    assert machine.cpu_model() == (platform.processor() or platform.machine())

@@ -4,22 +4,15 @@ from __future__ import annotations
 import os
 import platform
 
+from ogmbench.machine import cpu_model
+
 
 def machine_summary() -> dict:
     """Where a figure was measured: CPU, core count, Python and numba versions."""
     import numba
     import numpy
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
             "numpy": numpy.__version__, "numba": numba.__version__,
             "numba_threads": numba.get_num_threads()}
 
