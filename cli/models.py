@@ -20,10 +20,13 @@ def models():
             click.echo(f"{i.name:<{width}}  unavailable: {i.error.splitlines()[0]}")
             continue
         kind = "stochastic" if i.stochastic else "deterministic"
-        params = "params unknown" if i.parameters is None else f"{i.parameters:,} params"
+        params = ("params unknown" if i.parameters is None
+                  else f"{i.parameters:,} params at the default config")
         if i.parameter_groups:
             params += " (" + ", ".join(f"{k} {v:,}" for k, v in i.parameter_groups.items()) + ")"
         weights = (f"shipped: {i.shipped}" if i.shipped
                    else "no shipped checkpoint" if i.learned else "no weights")
+        if i.shipped_parameters is not None:
+            params = f"shipped {i.shipped_parameters:,} tensor values; {params}"
         click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(i.inputs):<14}  "
                    f"{weights:<32}  {params}")

@@ -32,6 +32,8 @@ the model name and grid and returns the file's SHA-256, which results record.
 """
 from __future__ import annotations
 
+import math
+
 import hashlib
 import inspect
 import json
@@ -166,6 +168,7 @@ class ForecasterInfo:
     parameter_groups: dict[str, int] | None = None  # from an optional model.parameter_groups()
     shipped: str | None = None  # file name of the shipped checkpoint, if any
     learned: bool = False
+    shipped_parameters: int | None = None  # tensor elements of the shipped checkpoint
 
 
 def describe_forecasters() -> list[ForecasterInfo]:
@@ -184,7 +187,8 @@ def describe_forecasters() -> list[ForecasterInfo]:
                                         parameter_groups=dict(groups()) if callable(groups)
                                         else None,
                                         shipped=_shipped_name(name),
-                                        learned=is_learned(model)))
+                                        learned=is_learned(model),
+                                        shipped_parameters=_shipped_parameters(name)))
         except Exception as exc:  # listing must survive one broken plug-in
             infos.append(ForecasterInfo(name, ep.value, error=f"{type(exc).__name__}: {exc}"))
     return infos
@@ -193,6 +197,19 @@ def describe_forecasters() -> list[ForecasterInfo]:
 def _shipped_name(name: str) -> str | None:
     shipped = shipped_checkpoint(name)
     return shipped.path.name if shipped is not None else None
+
+
+def _shipped_parameters(name: str) -> int | None:
+    """Elements of every tensor in the shipped checkpoint (read from the safetensors header;
+    buffers such as normalisation statistics included), or None if none ships. The default
+    config that ``count_parameters`` sees is often another size (``paper`` presets)."""
+    shipped = shipped_checkpoint(name)
+    if shipped is None or not shipped.path.is_file():
+        return None
+    from safetensors import safe_open
+
+    with safe_open(str(shipped.path), framework="pt") as f:
+        return sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys())
 
 
 # --------------------------------------------------------------------------------------------

@@ -116,6 +116,7 @@ def test_models_lists_shipped_checkpoints(plugin):
     r = CliRunner().invoke(main, ["models"])
     line = next(x for x in r.output.splitlines() if x.startswith("blur-test"))
     assert "shipped: blur-test.safetensors" in line
+    assert "shipped 1 tensor values; 1 params at the default config" in line  # its one scale
     last = next(x for x in r.output.splitlines() if x.startswith("last-frame"))
     assert "no weights" in last
 
