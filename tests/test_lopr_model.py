@@ -286,3 +286,13 @@ def test_beta_schedule_three_stages():
     stage, beta = beta_schedule(t.det_steps + t.low_steps + t.ramp_steps // 2, t)
     assert stage == "high" and 1e-4 < beta < 1e-3
     assert beta_schedule(10**9, t) == ("high", 1e-3)
+
+
+def test_token_similarity_is_one_for_identical_tokens_and_zero_for_orthogonal_ones():
+    from lopr.experiments.rollout_collapse import token_similarity
+
+    c, h, w, k = 4, 4, 4, 2                                  # 4 tokens of 16 values
+    same = merge_tokens(torch.ones(1, 1, k * k, 16), c, h, w, k)
+    assert torch.allclose(token_similarity(same, k), torch.ones(1))
+    ortho = merge_tokens(torch.eye(16)[:k * k][None, None], c, h, w, k)
+    assert torch.allclose(token_similarity(ortho, k), torch.zeros(1), atol=1e-6)
