@@ -13,11 +13,11 @@ setting is made on val, never on test) and prints IS per horizon and Acc for eac
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 from pathlib import Path
 
+from lopr.experiments import checkpoint_parser
 from ogmbench.evaluate import EvalConfig, evaluate
 from ogmbench.forecaster import load_forecaster
 from ogmbench.store import OgmStore
@@ -49,12 +49,7 @@ def compare(store: str, checkpoint: str, out: str | Path, *, model: str = "lopr-
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store", required=True)
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--model", default="lopr-det")
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--stride", type=int, default=5)
+    ap = checkpoint_parser(__doc__.splitlines()[0], stride=5)
     ap.add_argument("--samples", type=int, default=10)
     ap.add_argument("--windows", type=int, nargs="*", default=[19],
                     help="sliding context lengths compared with the unlimited rollout")

@@ -14,13 +14,13 @@ limits LOPR").
 """
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from lopr.experiments import checkpoint_parser
 from lopr.predictor import split_tokens
 from ogmbench.forecaster import load_forecaster
 from ogmbench.windows import WindowConfig, WindowDataset
@@ -61,12 +61,7 @@ def collapse_curve(store: str, checkpoint: str, model: str = "lopr-det", split: 
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--store", required=True)
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--model", default="lopr-det")
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--stride", type=int, default=20)
+    ap = checkpoint_parser(__doc__.splitlines()[0], stride=20)
     ap.add_argument("--windows", type=int, default=48)
     ap.add_argument("--horizon", type=int, default=30)
     args = ap.parse_args(argv)
