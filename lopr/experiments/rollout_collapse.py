@@ -2,7 +2,7 @@
 the spread of the predicted latent, and how alike its quadrant tokens become.
 
 ``python -m lopr.experiments.rollout_collapse --store S --checkpoint C [--model lopr-det]
-[--split val] [--stride 20] [--windows 48] [--horizon 30]``
+[--split val] [--stride 20] [--windows 48] [--horizon 30] [--context-frames N]``
 
 Encodes ``--windows`` windows of 5 + ``horizon`` OGM frames of ``--split`` with the
 checkpoint's own autoencoder (posterior means, normalised as the predictor sees them), rolls
@@ -14,6 +14,7 @@ limits LOPR").
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -37,9 +38,12 @@ def token_similarity(z: torch.Tensor, k: int) -> torch.Tensor:
 
 @torch.no_grad()
 def collapse_curve(store: str, checkpoint: str, model: str = "lopr-det", split: str = "val",
-                   stride: int = 20, windows: int = 48, horizon: int = 30, past: int = 5) -> list:
+                   stride: int = 20, windows: int = 48, horizon: int = 30, past: int = 5,
+                   context_frames: int | None = None) -> list:
     forecaster, _ = load_forecaster(model, checkpoint=checkpoint)
     forecaster.eval()
+    forecaster.predictor.cfg = dataclasses.replace(forecaster.predictor.cfg,
+                                                   context_frames=context_frames)
     data = WindowDataset(store, split, WindowConfig(past=past, future=horizon, stride=stride))
     idx = list(range(min(windows, len(data))))
     batch = data[idx]
@@ -64,10 +68,12 @@ def main(argv: list[str] | None = None) -> None:
     ap = checkpoint_parser(__doc__.splitlines()[0], stride=20)
     ap.add_argument("--windows", type=int, default=48)
     ap.add_argument("--horizon", type=int, default=30)
+    ap.add_argument("--context-frames", type=int, default=None,
+                    help="slide the decoder's window at this many frames (default: whole sequence)")
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     for row in collapse_curve(args.store, args.checkpoint, args.model, args.split, args.stride,
-                              args.windows, args.horizon):
+                              args.windows, args.horizon, context_frames=args.context_frames):
         print(json.dumps(row), flush=True)
 
 
