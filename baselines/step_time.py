@@ -23,7 +23,7 @@ import time
 import torch
 
 from baselines.configs import PRESETS
-from baselines.train import BaselineModule, resolve_preset, train_loader
+from baselines.train import BaselineModule, manual_step, resolve_preset, train_loader
 from ogmbench.windows import WindowConfig, WindowDataset
 from ogmbench.training import TrainRequest
 
@@ -46,12 +46,7 @@ def step_seconds(model: str, store: str, config: str = "cpu", steps: int = 6,
         batch = next(batches)
         started = time.perf_counter()
         # a step late in the schedule: the sampling schedules feed no true frame then
-        loss = module.losses(batch, t.max_steps - 1)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if t.gradient_clip:
-            torch.nn.utils.clip_grad_norm_(module.model.parameters(), t.gradient_clip)
-        opt.step()
+        manual_step(module, opt, batch, t.max_steps - 1)
         if i >= 2:
             times.append(time.perf_counter() - started)
             data_times.append(started - fetched)

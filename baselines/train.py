@@ -203,6 +203,22 @@ class BaselineModule(pl.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
 
+def manual_step(module: BaselineModule, optimizer: torch.optim.Optimizer, batch: dict,
+                step: int) -> torch.Tensor:
+    """One optimizer step outside Lightning, as ``ogmbench train`` takes it (the shared loss
+    at schedule step ``step``, backward, the preset's gradient clipping, ``optimizer``): for
+    probes that time or watch training (``baselines.step_time``, ``baselines.experiments``).
+    :return: the loss."""
+    loss = module.losses(batch, step)["loss"]
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    clip = module.preset.train.gradient_clip
+    if clip:
+        torch.nn.utils.clip_grad_norm_(module.model.parameters(), clip)
+    optimizer.step()
+    return loss
+
+
 class SkipBatches(torch.utils.data.Sampler):
     """A batch sampler without its first ``skip`` batches (a resumed run's data order goes on
     where the interrupted one stopped)."""

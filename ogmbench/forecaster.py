@@ -186,30 +186,28 @@ def describe_forecasters() -> list[ForecasterInfo]:
                                         tuple(model.inputs), count_parameters(model),
                                         parameter_groups=dict(groups()) if callable(groups)
                                         else None,
-                                        shipped=_shipped_name(name),
-                                        learned=is_learned(model),
-                                        shipped_parameters=_shipped_parameters(name)))
+                                        learned=is_learned(model), **_shipped_facts(name)))
         except Exception as exc:  # listing must survive one broken plug-in
             infos.append(ForecasterInfo(name, ep.value, error=f"{type(exc).__name__}: {exc}"))
     return infos
 
 
-def _shipped_name(name: str) -> str | None:
+def _shipped_facts(name: str) -> dict:
+    """``shipped`` (file name) and ``shipped_parameters`` (elements of every tensor, read from
+    the safetensors header; buffers such as normalisation statistics included) of the
+    checkpoint shipped for ``name``, empty if none ships. The default config that
+    ``count_parameters`` sees is often another size (``paper`` presets)."""
     shipped = shipped_checkpoint(name)
-    return shipped.path.name if shipped is not None else None
+    if shipped is None:
+        return {}
+    facts = {"shipped": shipped.path.name}
+    if shipped.path.is_file():
+        from safetensors import safe_open
 
-
-def _shipped_parameters(name: str) -> int | None:
-    """Elements of every tensor in the shipped checkpoint (read from the safetensors header;
-    buffers such as normalisation statistics included), or None if none ships. The default
-    config that ``count_parameters`` sees is often another size (``paper`` presets)."""
-    shipped = shipped_checkpoint(name)
-    if shipped is None or not shipped.path.is_file():
-        return None
-    from safetensors import safe_open
-
-    with safe_open(str(shipped.path), framework="pt") as f:
-        return sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys())
+        with safe_open(str(shipped.path), framework="pt") as f:
+            facts["shipped_parameters"] = sum(math.prod(f.get_slice(k).get_shape())
+                                              for k in f.keys())
+    return facts
 
 
 # --------------------------------------------------------------------------------------------

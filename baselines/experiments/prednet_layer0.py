@@ -20,7 +20,7 @@ import time
 import torch
 
 from baselines.configs import preset_from_fields
-from baselines.train import BaselineModule, train_loader
+from baselines.train import BaselineModule, manual_step, train_loader
 from ogmbench.evaluate import EvalConfig
 from ogmbench.windows import WindowConfig, WindowDataset
 
@@ -43,11 +43,7 @@ def learning_curve(store: str, fields: dict, steps: int, future: int = 5, batch:
     started, curve = time.perf_counter(), []
     for step in range(1, steps + 1):
         batch_ = next(batches)
-        loss = module.losses(batch_, t.max_steps - 1)["loss"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(module.model.parameters(), t.gradient_clip or 1.0)
-        opt.step()
+        loss = manual_step(module, opt, batch_, t.max_steps - 1)
         if step % max(1, steps // reports) == 0:
             with torch.no_grad():
                 p = module.model(batch_["past"]["ogm"].float(), t.future)["logits"].sigmoid()

@@ -46,18 +46,18 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
     run_dirs = [Path(d) for d in (run_dir if isinstance(run_dir, (list, tuple)) else [run_dir])]
     summaries = [json.loads((d / "train_summary.json").read_text()) for d in run_dirs]
     summary = summaries[-1]
+    stages = [_stage(d, sm) for d, sm in zip(run_dirs, summaries)]
     record = {"file": target.name, "sha256": file_sha256(target), "command": command,
               "store_recipe": store_recipe,
-              "steps": summary.get("steps", summary.get("iterations")),
-              "train_wall_s": summary.get("wall_s_all_attempts", summary.get("wall_s")),
+              "steps": stages[-1]["steps"],
+              "train_wall_s": sum(st["wall_s"] for st in stages),
               "machine": summary.get("machine"),
               "load_1min_mean": summary.get("load_1min_mean"),
               "selected": (loaded.extra or {}).get("selected_by")
               or (loaded.extra or {}).get("selected_on_val"),
               "bytes": target.stat().st_size}
-    if len(summaries) > 1:
-        record["stages"] = [_stage(d, sm) for d, sm in zip(run_dirs, summaries)]
-        record["train_wall_s"] = sum(st["wall_s"] for st in record["stages"])
+    if len(stages) > 1:
+        record["stages"] = stages
     manifest_path = weights / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     manifest.setdefault("checkpoints", {})[model] = record
@@ -71,7 +71,7 @@ def _stage(run_dir: Path, summary: dict) -> dict:
     wall_all = summary.get("wall_s_all_attempts")
     return {"run": run_dir.name, "stage": summary.get("stage"),
             "steps": summary.get("steps", summary.get("iterations")),
-            "wall_s": wall_all if wall_all is not None else summary.get("wall_s"),
+            "wall_s": summary.get("wall_s") if wall_all is None else wall_all,
             "wall_covers": "all attempts" if wall_all is not None or not summary.get("resumed")
             else "the last attempt only",
             "load_average_1_5_15": (summary.get("machine") or {}).get("load_average_1_5_15")}
