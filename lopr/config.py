@@ -198,6 +198,9 @@ class LoprConfig:
     predictor: PredictorConfig = PredictorConfig()
     predictor_training: PredictorTraining = PredictorTraining()
     autoencoder_checkpoint: str | None = None  # default: <out>/../lopr-autoencoder/
+    # a previous predictor run's folder: each variant starts from its <name>.safetensors there
+    # (a horizon curriculum, see CPU_HORIZON30); relative paths are taken from <out>/..
+    predictor_init: str | None = None
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "LoprConfig",
@@ -254,4 +257,17 @@ CPU = LoprConfig(
                                          val_windows=16, val_samples=10),
 )
 
-PRESETS = {"paper": PAPER, "cpu": CPU}
+# The `cpu` recipe's second predictor stage (ours): the `cpu` predictors, trained on 15-frame
+# rollouts, collapse past frame 15 of a 30-frame rollout (python -m
+# lopr.experiments.rollout_collapse), so each is trained on for 350 steps on 30-frame rollouts,
+# starting from its `cpu` checkpoint in <out>/../lopr-predictor/. The deterministic stage
+# re-selects lopr-det; conditioning tokens are no longer masked (the first stage annealed it);
+# val IS, and so checkpoint selection, is over the 30 frames the benchmark scores.
+CPU_HORIZON30 = dataclasses.replace(
+    CPU, predictor_init="lopr-predictor",
+    predictor_training=dataclasses.replace(
+        CPU.predictor_training, future=30, lr=2.5e-4, det_steps=150, low_steps=100,
+        high_steps=100, ramp_steps=50, mask_start=0.0, mask_end=0.0, mask_steps=0,
+        val_every=100))
+
+PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30}

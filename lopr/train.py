@@ -144,10 +144,16 @@ def train_predictor(request: TrainRequest, cfg: LoprConfig) -> Path:
     extra = {"autoencoder": str(ae_path), "autoencoder_sha256": ae_sha,
              "latents": str(latents_path(store.path, ae_sha)), "steps": steps,
              "config": request.config}
+    init_dir = None
+    if cfg.predictor_init:
+        init_dir = Path(cfg.predictor_init)
+        init_dir = init_dir if init_dir.is_absolute() else out.parent / init_dir
+        extra["initialised_from_folder"] = str(init_dir)
     written, summaries = [], {}
     for name, cls, inputs in variants:
+        init = _initial_weights(init_dir, name, ae_sha) if init_dir else None
         ckpts, summary = _train_variant(request, cfg, name, cls, inputs, steps, store, vaes,
-                                        ae_configs, latents, val_latents, extra)
+                                        ae_configs, latents, val_latents, extra, init)
         written += ckpts
         summaries[name] = summary
     (out / "predictor_runs.json").write_text(json.dumps(
@@ -155,10 +161,31 @@ def train_predictor(request: TrainRequest, cfg: LoprConfig) -> Path:
     return out / "lopr.safetensors"
 
 
+def _initial_weights(init_dir: Path, name: str, ae_sha: str) -> dict:
+    """Predictor weights of forecaster checkpoint ``<init_dir>/<name>.safetensors``, which
+    must have been trained on the latents of the same autoencoder (sha256 ``ae_sha``).
+
+    :return: {"state_dict": predictor tensors, "path": ..., "sha256": ...}."""
+    from ogmbench.forecaster import CheckpointError, load_checkpoint
+    path = init_dir / f"{name}.safetensors"
+    try:
+        ckpt = load_checkpoint(path, model=name)
+    except CheckpointError as err:
+        raise TrainingError(f"predictor_init: {err}") from None
+    if ckpt.extra.get("autoencoder_sha256") != ae_sha:
+        raise TrainingError(f"predictor_init: {path} was trained on another autoencoder "
+                            f"({str(ckpt.extra.get('autoencoder_sha256'))[:12]}, "
+                            f"not {ae_sha[:12]})")
+    state = {k[len("predictor."):]: v for k, v in ckpt.state_dict.items()
+             if k.startswith("predictor.")}
+    return {"state_dict": state, "path": str(path), "sha256": ckpt.sha256}
+
+
 def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_configs, latents,
-                   val_latents, extra) -> tuple[list[Path], dict]:
+                   val_latents, extra, init: dict | None = None) -> tuple[list[Path], dict]:
     """Train one predictor (``lopr`` or ``lopr-all``) in ``<out>/<name>/`` and write its
-    forecaster checkpoints (``lopr`` also writes ``lopr-det``)."""
+    forecaster checkpoints (``lopr`` also writes ``lopr-det``); ``init`` (from
+    :func:`_initial_weights`): start from those weights instead of a fresh model."""
     out, t = Path(request.out), cfg.predictor_training
     run_dir = out / name
     shapes = latent_shapes({m: vaes[m].cfg for m in inputs})
@@ -167,6 +194,13 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
     for m, (shift, scale) in stats.items():
         getattr(predictor, f"shift_{m}").copy_(torch.from_numpy(shift))
         getattr(predictor, f"scale_{m}").copy_(torch.from_numpy(scale))
+    if init is not None:  # same latents, so the same normalisation buffers come with it
+        try:
+            predictor.load_state_dict(init["state_dict"])
+        except RuntimeError as err:
+            raise TrainingError(f"predictor_init: {init['path']} does not fit the "
+                                f"{name} predictor of this config: "
+                                f"{str(err).splitlines()[0]}") from None
     data = LatentWindows(latents, t.past, t.future, inputs, stats)
     val = LatentWindows(val_latents, t.past, t.future, inputs, stats) if val_latents else None
     probe = val_probe(val, store, t.val_windows) if val is not None else None
@@ -190,6 +224,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
         return [], {}
     final_state = {k: v.clone() for k, v in predictor.cpu().state_dict().items()}
     common = {**extra, "train_windows": len(data), "train_wall_s": wall}
+    if init is not None:
+        common["initialised_from"] = {"path": init["path"], "sha256": init["sha256"]}
     written, chosen = [], {}
     selections = [("stoch", out / f"{name}.safetensors", cls)]
     if name == "lopr":
@@ -209,7 +245,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                "wall_s": wall, "batch_size": t.batch_size,
                "windows_per_s_this_attempt": t.batch_size * (trainer.global_step
                                                              - module.start_step) / wall,
-               "resumed": resume, "selected": chosen, "last_val": module.last_scores,
+               "resumed": resume, "selected": chosen,
+               "initialised_from": init and {"path": init["path"], "sha256": init["sha256"]}, "last_val": module.last_scores,
                **clock_summary(trainer)}
     write_train_report(run_dir, summary)
     return written, summary

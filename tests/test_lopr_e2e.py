@@ -91,3 +91,34 @@ def test_train_evaluate_leaderboard(tiny_store):
         assert any(row.startswith(name + ",") or f",{name}," in row for row in rows), rows
     # latents were written beside the store, keyed by the autoencoder hash
     assert any((tiny_store / "tiny.zarr.lopr-latents").iterdir())
+
+
+def test_predictor_init_continues_from_a_previous_run(tiny_store):
+    """`predictor_init` (the horizon-curriculum stage): a second predictor run starts from the
+    first run's checkpoints. At lr 0 its written predictors equal the ones it started from."""
+    from ogmbench.forecaster import load_checkpoint
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    second = {**TINY, "predictor_init": "lopr-predictor",
+              "predictor_training": {**TINY["predictor_training"], "future": 30, "lr": 0.0,
+                                     "weight_decay": 0.0, "mask_steps": 0}}
+    config = tiny_store / "second.json"
+    config.write_text(json.dumps(second))
+    _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
+          str(config), "--out", str(runs / "lopr-predictor-h30"), "--no-progress"])
+    for name in ("lopr", "lopr-all"):
+        before = load_checkpoint(runs / "lopr-predictor" / f"{name}.safetensors")
+        after = load_checkpoint(runs / "lopr-predictor-h30" / f"{name}.safetensors")
+        keys = [k for k in before.state_dict if k.startswith("predictor.")]
+        assert keys and all((before.state_dict[k] == after.state_dict[k]).all() for k in keys)
+        assert after.extra["initialised_from"]["sha256"] == before.sha256
+    # a folder without the checkpoints is refused with one line
+    missing = {**second, "predictor_init": "nowhere"}
+    config.write_text(json.dumps(missing))
+    result = CliRunner().invoke(main, ["train", "--model", "lopr", "--stage", "predictor",
+                                       "--store", store, "--config", str(config), "--out",
+                                       str(runs / "lopr-predictor-bad"), "--no-progress"])
+    assert result.exit_code != 0
+    assert "predictor_init" in result.output and "nowhere" in result.output
+    assert "Traceback" not in result.output
