@@ -3,7 +3,8 @@ OGM + camera + map of the past frames).
 
 predict: encode the past frames with the pretrained VAE encoders (posterior means, inputs made
 by ``lopr.preprocess``: every camera, one image per map layer) -> normalise -> predictor rollout in latent space (z_stoch = 0 for lopr-det, K draws from N(0, I) otherwise,
-the K samples batched as B*K sequences) -> pretrained OGM decoder -> occupancy probabilities.
+the K samples batched as B*K sequences) -> pretrained OGM decoder -> occupancy probabilities,
+sharpened by a logit temperature chosen on val (:func:`sharpen`, ``lopr.calibrate``).
 
 A forecaster checkpoint holds every weight it needs (autoencoders + predictor + latent
 normalisation) and its constructor config; ``ogmbench evaluate --checkpoint`` loads it.
@@ -27,6 +28,21 @@ def _cfg(cls, value, default):
     return default if value is None else from_dict(cls, value, cls.__name__)
 
 
+def sharpen(p: torch.Tensor, sharpness: float) -> torch.Tensor:
+    """sigmoid(sharpness * logit(p)), p clipped to [1e-4, 1 - 1e-4] first; ``p`` itself when
+    sharpness is 1.
+
+    The OGM decoder regresses occupancy under an L1 loss, so a latent the predictor is unsure
+    of decodes to values between 0 and 1, below IS's occupied threshold (0.85). Sharpness > 1
+    pushes each cell away from 0.5 without moving the 0.5 boundary: symmetric
+    (sharpen(1 - p) = 1 - sharpen(p)) and order-preserving.
+    """
+    if sharpness == 1.0:
+        return p
+    eps = 1e-4
+    return torch.sigmoid(sharpness * torch.logit(p.clamp(eps, 1.0 - eps)))
+
+
 class _LoprBase(nn.Module):
     """Shared body of the three registered forecasters (see the module docstring).
 
@@ -35,6 +51,8 @@ class _LoprBase(nn.Module):
     :param predictor: PredictorConfig fields.
     :param decode_batch: frames per decoder call in predict. Small batches in channels-last
         layout keep the 48-channel activations in cache; see docs/lopr.md ("Latency").
+    :param sharpness: logit temperature of the decoded probabilities, p -> :func:`sharpen`
+        (p, sharpness); 1 leaves them as decoded. Chosen on val by ``lopr.calibrate`` (ours).
     """
 
     name = "lopr-base"
@@ -42,10 +60,14 @@ class _LoprBase(nn.Module):
     inputs: tuple[str, ...] = ("ogm",)
 
     def __init__(self, grid=None, ogm_autoencoder=None, camera_autoencoder=None,
-                 map_autoencoder=None, predictor=None, decode_batch: int = 16):
+                 map_autoencoder=None, predictor=None, decode_batch: int = 16,
+                 sharpness: float = 1.0):
         super().__init__()
+        if not sharpness > 0:
+            raise ValueError(f"sharpness must be > 0, got {sharpness}")
         self.grid = grid
         self.decode_batch = decode_batch
+        self.sharpness = float(sharpness)
         pcfg = _cfg(PredictorConfig, predictor,
                     dataclasses.replace(PAPER.predictor, inputs=self.inputs))
         if tuple(pcfg.inputs) != tuple(self.inputs):
@@ -88,7 +110,7 @@ class _LoprBase(nn.Module):
                             for i in range(0, len(flat), self.decode_batch)])[:, 0]
         if frames.shape[-2:] != tuple(hw):
             frames = F.interpolate(frames[:, None], size=hw, mode="bilinear")[:, 0]
-        return frames.reshape(n, t, *frames.shape[-2:]).clamp(0.0, 1.0)
+        return sharpen(frames.reshape(n, t, *frames.shape[-2:]).clamp(0.0, 1.0), self.sharpness)
 
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor], horizon: int,

@@ -122,3 +122,48 @@ def test_predictor_init_continues_from_a_previous_run(tiny_store):
     assert result.exit_code != 0
     assert "predictor_init" in result.output and "nowhere" in result.output
     assert "Traceback" not in result.output
+
+
+def test_calibrate_writes_the_val_best_sharpness_and_the_evaluator_agrees(tiny_store):
+    """`python -m lopr.calibrate` picks the sharpness with the lowest val IS_5->30; the
+    evaluator, run on the written checkpoint, reproduces the sweep's row for it."""
+    from lopr.calibrate import main as calibrate_main
+    from ogmbench.forecaster import load_checkpoint
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    for name in ("lopr-det", "lopr"):
+        src = runs / "lopr-predictor" / f"{name}.safetensors"
+        out = tiny_store / f"{name}-calibrated.safetensors"
+        calibrate_main(["--model", name, "--checkpoint", str(src), "--store", store,
+                        "--out", str(out), "--candidates", "1", "2", "4"])
+        ckpt = load_checkpoint(out, model=name)
+        record = ckpt.extra["calibration"]
+        assert record["split"] == "val" and record["calibrated_from"]["path"] == str(src)
+        best = min(record["sweep"], key=lambda r: r["IS_5->30"])
+        assert ckpt.config["sharpness"] == record["chosen"] == best["sharpness"]
+        assert {r["sharpness"] for r in record["sweep"]} == {1.0, 2.0, 4.0}
+        assert all((ckpt.state_dict[k] == v).all()
+                   for k, v in load_checkpoint(src).state_dict.items())
+        res_path = tiny_store / "results" / f"{name}-calibrated-val.json"
+        _run(["evaluate", "--model", name, "--store", store, "--checkpoint", str(out),
+              "--split", "val", "--stride", "5", "--no-agent-metrics", "--out", str(res_path),
+              "--no-progress"])
+        res = json.loads(res_path.read_text())
+        scored = res["metrics"]["best_of_k"]["IS"]
+        assert scored["IS_5->30"]["mean"] == pytest.approx(best["IS_5->30"], rel=1e-9)
+        assert scored["IS_5->15"]["mean"] == pytest.approx(best["IS_5->15"], rel=1e-9)
+        assert res["windows"]["count"] == best["windows"]
+
+
+def test_calibrate_refuses_the_test_split(tiny_store):
+    from lopr.calibrate import calibrate
+    from ogmbench.errors import OgmbenchError
+    from ogmbench.evaluate import EvalConfig
+    runs = tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    with pytest.raises(OgmbenchError, match="never on the test split"):
+        calibrate("lopr-det", runs / "lopr-predictor" / "lopr-det.safetensors",
+                  tiny_store / "tiny.zarr", tiny_store / "x.safetensors",
+                  config=EvalConfig(split="test"))

@@ -5,6 +5,7 @@ import dataclasses
 import json
 
 import pytest
+from hypothesis import given, settings, strategies as st
 import torch
 
 from lopr.autoencoder import VAE, MultiScaleDiscriminator
@@ -265,7 +266,10 @@ def test_decode_ogm_batched_channels_last_equals_plain_decoder():
 
 
 def test_config_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"paper", "cpu"}
+    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30"}
+    h30 = PRESETS["cpu-horizon30"]  # the cpu recipe's second predictor stage: only training
+    assert (h30.ogm, h30.predictor) == (CPU.ogm, CPU.predictor)   # changes, same architecture
+    assert h30.predictor_training.future == 30 and h30.predictor_init == "lopr-predictor"
     assert PAPER.predictor.d_embed == 256 and PAPER.predictor.n_enc == 2
     assert PAPER.predictor_training.beta_low == 1e-4 and PAPER.predictor_training.beta_high == 1e-3
     assert PAPER.autoencoder.kl_beta == 50.0 and PAPER.autoencoder.r1_weight == 10.0
@@ -296,3 +300,37 @@ def test_token_similarity_is_one_for_identical_tokens_and_zero_for_orthogonal_on
     assert torch.allclose(token_similarity(same, k), torch.ones(1))
     ortho = merge_tokens(torch.eye(16)[:k * k][None, None], c, h, w, k)
     assert torch.allclose(token_similarity(ortho, k), torch.zeros(1), atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(p=st.lists(st.floats(0.0, 1.0), min_size=2, max_size=20),
+       a=st.floats(0.25, 8.0))
+def test_sharpen_is_symmetric_order_preserving_and_keeps_the_half(p, a):
+    from lopr.forecaster import sharpen
+    x = torch.tensor(p, dtype=torch.float64)
+    y = sharpen(x, a)
+    assert torch.allclose(sharpen(1.0 - x, a), 1.0 - y, atol=1e-9)
+    order = torch.argsort(x)
+    assert (torch.diff(y[order]) >= -1e-12).all()
+    assert torch.allclose(sharpen(torch.tensor([0.5], dtype=torch.float64), a),
+                          torch.tensor([0.5], dtype=torch.float64))
+    inner = (x > 1e-4) & (x < 1 - 1e-4) & (x != 0.5)
+    if a > 1:  # pushed away from 0.5, never past the clip
+        assert ((y[inner] - 0.5).abs() >= (x[inner] - 0.5).abs() - 1e-12).all()
+    assert torch.equal(sharpen(x, 1.0), x)
+
+
+def test_sharpness_is_applied_to_predictions_and_must_be_positive():
+    grid = GridSpec(32, 32, 1.0)
+    small = {"ogm_autoencoder": {"base_channels": 4, "latent_size": 4, "channel_mults": [1, 2, 2, 2],
+                                 "blocks": 1, "full_res_blocks": False, "attn_resolutions": [],
+                                 "mid_attention": False, "disc_channels": 4},
+             "predictor": {"d_embed": 16, "d_ff": 16, "z_stoch": 4, "quadrants": 2, "n_heads": 2}}
+    plain = create_forecaster("lopr-det", grid=grid, **small)
+    sharp = create_forecaster("lopr-det", grid=grid, sharpness=3.0, **small)
+    sharp.load_state_dict(plain.state_dict())
+    batch = {"ogm": torch.rand(2, 5, 32, 32)}
+    from lopr.forecaster import sharpen
+    assert torch.allclose(sharp.predict(batch, 3), sharpen(plain.predict(batch, 3), 3.0))
+    with pytest.raises(ValueError, match="sharpness"):
+        create_forecaster("lopr-det", grid=grid, sharpness=0.0, **small)

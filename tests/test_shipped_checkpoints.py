@@ -181,9 +181,14 @@ def test_ship_checkpoint_of_two_stages_records_each_and_sums_their_wall(plugin, 
                                    "resumed": False, "machine": {"cpu_count": 2}}}.items():
         (tmp_path / name).mkdir()
         (tmp_path / name / "train_summary.json").write_text(json.dumps(summary))
-    save_checkpoint(trained, registry.create_forecaster("blur-test"), GRID)
+    calibration = {"split": "val", "stride": 5, "samples": 10, "criterion": "IS_5->30",
+                   "chosen": 3.0, "sweep": [{"sharpness": 3.0, "IS_5->30": 17.5}],
+                   "store": "/somewhere/bench.zarr"}
+    save_checkpoint(trained, registry.create_forecaster("blur-test"), GRID,
+                    extra={"calibration": calibration})
     record = ship("blur-test", trained, [tmp_path / "ae", tmp_path / "pred"], "two stages",
                   {"name": "bench"})
+    assert record["calibration"] == {k: v for k, v in calibration.items() if k != "store"}
     assert record["steps"] == 12 and record["machine"] == {"cpu_count": 2}
     assert [(s["stage"], s["steps"], s["wall_s"], s["wall_covers"]) for s in record["stages"]] \
         == [("autoencoder", 40, 7.0, "the last attempt only"), ("predictor", 12, 3.0, "all attempts")]

@@ -8,8 +8,8 @@ entry point: ``lopr``, ``baselines``), checks it loads as that model and fits th
 and records it in ``<package>/weights/manifest.json`` (read by
 ``ogmbench.forecaster.shipped_checkpoint``): sha256, the training command, the benchmark store
 recipe it was trained on (from ``docs/benchmark_store.json``), steps, wall seconds of all the
-run's attempts, the machine and its load, all read from ``DIR/train_summary.json``, and the
-val score the checkpoint was selected on.
+run's attempts, the machine and its load, all read from ``DIR/train_summary.json``, the
+val score the checkpoint was selected on, and any calibration made on val afterwards.
 """
 from __future__ import annotations
 
@@ -58,6 +58,10 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
               "bytes": target.stat().st_size}
     if len(stages) > 1:
         record["stages"] = stages
+    calibration = (loaded.extra or {}).get("calibration")
+    if calibration:  # a post-training choice made on val (e.g. lopr.calibrate's sharpness)
+        record["calibration"] = {k: calibration.get(k) for k in
+                                 ("split", "stride", "samples", "criterion", "chosen", "sweep")}
     manifest_path = weights / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     manifest.setdefault("checkpoints", {})[model] = record

@@ -1,0 +1,120 @@
+"""The `cpu` recipe's last stage (ours): choose a LOPR checkpoint's ``sharpness`` on val.
+
+``python -m lopr.calibrate --model lopr --checkpoint C --store S --out C2`` predicts the val
+windows of ``S`` once (stride 5, best of K as the evaluator does), scores the decoded
+probabilities under each candidate logit temperature (:func:`lopr.forecaster.sharpen`), and
+writes ``C2``: the same weights, with the sharpness of the lowest val IS_5->F in its config and
+the whole sweep in its metadata (``extra["calibration"]``). Only val is read; test never is.
+
+Why: the OGM decoder regresses occupancy under L1, so an uncertain latent decodes to values
+between 0 and 1. IS counts a cell as occupied only at p >= 0.85, and most of what LOPR loses to
+last-frame is in the occupied part of IS (docs/results.md).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lopr.forecaster import sharpen
+from ogmbench.errors import OgmbenchError
+from ogmbench.evaluate import EvalConfig, frame_scores, make_loader
+from ogmbench.forecaster import load_forecaster, save_checkpoint
+from ogmbench.store import OgmStore
+
+CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0)
+
+
+@torch.no_grad()
+def sweep_sharpness(model, store: OgmStore, config: EvalConfig,
+                    candidates=CANDIDATES) -> list[dict]:
+    """Best-of-K scores of ``model``'s predictions on ``config.split`` under each sharpness.
+
+    The model predicts once (at sharpness 1; its own value is restored after), seeded as
+    ``ogmbench.evaluate.evaluate`` seeds it, so each row equals an evaluator run of the model at
+    that sharpness. Per window the sample with the lowest mean IS over frames 1..F is kept.
+
+    :return: [{"sharpness", "IS_5->15", "IS_5->F", "Acc", "windows"}], one per candidate.
+    """
+    own, model.sharpness = model.sharpness, 1.0
+    k = config.samples if model.stochastic else 1
+    _, loader = make_loader(model, store, config)
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed % 2**32)
+    rows = {a: {"is_short": [], "is_long": [], "acc": []} for a in candidates}
+    short = min(15, config.future)
+    try:
+        for batch in loader:
+            past = {key: value.to(config.device) for key, value in batch["past"].items()}
+            pred = model.predict(past, config.future, k).cpu()
+            truth = batch["future"]["ogm"].numpy()
+            for a in candidates:
+                total, _, acc = frame_scores(sharpen(pred, a).numpy(), truth, config)
+                best = total.mean(axis=2).argmin(axis=1)                  # (B,)
+                pick = np.arange(len(best))
+                rows[a]["is_short"] += list(total[pick, best, :short].mean(axis=1))
+                rows[a]["is_long"] += list(total[pick, best].mean(axis=1))
+                rows[a]["acc"] += list(acc[pick, best])
+    finally:
+        model.sharpness = own
+    return [{"sharpness": a, f"IS_{config.past}->{short}": float(np.mean(r["is_short"])),
+             f"IS_{config.past}->{config.future}": float(np.mean(r["is_long"])),
+             "Acc": float(np.nanmean(r["acc"])), "windows": len(r["is_long"])}
+            for a, r in rows.items()]
+
+
+def calibrate(name: str, checkpoint: str | Path, store: str | Path, out: str | Path,
+              candidates=CANDIDATES, config: EvalConfig | None = None) -> dict:
+    """Sweep ``candidates`` on val (:func:`sweep_sharpness`) and write ``out``: the checkpoint
+    with the best sharpness (lowest IS_P->F) in its config and the sweep in its metadata.
+
+    :return: the calibration record written into the checkpoint."""
+    config = config or EvalConfig(split="val", stride=5, agent_metrics=False)
+    if config.split == "test":
+        raise OgmbenchError("lopr.calibrate: choose on val, never on the test split")
+    store_obj = OgmStore.open(store)
+    if not store_obj.scene_names(config.split):
+        raise OgmbenchError(f"{store}: no {config.split} scenes to calibrate on")
+    model, ckpt = load_forecaster(name, grid=store_obj.grid, checkpoint=checkpoint)
+    rows = sweep_sharpness(model, store_obj, config, candidates)
+    key = f"IS_{config.past}->{config.future}"
+    chosen = min(rows, key=lambda r: r[key])["sharpness"]
+    record = {"split": config.split, "stride": config.stride, "samples": config.samples,
+              "store": str(store_obj.path), "criterion": key, "chosen": chosen,
+              "calibrated_from": {"path": str(ckpt.path), "sha256": ckpt.sha256},
+              "sweep": rows}
+    model.sharpness = chosen
+    save_checkpoint(out, model, store_obj.grid, config={**ckpt.config, "sharpness": chosen},
+                    extra={**ckpt.extra, "calibration": record})
+    return record
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True, help="lopr-det, lopr or lopr-all")
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--out", required=True, help="the calibrated checkpoint to write")
+    ap.add_argument("--candidates", type=float, nargs="+", default=list(CANDIDATES))
+    ap.add_argument("--stride", type=int, default=5)
+    args = ap.parse_args(argv)
+    if any(not a > 0 for a in args.candidates):
+        sys.exit("lopr.calibrate: --candidates must all be > 0")
+    try:
+        record = calibrate(args.model, args.checkpoint, args.store, args.out,
+                           tuple(args.candidates),
+                           EvalConfig(split="val", stride=args.stride, agent_metrics=False))
+    except OgmbenchError as err:
+        sys.exit(f"lopr.calibrate: {err}")
+    for row in record["sweep"]:
+        mark = "  <- chosen" if row["sharpness"] == record["chosen"] else ""
+        print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                        for k, v in row.items()) + mark)
+    print(f"wrote {args.out} (sharpness {record['chosen']})")
+
+
+if __name__ == "__main__":
+    main()
