@@ -167,3 +167,20 @@ def test_calibrate_refuses_the_test_split(tiny_store):
         calibrate("lopr-det", runs / "lopr-predictor" / "lopr-det.safetensors",
                   tiny_store / "tiny.zarr", tiny_store / "x.safetensors",
                   config=EvalConfig(split="test"))
+
+
+def test_posterior_z_experiment_scores_each_z_and_best_of_k_is_no_worse(tiny_store):
+    from lopr.experiments.posterior_z import z_scores
+    runs = tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    rows = {r["z"]: r for r in z_scores(str(tiny_store / "tiny.zarr"),
+                                        str(runs / "lopr-predictor" / "lopr.safetensors"),
+                                        windows=2, samples=3, horizon=30)}
+    assert set(rows) == {"zero", "prior_first", "prior_best_of_3", "posterior_mean"}
+    assert all(r["windows"] == 2 for r in rows.values())   # the val scene's 2 windows
+    # best of 3 per window can only match or beat its first draw (selection on IS_5->30)
+    assert rows["prior_best_of_3"]["IS_5->30"] <= rows["prior_first"]["IS_5->30"] + 1e-9
+    with pytest.raises(SystemExit, match="OGM-only"):
+        z_scores(str(tiny_store / "tiny.zarr"), str(runs / "lopr-predictor" / "lopr-all.safetensors"),
+                 model="lopr-all", windows=2, samples=2)

@@ -1,0 +1,90 @@
+"""How much LOPR's stochastic latent z_stoch can carry: decoded IS of rollouts with z = 0, with
+prior draws, and with the posterior's mean (which sees the true future: an oracle, for scale).
+
+``python -m lopr.experiments.posterior_z --store S --checkpoint C [--model lopr] [--split val]
+[--stride 5] [--windows 64] [--samples 10] [--horizon 30]``
+
+Encodes ``--windows`` windows of 5 + ``horizon`` OGM frames of ``--split`` with the checkpoint's
+autoencoder, rolls out ``horizon`` frames from the first 5 under each z, decodes them with the
+checkpoint's own decoder and sharpness, and prints one JSON line per z: IS_5->15 and IS_5->H
+(mean over windows of the mean per-frame IS, as the evaluator's) and the latent rollout MSE
+(for best-of-K: the mean over the K draws).
+``prior_best_of_K`` keeps, per window, the draw with the lowest mean IS, as best-of-K does.
+If the posterior's z scores far better than z = 0, the decoder uses z and the prior is what
+fails to find it; if not, z carries nothing the rollout uses.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from lopr.experiments import checkpoint_parser
+from ogmbench import metrics
+from ogmbench.forecaster import load_forecaster
+from ogmbench.windows import WindowConfig, WindowDataset
+
+
+def _scores(forecaster, latents_past, truth_latents, truth_frames, z) -> tuple[np.ndarray, float]:
+    """Per-window, per-frame IS <np.float64: B, F> and latent MSE of one rollout under z."""
+    roll = forecaster.predictor.rollout({"ogm": latents_past}, truth_latents.shape[1], z)
+    probs = forecaster.decode_ogm(roll, truth_frames.shape[-2:]).numpy().astype(np.float32)
+    b, f, h, w = probs.shape
+    is_frames = np.asarray(metrics.image_similarity(
+        probs.reshape(b * f, h, w), truth_frames.reshape(b * f, h, w)), dtype=np.float64)
+    return is_frames.reshape(b, f), float(((roll - truth_latents) ** 2).mean())
+
+
+@torch.no_grad()
+def z_scores(store: str, checkpoint: str, model: str = "lopr", split: str = "val",
+             stride: int = 5, windows: int = 64, samples: int = 10, horizon: int = 30,
+             past: int = 5, seed: int = 0) -> list[dict]:
+    """One row per z: ``zero``, ``prior_first`` (one draw), ``prior_best_of_K``,
+    ``posterior_mean``; each with ``IS_5->15``, ``IS_5->H``, ``latent_mse``, ``windows``."""
+    forecaster, _ = load_forecaster(model, checkpoint=checkpoint)
+    forecaster.eval()
+    if tuple(forecaster.inputs) != ("ogm",):
+        raise SystemExit(f"posterior_z: {model} reads {forecaster.inputs}; use an OGM-only model")
+    data = WindowDataset(store, split, WindowConfig(past=past, future=horizon, stride=stride))
+    idx = list(range(min(windows, len(data))))
+    batch = data[idx]
+    truth = np.ascontiguousarray(batch["future"]["ogm"], dtype=np.float32)   # (B, F, H, W)
+    frames = torch.from_numpy(np.concatenate([batch["past"]["ogm"], batch["future"]["ogm"]], 1))
+    latents = forecaster.encode_past({"ogm": frames})["ogm"]                 # (B, P+F, c, h, w)
+    lat_past, lat_future = latents[:, :past], latents[:, past:]
+    n, z_dim = len(idx), forecaster.predictor.cfg.z_stoch
+    rows = {}
+    rows["zero"] = _scores(forecaster, lat_past, lat_future, truth, torch.zeros(n, z_dim))
+    g = torch.Generator().manual_seed(seed)
+    draws = [_scores(forecaster, lat_past, lat_future, truth, torch.randn(n, z_dim, generator=g))
+             for _ in range(samples)]
+    rows["prior_first"] = draws[0]
+    per_draw = np.stack([d[0] for d in draws])                                 # (K, B, F)
+    best = per_draw.mean(axis=2).argmin(axis=0)                               # (B,)
+    rows[f"prior_best_of_{samples}"] = (per_draw[best, np.arange(n)],
+                                        float(np.mean([d[1] for d in draws])))
+    mean, _ = forecaster.predictor.posterior_params(latents)
+    rows["posterior_mean"] = _scores(forecaster, lat_past, lat_future, truth, mean)
+    short = min(15, horizon)
+    return [{"z": name, f"IS_{past}->{short}": round(float(is_f[:, :short].mean()), 3),
+             f"IS_{past}->{horizon}": round(float(is_f.mean()), 3),
+             "latent_mse": round(mse, 4), "windows": n}
+            for name, (is_f, mse) in rows.items()]
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = checkpoint_parser(__doc__.splitlines()[0], stride=5)
+    ap.set_defaults(model="lopr")
+    ap.add_argument("--windows", type=int, default=64)
+    ap.add_argument("--samples", type=int, default=10)
+    ap.add_argument("--horizon", type=int, default=30)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    for row in z_scores(args.store, args.checkpoint, args.model, args.split, args.stride,
+                        args.windows, args.samples, args.horizon):
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
