@@ -128,6 +128,9 @@ class PredictorConfig:
         at the positions training used (19 = P + F - 1 of training). None (default): the whole
         sequence. Measured on val (``python -m lopr.experiments.context_window``), the `cpu`
         lopr-det scored IS_5->30 20.21 unlimited and 20.96 with 19, so the default is None.
+    :param z_to_tokens: also add a projection of z_stoch to every decoder token's input, not only
+        the memory token (ours; off in both presets). It starts at zero, so a predictor trained
+        without it computes the same function when loaded into one with it.
     """
 
     d_embed: int = 256
@@ -140,6 +143,7 @@ class PredictorConfig:
     quadrants: int = 2
     inputs: tuple[str, ...] = ("ogm",)
     context_frames: int | None = None
+    z_to_tokens: bool = False
 
 
 @dataclass(frozen=True)

@@ -132,6 +132,10 @@ class LoprPredictor(nn.Module):
         self.post_head = nn.Linear(d, 2 * cfg.z_stoch)
         # causal decoder over OGM tokens, memory [scene_emb, z_stoch]
         self.z_embed = nn.Linear(cfg.z_stoch, d)
+        if cfg.z_to_tokens:  # z on every token's input too, starting at zero
+            self.z_tokens = nn.Linear(cfg.z_stoch, d)
+            nn.init.zeros_(self.z_tokens.weight)
+            nn.init.zeros_(self.z_tokens.bias)
         self.dec_embed = nn.Linear(dims["ogm"], d)
         layer = nn.TransformerDecoderLayer(d, cfg.n_heads, cfg.d_ff, cfg.dropout,
                                            batch_first=True, norm_first=True)
@@ -215,12 +219,20 @@ class LoprPredictor(nn.Module):
         mean, logvar = self.post_head(self.posterior(x)[:, 0]).chunk(2, dim=-1)
         return mean, logvar.clamp(-10.0, 10.0)
 
+    def _token_input(self, ogm: torch.Tensor, z: torch.Tensor, start: int = 0):
+        """Decoder input of the OGM frames ``ogm`` (B, T, c, h, w), the first at frame
+        ``start``: embedding + position (+ z with ``z_to_tokens``) -> (B, T*Q, d)."""
+        x = self.dec_embed(self.tokens(ogm))
+        x = x + self._pe(start * self.q + x.shape[1], x)[start * self.q:]
+        if self.cfg.z_to_tokens:
+            x = x + self.z_tokens(z)[:, None]
+        return x
+
     def decode(self, ogm: torch.Tensor, scene_emb: torch.Tensor, z: torch.Tensor,
                padding=None):
         """ogm (B, T, c, 4, 4) frames 0..T-1 -> predictions of frames 1..T, (B, T, c, 4, 4)."""
         frames = ogm.shape[1]
-        x = self.dec_embed(self.tokens(ogm))                          # (B, T*Q, d)
-        x = x + self._pe(x.shape[1], x)
+        x = self._token_input(ogm, z)                                 # (B, T*Q, d)
         memory = torch.cat([scene_emb, self.z_embed(z)[:, None]], dim=1)  # (B, S+1, d)
         mask = frame_causal_mask(frames, self.q, x.device)
         h = self.decoder(x, memory, tgt_mask=mask,
@@ -259,8 +271,7 @@ class LoprPredictor(nn.Module):
         mem_allow = None if mem_pad is None else ~mem_pad[:, None, None, :]   # (B, 1, 1, S+1)
         seq = past["ogm"]
         p, q = seq.shape[1], self.q
-        x = self.dec_embed(self.tokens(seq))
-        x = x + self._pe(x.shape[1], x)
+        x = self._token_input(seq, z)
         cache = [None] * len(self.decoder.layers)
         h = self._decode_cached(x, mem_kv, cache, frames=p, memory_allow=mem_allow)
         last, fed = seq[:, -1:], seq
@@ -280,8 +291,7 @@ class LoprPredictor(nn.Module):
                 # past the trained context: re-run the decoder on the last `limit` frames
                 windowed = self.decode(fed[:, -limit:], scene_emb, z, padding)[:, -1:]
                 continue
-            x = self.dec_embed(self.tokens(last))
-            x = x + self._pe((p + step + 1) * q, x)[-q:]
+            x = self._token_input(last, z, start=p + step)          # frame p + step
             h = self._decode_cached(x, mem_kv, cache, frames=1, memory_allow=mem_allow)
         return torch.cat(outs, dim=1)
 

@@ -195,12 +195,18 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
         getattr(predictor, f"shift_{m}").copy_(torch.from_numpy(shift))
         getattr(predictor, f"scale_{m}").copy_(torch.from_numpy(scale))
     if init is not None:  # same latents, so the same normalisation buffers come with it
+        # a zero-initialised z_tokens (z_to_tokens) may be new: the model starts as the init
         try:
-            predictor.load_state_dict(init["state_dict"])
+            missing, unexpected = predictor.load_state_dict(init["state_dict"], strict=False)
         except RuntimeError as err:
             raise TrainingError(f"predictor_init: {init['path']} does not fit the "
                                 f"{name} predictor of this config: "
                                 f"{str(err).splitlines()[0]}") from None
+        missing = [k for k in missing if not k.startswith("z_tokens.")]
+        if missing or unexpected:
+            raise TrainingError(f"predictor_init: {init['path']} does not fit the {name} "
+                                f"predictor of this config (missing {missing[:3]}, "
+                                f"unexpected {unexpected[:3]})")
     data = LatentWindows(latents, t.past, t.future, inputs, stats)
     val = LatentWindows(val_latents, t.past, t.future, inputs, stats) if val_latents else None
     probe = val_probe(val, store, t.val_windows) if val is not None else None

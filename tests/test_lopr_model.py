@@ -144,6 +144,25 @@ def test_incremental_rollout_equals_full_recompute():
         assert torch.allclose(fast, slow, atol=1e-4), (fast - slow).abs().max()
 
 
+def test_z_to_tokens_starts_as_the_plain_predictor_and_then_depends_on_z():
+    """z_to_tokens: a plain predictor's weights loaded into one with it (its zero-initialised
+    z_tokens left out) give the same rollout; once z_tokens is non-zero the rollout depends on
+    z, and the cached rollout still equals the full recompute."""
+    torch.manual_seed(0)
+    plain = _model(SMALL)
+    with_z = LoprPredictor(dataclasses.replace(SMALL, z_to_tokens=True)).eval()
+    missing, unexpected = with_z.load_state_dict(plain.state_dict(), strict=False)
+    assert sorted(missing) == ["z_tokens.bias", "z_tokens.weight"] and not unexpected
+    past, z = _past(), torch.randn(2, SMALL.z_stoch)
+    with torch.no_grad():
+        assert torch.allclose(with_z.rollout(past, 6, z), plain.rollout(past, 6, z), atol=1e-6)
+        with_z.z_tokens.weight.normal_()
+        fast, slow = with_z.rollout(past, 6, z), with_z.rollout_reference(past, 6, z)
+        other = with_z.rollout(past, 6, torch.randn(2, SMALL.z_stoch))
+    assert torch.allclose(fast, slow, atol=1e-4), (fast - slow).abs().max()
+    assert not torch.allclose(fast, other, atol=1e-3)
+
+
 def test_rollout_past_the_trained_context_slides_its_window():
     """Past ``context_frames`` input frames the rollout predicts from the last ones at the
     trained positions: the same as a full recompute on that window, identical to an unlimited
