@@ -25,7 +25,7 @@ from ogmbench.evaluate import EvalConfig, frame_scores, make_loader
 from ogmbench.forecaster import load_forecaster, save_checkpoint
 from ogmbench.store import OgmStore
 
-CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0)
+CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 
 
 @torch.no_grad()
@@ -39,9 +39,12 @@ def sweep_sharpness(model, store: OgmStore, config: EvalConfig,
 
     :return: [{"sharpness", "IS_5->15", "IS_5->F", "Acc", "windows"}], one per candidate.
     """
+    if not hasattr(model, "sharpness"):
+        raise OgmbenchError(f"{model.name}: has no sharpness to calibrate (LOPR models do)")
     own, model.sharpness = model.sharpness, 1.0
     k = config.samples if model.stochastic else 1
     _, loader = make_loader(model, store, config)
+    model.to(config.device).eval()      # then seeded as ogmbench.evaluate.evaluate seeds it
     torch.manual_seed(config.seed)
     np.random.seed(config.seed % 2**32)
     rows = {a: {"is_short": [], "is_long": [], "acc": []} for a in candidates}
@@ -75,6 +78,8 @@ def calibrate(name: str, checkpoint: str | Path, store: str | Path, out: str | P
     config = config or EvalConfig(split="val", stride=5, agent_metrics=False)
     if config.split == "test":
         raise OgmbenchError("lopr.calibrate: choose on val, never on the test split")
+    if Path(out).is_dir():  # fail before the sweep, not after it
+        raise OgmbenchError(f"--out {out}: is a folder; give the checkpoint file to write")
     store_obj = OgmStore.open(store)
     if not store_obj.scene_names(config.split):
         raise OgmbenchError(f"{store}: no {config.split} scenes to calibrate on")
@@ -107,7 +112,7 @@ def main(argv=None) -> None:
         record = calibrate(args.model, args.checkpoint, args.store, args.out,
                            tuple(args.candidates),
                            EvalConfig(split="val", stride=args.stride, agent_metrics=False))
-    except OgmbenchError as err:
+    except (OgmbenchError, OSError) as err:
         sys.exit(f"lopr.calibrate: {err}")
     for row in record["sweep"]:
         mark = "  <- chosen" if row["sharpness"] == record["chosen"] else ""

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from lopr.autoencoder import VAE
 from lopr.config import PAPER, AutoencoderConfig, PredictorConfig, latent_shapes
 from ogmbench.config import from_dict
+from ogmbench.forecaster import ForecasterError
 from lopr.predictor import LoprPredictor
 from lopr.preprocess import encode_means
 
@@ -64,7 +65,7 @@ class _LoprBase(nn.Module):
                  sharpness: float = 1.0):
         super().__init__()
         if not sharpness > 0:
-            raise ValueError(f"sharpness must be > 0, got {sharpness}")
+            raise ForecasterError(f"{self.name}: sharpness must be > 0, got {sharpness}")
         self.grid = grid
         self.decode_batch = decode_batch
         self.sharpness = float(sharpness)

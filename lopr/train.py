@@ -22,6 +22,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from lopr.checkpoints import AE_FILE, load_autoencoders, save_autoencoders, write_forecaster
@@ -149,11 +150,14 @@ def train_predictor(request: TrainRequest, cfg: LoprConfig) -> Path:
         init_dir = Path(cfg.predictor_init)
         init_dir = init_dir if init_dir.is_absolute() else out.parent / init_dir
         extra["initialised_from_folder"] = str(init_dir)
+    # every variant's starting weights are read before the first trains (a missing one
+    # fails now, not after an hour)
+    inits = {name: _initial_weights(init_dir, name, ae_sha) if init_dir else None
+             for name, _, _ in variants}
     written, summaries = [], {}
     for name, cls, inputs in variants:
-        init = _initial_weights(init_dir, name, ae_sha) if init_dir else None
         ckpts, summary = _train_variant(request, cfg, name, cls, inputs, steps, store, vaes,
-                                        ae_configs, latents, val_latents, extra, init)
+                                        ae_configs, latents, val_latents, extra, inits[name])
         written += ckpts
         summaries[name] = summary
     (out / "predictor_runs.json").write_text(json.dumps(
@@ -194,7 +198,7 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
     for m, (shift, scale) in stats.items():
         getattr(predictor, f"shift_{m}").copy_(torch.from_numpy(shift))
         getattr(predictor, f"scale_{m}").copy_(torch.from_numpy(scale))
-    if init is not None:  # same latents, so the same normalisation buffers come with it
+    if init is not None:
         # a zero-initialised z_tokens (z_to_tokens) may be new: the model starts as the init
         try:
             missing, unexpected = predictor.load_state_dict(init["state_dict"], strict=False)
@@ -207,6 +211,12 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
             raise TrainingError(f"predictor_init: {init['path']} does not fit the {name} "
                                 f"predictor of this config (missing {missing[:3]}, "
                                 f"unexpected {unexpected[:3]})")
+        for m, (shift, scale) in stats.items():  # the data are normalised with `stats`
+            if not (np.allclose(getattr(predictor, f"shift_{m}").numpy(), shift, atol=1e-4)
+                    and np.allclose(getattr(predictor, f"scale_{m}").numpy(), scale,
+                                    atol=1e-4)):
+                raise TrainingError(f"predictor_init: {init['path']} normalises {m} latents "
+                                    "otherwise than this store's train split (another store?)")
     data = LatentWindows(latents, t.past, t.future, inputs, stats)
     val = LatentWindows(val_latents, t.past, t.future, inputs, stats) if val_latents else None
     probe = val_probe(val, store, t.val_windows) if val is not None else None
@@ -252,7 +262,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                "windows_per_s_this_attempt": t.batch_size * (trainer.global_step
                                                              - module.start_step) / wall,
                "resumed": resume, "selected": chosen,
-               "initialised_from": init and {"path": init["path"], "sha256": init["sha256"]}, "last_val": module.last_scores,
+               "initialised_from": init and {"path": init["path"], "sha256": init["sha256"]},
+               "last_val": module.last_scores,
                **clock_summary(trainer)}
     write_train_report(run_dir, summary)
     return written, summary

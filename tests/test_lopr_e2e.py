@@ -181,6 +181,45 @@ def test_posterior_z_experiment_scores_each_z_and_best_of_k_is_no_worse(tiny_sto
     assert all(r["windows"] == 2 for r in rows.values())   # the val scene's 2 windows
     # best of 3 per window can only match or beat its first draw (selection on IS_5->30)
     assert rows["prior_best_of_3"]["IS_5->30"] <= rows["prior_first"]["IS_5->30"] + 1e-9
-    with pytest.raises(SystemExit, match="OGM-only"):
+    from ogmbench.errors import OgmbenchError
+    with pytest.raises(OgmbenchError, match="OGM-only"):
         z_scores(str(tiny_store / "tiny.zarr"), str(runs / "lopr-predictor" / "lopr-all.safetensors"),
                  model="lopr-all", windows=2, samples=2)
+
+
+def test_predictor_init_refuses_weights_normalised_for_other_latents(tiny_store):
+    from ogmbench.forecaster import load_forecaster, save_checkpoint
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    other = runs / "other-predictor"
+    for name in ("lopr", "lopr-all"):
+        model, ckpt = load_forecaster(name, checkpoint=runs / "lopr-predictor" / f"{name}.safetensors")
+        model.predictor.shift_ogm += 1.0          # as if fitted to another store's latents
+        save_checkpoint(other / f"{name}.safetensors", model, ckpt.grid, config=ckpt.config,
+                        extra=ckpt.extra)
+    config = tiny_store / "other.json"
+    config.write_text(json.dumps({**TINY, "predictor_init": "other-predictor"}))
+    result = CliRunner().invoke(main, ["train", "--model", "lopr", "--stage", "predictor",
+                                       "--store", store, "--config", str(config), "--out",
+                                       str(runs / "lopr-predictor-other"), "--no-progress"])
+    assert result.exit_code != 0 and "normalises ogm latents" in result.output, result.output
+    assert "Traceback" not in result.output
+
+
+def test_calibrate_refuses_a_folder_out_and_a_model_without_sharpness(tiny_store, tmp_path):
+    from lopr.calibrate import main as calibrate_main, sweep_sharpness
+    from ogmbench.errors import OgmbenchError
+    from ogmbench.evaluate import EvalConfig
+    from ogmbench.forecaster import create_forecaster
+    from ogmbench.store import OgmStore
+    runs = tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    with pytest.raises(SystemExit, match="is a folder"):
+        calibrate_main(["--model", "lopr-det", "--checkpoint",
+                        str(runs / "lopr-predictor" / "lopr-det.safetensors"),
+                        "--store", str(tiny_store / "tiny.zarr"), "--out", str(tmp_path)])
+    store = OgmStore.open(tiny_store / "tiny.zarr")
+    with pytest.raises(OgmbenchError, match="no sharpness"):
+        sweep_sharpness(create_forecaster("last-frame"), store, EvalConfig(split="val"))

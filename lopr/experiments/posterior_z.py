@@ -4,8 +4,8 @@ prior draws, and with the posterior's mean (which sees the true future: an oracl
 ``python -m lopr.experiments.posterior_z --store S --checkpoint C [--model lopr] [--split val]
 [--stride 5] [--windows 64] [--samples 10] [--horizon 30]``
 
-Encodes ``--windows`` windows of 5 + ``horizon`` OGM frames of ``--split`` with the checkpoint's
-autoencoder, rolls out ``horizon`` frames from the first 5 under each z, decodes them with the
+Encodes the first ``--windows`` windows of 5 + ``horizon`` OGM frames of ``--split`` with the
+checkpoint's autoencoder, rolls out ``horizon`` frames from the first 5 under each z, decodes them with the
 checkpoint's own decoder and sharpness, and prints one JSON line per z: IS_5->15 and IS_5->H
 (mean over windows of the mean per-frame IS, as the evaluator's) and the latent rollout MSE
 (for best-of-K: the mean over the K draws).
@@ -16,13 +16,16 @@ fails to find it; if not, z carries nothing the rollout uses.
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import torch
 
 from lopr.experiments import checkpoint_parser
 from ogmbench import metrics
+from ogmbench.errors import OgmbenchError
 from ogmbench.forecaster import load_forecaster
+from ogmbench.store import OgmStore
 from ogmbench.windows import WindowConfig, WindowDataset
 
 
@@ -42,10 +45,10 @@ def z_scores(store: str, checkpoint: str, model: str = "lopr", split: str = "val
              past: int = 5, seed: int = 0) -> list[dict]:
     """One row per z: ``zero``, ``prior_first`` (one draw), ``prior_best_of_K``,
     ``posterior_mean``; each with ``IS_5->15``, ``IS_5->H``, ``latent_mse``, ``windows``."""
-    forecaster, _ = load_forecaster(model, checkpoint=checkpoint)
+    forecaster, _ = load_forecaster(model, checkpoint=checkpoint, grid=OgmStore.open(store).grid)
     forecaster.eval()
     if tuple(forecaster.inputs) != ("ogm",):
-        raise SystemExit(f"posterior_z: {model} reads {forecaster.inputs}; use an OGM-only model")
+        raise OgmbenchError(f"{model} reads {forecaster.inputs}; use an OGM-only model")
     data = WindowDataset(store, split, WindowConfig(past=past, future=horizon, stride=stride))
     idx = list(range(min(windows, len(data))))
     batch = data[idx]
@@ -81,8 +84,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--horizon", type=int, default=30)
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
-    for row in z_scores(args.store, args.checkpoint, args.model, args.split, args.stride,
-                        args.windows, args.samples, args.horizon):
+    try:
+        rows = z_scores(args.store, args.checkpoint, args.model, args.split, args.stride,
+                        args.windows, args.samples, args.horizon)
+    except OgmbenchError as err:
+        sys.exit(f"posterior_z: {err}")
+    for row in rows:
         print(json.dumps(row), flush=True)
 
 
