@@ -21,7 +21,7 @@ import torch
 
 from lopr.forecaster import sharpen
 from ogmbench.errors import OgmbenchError
-from ogmbench.evaluate import EvalConfig, frame_scores, make_loader
+from ogmbench.evaluate import EvalConfig, best_of_k, frame_scores, make_loader
 from ogmbench.forecaster import load_forecaster, save_checkpoint
 from ogmbench.store import OgmStore
 
@@ -56,7 +56,7 @@ def sweep_sharpness(model, store: OgmStore, config: EvalConfig,
             truth = batch["future"]["ogm"].numpy()
             for a in candidates:
                 total, _, acc = frame_scores(sharpen(pred, a).numpy(), truth, config)
-                best = total.mean(axis=2).argmin(axis=1)                  # (B,)
+                best = best_of_k(total)                                   # (B,)
                 pick = np.arange(len(best))
                 rows[a]["is_short"] += list(total[pick, best, :short].mean(axis=1))
                 rows[a]["is_long"] += list(total[pick, best].mean(axis=1))

@@ -240,8 +240,9 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
         return [], {}
     final_state = {k: v.clone() for k, v in predictor.cpu().state_dict().items()}
     common = {**extra, "train_windows": len(data), "train_wall_s": wall}
-    if init is not None:
-        common["initialised_from"] = {"path": init["path"], "sha256": init["sha256"]}
+    started_from = init and {"path": init["path"], "sha256": init["sha256"]}
+    if started_from:
+        common["initialised_from"] = started_from
     written, chosen = [], {}
     selections = [("stoch", out / f"{name}.safetensors", cls)]
     if name == "lopr":
@@ -262,7 +263,7 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                "windows_per_s_this_attempt": t.batch_size * (trainer.global_step
                                                              - module.start_step) / wall,
                "resumed": resume, "selected": chosen,
-               "initialised_from": init and {"path": init["path"], "sha256": init["sha256"]},
+               "initialised_from": started_from,
                "last_val": module.last_scores,
                **clock_summary(trainer)}
     write_train_report(run_dir, summary)

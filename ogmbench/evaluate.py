@@ -58,7 +58,8 @@ from ogmbench.windows import WindowConfig, WindowDataset
 
 IS_CLASSES = metrics.CLASS_NAMES  # order of the per-class parts: occupied, occluded, free
 
-__all__ = ["EvalConfig", "evaluate", "evaluate_model", "frame_scores", "missing_classes",
+__all__ = ["EvalConfig", "evaluate", "evaluate_model", "best_of_k", "frame_scores",
+           "missing_classes",
            "scene_bootstrap_se", "summarize", "is_key", "load_results", "read_results",
            "write_results", "Results", "ResultsFormatError", "RESULTS_FORMAT",
            "RESULTS_FORMAT_VERSION"]
@@ -211,6 +212,12 @@ def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
     return totals, parts, acc
 
 
+def best_of_k(is_total: np.ndarray) -> np.ndarray:
+    """The best-of-K pick: per window, the sample with the lowest mean IS over frames 1..F
+    (the first on ties). <np.float: B, K, F> -> <np.int: B>."""
+    return np.argmin(is_total.mean(axis=2), axis=1)
+
+
 def missing_classes(pred: np.ndarray, config: EvalConfig) -> np.ndarray:
     """Which IS classes have no cell in each predicted frame.
 
@@ -250,7 +257,7 @@ class _Accumulator:
         """:param is_total: <B, K, F>; is_parts: <B, K, F, 3>; acc: <B, K>; missing <B, K, F, 3>;
         agents: <B, K, F, 10> agent counts or None."""
         scores = is_total.mean(axis=2)  # (B, K): the best-of-K criterion
-        best = np.argmin(scores, axis=1)  # first minimum on ties
+        best = best_of_k(is_total)
         rows = np.arange(len(best))
         self.scene += list(scenes)
         self.start += [int(s) for s in starts]

@@ -32,11 +32,10 @@ the model name and grid and returns the file's SHA-256, which results record.
 """
 from __future__ import annotations
 
-import math
-
 import hashlib
 import inspect
 import json
+import math
 from dataclasses import dataclass, field
 from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path

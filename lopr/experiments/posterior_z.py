@@ -24,6 +24,7 @@ import torch
 from lopr.experiments import checkpoint_parser
 from ogmbench import metrics
 from ogmbench.errors import OgmbenchError
+from ogmbench.evaluate import best_of_k
 from ogmbench.forecaster import load_forecaster
 from ogmbench.store import OgmStore
 from ogmbench.windows import WindowConfig, WindowDataset
@@ -63,9 +64,9 @@ def z_scores(store: str, checkpoint: str, model: str = "lopr", split: str = "val
     draws = [_scores(forecaster, lat_past, lat_future, truth, torch.randn(n, z_dim, generator=g))
              for _ in range(samples)]
     rows["prior_first"] = draws[0]
-    per_draw = np.stack([d[0] for d in draws])                                 # (K, B, F)
-    best = per_draw.mean(axis=2).argmin(axis=0)                               # (B,)
-    rows[f"prior_best_of_{samples}"] = (per_draw[best, np.arange(n)],
+    per_draw = np.stack([d[0] for d in draws], axis=1)                         # (B, K, F)
+    best = best_of_k(per_draw)                                                # (B,)
+    rows[f"prior_best_of_{samples}"] = (per_draw[np.arange(n), best],
                                         float(np.mean([d[1] for d in draws])))
     mean, _ = forecaster.predictor.posterior_params(latents)
     rows["posterior_mean"] = _scores(forecaster, lat_past, lat_future, truth, mean)
