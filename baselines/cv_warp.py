@@ -4,7 +4,10 @@ Every grid is ego-centric and heading-aligned, so most of what changes between f
 world sliding past a moving ego. cv-warp estimates the ego's speed ``v`` and yaw rate ``w`` from
 the past poses (``ego_pose`` input), extrapolates the ego along a circular arc of curvature
 ``w / v``, and resamples the last past OGM into each predicted future ego frame: bilinear on
-probabilities, and cells that come into view from outside the grid are 0.5 (unknown).
+probabilities, and cells that come into view from outside the grid are 0.5 (unknown) by
+default. ``fill="edge"`` gives them the value of the nearest edge cell of the last grid instead
+(OpenCV's replicated border): a guess that the world at the edge goes on, which IS rewards at
+3 s (docs/results.md, "What the bar of issue 10 asks for").
 
 Motion models (``motion``), all moving along the arc and differing in how far the ego gets by
 time ``tau`` after the last past frame (``g(tau)``: the elapsed "effective" time; arc length
@@ -34,6 +37,7 @@ from ogmbench.forecaster import ForecasterError
 from ogmbench.grid import GridSpec
 
 MOTION_MODELS = ("static", "cv", "ctrv", "damped", "ca")
+FILLS = ("unknown", "edge")  # value of the cells that enter the grid: 0.5, or the nearest edge cell
 
 
 class CvWarp(torch.nn.Module):
@@ -44,6 +48,7 @@ class CvWarp(torch.nn.Module):
     :param history: Past steps the speed and yaw rate are estimated over (1..P-1).
     :param damping_s: Time constant of ``"damped"``, seconds.
     :param frame_period_s: Time between future frames (the windows are 10 Hz).
+    :param fill: One of ``FILLS``: what the cells that come into view from outside the grid hold.
     """
 
     name = "cv-warp"
@@ -51,10 +56,12 @@ class CvWarp(torch.nn.Module):
     inputs = ("ogm", "ego_pose")
 
     def __init__(self, grid: GridSpec | None = None, motion: str = "damped", history: int = 1,
-                 damping_s: float = 1.0, frame_period_s: float = 0.1):
+                 damping_s: float = 1.0, frame_period_s: float = 0.1, fill: str = "unknown"):
         super().__init__()
         if motion not in MOTION_MODELS:
             raise ForecasterError(f"cv-warp motion must be one of {MOTION_MODELS}, got {motion!r}")
+        if fill not in FILLS:
+            raise ForecasterError(f"cv-warp fill must be one of {FILLS}, got {fill!r}")
         if int(history) < 1 or not damping_s > 0 or not frame_period_s > 0:
             raise ForecasterError("cv-warp needs history >= 1, damping_s > 0 and frame_period_s > 0")
         self.grid = grid or GridSpec()
@@ -62,6 +69,7 @@ class CvWarp(torch.nn.Module):
         self.history = int(history)
         self.damping_s = float(damping_s)
         self.frame_period_s = float(frame_period_s)
+        self.fill = fill
 
     def predict(self, batch: dict[str, torch.Tensor], horizon: int,
                 num_samples: int = 1) -> torch.Tensor:
@@ -78,7 +86,7 @@ class CvWarp(torch.nn.Module):
         for i in range(b):
             future = future_poses(poses[i], stamps[i], tau, self.motion, self.history,
                                   self.damping_s)
-            warp_into_frames(last[i], future, grid, out[i, 0])
+            warp_into_frames(last[i], future, grid, out[i, 0], self.fill)
         return torch.from_numpy(out).to(batch["ogm"].device)
 
 
@@ -160,12 +168,13 @@ def future_poses(poses: np.ndarray, timestamp_us: np.ndarray, tau: np.ndarray, m
 
 
 def warp_into_frames(ogm: np.ndarray, last_from_future: np.ndarray, grid: GridSpec,
-                     out: np.ndarray) -> np.ndarray:
-    """Resample one grid into several moved ego frames (bilinear; unseen cells 0.5).
+                     out: np.ndarray, fill: str = "unknown") -> np.ndarray:
+    """Resample one grid into several moved ego frames (bilinear; unseen cells 0.5 or the edge).
 
     Target cell (row, col) of frame t has its centre at ego-frame point q of frame t; the value
-    is the source grid bilinearly interpolated at ``last_from_future[t] @ q``, with 0.5 for any
-    interpolation neighbour outside the source. Same geometry as
+    is the source grid bilinearly interpolated at ``last_from_future[t] @ q``. An interpolation
+    neighbour outside the source is 0.5 (``fill="unknown"``) or the source's nearest edge cell
+    (``fill="edge"``). Same geometry as
     ``ogmbench.fusion.warp_bilinear`` (checked against it in the tests); OpenCV's warpAffine
     does the sampling because it is faster for this one-channel case (3.4x in one side-by-side
     run of ``ogmbench bench evaluation``; its sub-cell positions are quantised to 1/32 cell).
@@ -174,7 +183,11 @@ def warp_into_frames(ogm: np.ndarray, last_from_future: np.ndarray, grid: GridSp
     :param last_from_future: <np.float64: F, 3> poses (x, y, yaw) of the future frames in the
         frame of ``ogm``.
     :param out: <np.float32: F, H, W> written in place and returned.
+    :param fill: One of ``FILLS``.
     """
+    if fill not in FILLS:
+        raise ValueError(f"fill must be one of {FILLS}, got {fill!r}")
+    border = cv2.BORDER_CONSTANT if fill == "unknown" else cv2.BORDER_REPLICATE
     h, w = grid.shape
     cu, cv = w / 2 - 0.5, h / 2 - 0.5  # cell centres: x / res = col - cu, y / res = cv - row
     m = np.empty((2, 3), np.float64)
@@ -187,5 +200,5 @@ def warp_into_frames(ogm: np.ndarray, last_from_future: np.ndarray, grid: GridSp
         m[1, 0], m[1, 1], m[1, 2] = -s, c, cv - ty + s * cu - c * cv
         cv2.warpAffine(ogm, m, (w, h), dst=out[t],
                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=0.5)
+                       borderMode=border, borderValue=0.5)
     return out

@@ -267,3 +267,58 @@ def test_model_options_reach_the_constructor_through_the_cli(tmp_path):
                                       "--model-option", option, "--out", str(tmp_path / "x.json")])
         assert r.exit_code != 0 and message in r.output and "Traceback" not in r.output
         assert not (tmp_path / "x.json").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# Fill of the entering cells, and the true-pose oracle of baselines.experiments.ego_motion_bounds
+# --------------------------------------------------------------------------------------------
+
+def test_edge_fill_gives_entering_cells_the_nearest_edge_value_and_leaves_the_rest():
+    """Driving forward 1.25 cells per frame: with ``fill="edge"`` the columns that came into view
+    hold the last column's value of their row; every cell with no neighbour outside the grid
+    is the same under both fills."""
+    grid = GridSpec(32, 32, 0.5)
+    speed = 1.25 * grid.resolution / DT
+    poses = torch.tensor([[-speed * DT * i, 0.0, 0.0] for i in range(4, -1, -1)])[None]
+    ts = (torch.arange(5, dtype=torch.int64) * 100_000)[None]
+    last = torch.from_numpy(np.random.default_rng(3).random((1, 5, 32, 32), dtype=np.float32))
+    batch = {"ogm": last, "ego_pose": poses, "timestamp_us": ts}
+    edge = CvWarp(grid, motion="cv", fill="edge").predict(batch, 8, 1)[0, 0].numpy()
+    unknown = CvWarp(grid, motion="cv").predict(batch, 8, 1)[0, 0].numpy()
+    edge_col = last[0, -1, :, -1].numpy()
+    for t in (4, 8):  # whole-cell shifts (5 and 10 cells): no sub-cell blend
+        entered = int(1.25 * t)
+        np.testing.assert_allclose(edge[t - 1][:, 32 - entered:],
+                                   np.broadcast_to(edge_col[:, None], (32, entered)), atol=1e-6)
+        assert np.all(unknown[t - 1][:, 32 - entered:] == np.float32(0.5))
+    for t in range(1, 9):
+        inside = 32 - math.ceil(1.25 * t) - 1
+        np.testing.assert_array_equal(edge[t - 1][:, :inside], unknown[t - 1][:, :inside])
+    with pytest.raises(ForecasterError, match="fill must be one of"):
+        CvWarp(grid, fill="mirror")
+
+
+def test_true_pose_oracle_reads_the_windows_own_future_poses(tmp_path):
+    """On a ctrv circle the oracle's poses are inv(global_from_last) @ global_from_future of
+    the stored matrices (brute force), and its prediction equals cv-warp's ctrv extrapolation,
+    which is exact on such a track."""
+    from baselines.experiments.ego_motion_bounds import TruePoseWarp
+
+    grid = GridSpec(64, 64, 0.5)
+    v, w = 4.0, 0.3
+    poses = [(v / w * math.sin(w * DT * i), v / w * (1 - math.cos(w * DT * i)), w * DT * i)
+             for i in range(40)]
+    store = _store(tmp_path / "s.zarr", poses, np.array([[12.0, 3.0], [6.0, -5.0]]), grid)
+    oracle = TruePoseWarp(store, fill="edge")
+    matrices = np.asarray(store.scene("drive").ego_pose[:])
+    stamps = np.asarray(store.scene("drive").timestamp_us[:])
+    rel = oracle.last_from_future(int(stamps[7]), 30)
+    for t in (1, 12, 30):
+        m = np.linalg.inv(matrices[7]) @ matrices[7 + t]
+        np.testing.assert_allclose(rel[t - 1], [m[0, 3], m[1, 3], math.atan2(m[1, 0], m[0, 0])],
+                                   atol=1e-5)
+    pred, item = _predict(store, oracle, index=3)
+    ctrv, _ = _predict(store, CvWarp(grid, motion="ctrv", history=4, fill="edge"), index=3)
+    assert np.abs(pred - ctrv).max() < 0.05  # OpenCV quantises sub-cell positions to 1/32
+    with pytest.raises(ValueError, match="fewer than 30 frames"):
+        oracle.last_from_future(int(stamps[20]), 30)
