@@ -48,10 +48,12 @@ def load_autoencoders(path: str | Path) -> tuple[dict[str, VAE], dict, str]:
 
 
 def write_forecaster(path: Path, cls, predictor: LoprPredictor, vaes: dict, ae_configs: dict,
-                     grid, extra: dict) -> Path:
-    """A forecaster checkpoint of class ``cls`` (its autoencoders + ``predictor``)."""
+                     grid, extra: dict, options: dict | None = None) -> Path:
+    """A forecaster checkpoint of class ``cls`` (its autoencoders + ``predictor``);
+    ``options``: further constructor keywords (``LoprConfig.forecaster_options``)."""
     config = {f"{m}_autoencoder": ae_configs[m] for m in cls.inputs}
     config["predictor"] = dataclasses.asdict(predictor.cfg)
+    config.update(options or {})
     model = cls(grid=grid, **config)
     for m in cls.inputs:
         model.autoencoders[m].load_state_dict(vaes[m].state_dict())

@@ -19,7 +19,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ogmbench.config import from_dict
+from ogmbench.config import ConfigError, from_dict
+from ogmbench.ego_motion import FILLS, MOTION_MODELS
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,8 @@ class PredictorTraining:
     val_windows: int = 16
     val_samples: int = 10
     conditioned: bool = True   # also train lopr-all (camera + map) when the store has them
+    # every n-th train window (LoprConfig.frame = "last_past" encodes each window's frames)
+    train_stride: int = 1
 
 
 @dataclass(frozen=True)
@@ -205,6 +208,31 @@ class LoprConfig:
     # a previous predictor run's folder: each variant starts from its <name>.safetensors there
     # (a horizon curriculum, see CPU_HORIZON30); relative paths are taken from <out>/..
     predictor_init: str | None = None
+    # the frame the predictor forecasts in (ours; docs/lopr.md, "The last past frame"):
+    # "ego" (the paper's: every frame in its own ego frame) or "last_past" (every frame of a
+    # window resampled into its last past ego frame, the forecast moved into each future ego
+    # frame by the ego's extrapolated motion; the forecasters then read ``ego_pose`` too)
+    frame: str = "ego"
+    fill: str = "edge"                 # ogmbench.ego_motion.FILLS, for frame="last_past"
+    ego_motion: str = "cv"             # ogmbench.ego_motion.MOTION_MODELS, for "last_past"
+    # the stochastic forecasters' sample k moves the ego speed_scales[k % n] times as far
+    speed_scales: tuple[float, ...] = (1.0,)
+
+    def __post_init__(self):
+        if self.frame not in FRAMES:
+            raise ConfigError(f"LoprConfig.frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.fill not in FILLS or self.ego_motion not in MOTION_MODELS:
+            raise ConfigError(f"LoprConfig: fill must be one of {FILLS} and ego_motion one of "
+                              f"{MOTION_MODELS}, got {self.fill!r}, {self.ego_motion!r}")
+        if not self.speed_scales or not all(v > 0 for v in self.speed_scales):
+            raise ConfigError("LoprConfig.speed_scales must be positive numbers")
+
+    def forecaster_options(self) -> dict:
+        """Constructor keywords of the forecasters this config's runs write (beyond weights)."""
+        if self.frame == "ego":
+            return {}
+        return {"frame": self.frame, "fill": self.fill, "ego_motion": self.ego_motion,
+                "speed_scales": list(self.speed_scales)}
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "LoprConfig",
@@ -229,6 +257,7 @@ def replace(config, **changes):
     return from_dict(type(config), changes, "replace", base=config)
 
 
+FRAMES = ("ego", "last_past")
 PAPER = LoprConfig()
 
 # Sized for an otherwise idle 2-core CPU within the "Trained models that predict" budget
@@ -274,4 +303,18 @@ CPU_HORIZON30 = dataclasses.replace(
         high_steps=100, ramp_steps=50, mask_start=0.0, mask_end=0.0, mask_steps=0,
         val_every=100))
 
-PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30}
+# The `cpu` recipe in the last past frame (ours; docs/lopr.md, "The last past frame"): the
+# same autoencoders and predictor, trained from scratch on 30-frame windows whose frames are all
+# resampled into the window's last past ego frame, where the static world stands still. The
+# forecast is moved into each future ego frame by constant-velocity extrapolation of the past
+# poses, with edge fill; lopr and lopr-all draw the ego's speed from 10 scales (0.5-1.3x), the
+# prior over the ego's own motion that best-of-K selects from. All three chosen on val by
+# python -m baselines.experiments.ego_motion_bounds and a probe of the copy-last predictor.
+CPU_MC = dataclasses.replace(
+    CPU, frame="last_past", fill="edge", ego_motion="cv",
+    speed_scales=tuple(round(0.5 + 0.8 * i / 9, 4) for i in range(10)),
+    predictor_training=dataclasses.replace(
+        CPU.predictor_training, future=30, det_steps=250, low_steps=175, high_steps=175,
+        ramp_steps=50, mask_steps=300, val_every=100, train_stride=2))
+
+PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC}

@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lopr.preprocess import as_images
+from lopr.preprocess import as_images, encode_means
+from ogmbench.ego_motion import invert_poses, warp_frames
 from ogmbench.store import OgmStore
 from ogmbench.training import TrainingError, window_batch_loader
-from ogmbench.windows import WindowConfig, window_starts
+from ogmbench.windows import WindowConfig, poses_in_last_frame, window_starts
 
 
 def loader(dataset, batch_size: int, shuffle: bool, seed: int = 0, num_samples: int = 10**8):
@@ -92,6 +93,71 @@ class LatentWindows(torch.utils.data.Dataset):
                                           for s, st in wins]))
         return {"past": past, "future": fut}
 
+    def truth(self, store: OgmStore, picks) -> np.ndarray:
+        """<float32: n, F, H, W> probabilities of the future frames of windows ``picks``."""
+        p, f = self.past, self.future
+        return np.stack([np.asarray(store.scene(s).ogm[st + p:st + p + f])
+                         for s, st in (self.index[i] for i in picks)]).astype(np.float32) / 255.0
+
+
+class LastPastFrameWindows(LatentWindows):
+    """Latent windows whose P + F OGM frames are each resampled into the window's last past
+    ego frame (by the true poses; ``LoprConfig.frame = "last_past"``), then encoded. In that
+    frame the static world stands still; what moves is the agents and what the ego sees.
+    Camera and map stay the past frames' own latents (conditioning).
+
+    :param store: the store of ``latents``' scenes (frames and ego poses).
+    :param vae: the OGM autoencoder.
+    :param latents: ``lopr.latents.load_latents`` of the scenes (timestamps, conditioning).
+    :param fill: ``ogmbench.ego_motion.FILLS``: the cells a frame did not see.
+    :param stride: keep every ``stride``-th window (each window costs P + F encodes).
+    """
+
+    def __init__(self, store: OgmStore, vae, latents: dict, past: int, future: int,
+                 modalities, stats: dict, fill: str, stride: int = 1, batch: int = 256):
+        super().__init__(latents, past, future, modalities, stats)
+        self.store, self.fill = store, fill
+        self.index = self.index[::max(1, stride)]
+        frames = []
+        encoded = []
+        for s, st in self.index:
+            frames.append(self._resampled(s, st, 0, past + future))
+            if len(frames) * (past + future) >= batch or (s, st) == self.index[-1]:
+                x = np.concatenate(frames)
+                with torch.no_grad():
+                    means = encode_means(vae, "ogm", x, batch)[:, 0].numpy()  # (n(P+F), c, h, w)
+                encoded.append(means.reshape(len(frames), past + future, *means.shape[1:]))
+                frames = []
+        self.ogm = np.concatenate(encoded).astype(np.float32)         # (N, P+F, c, h, w)
+
+    def _resampled(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
+        """Frames ``start + first .. start + last - 1`` of a window in its last past frame,
+        <float32: n, H, W>."""
+        sc = self.store.scene(scene)
+        ref = start + self.past - 1
+        global_from_ego = np.asarray(sc.ego_pose[start + first:start + last])
+        rel = poses_in_last_frame(np.concatenate([global_from_ego,
+                                                  np.asarray(sc.ego_pose[ref])[None]]))[:-1]
+        ogm = np.asarray(sc.ogm[start + first:start + last]).astype(np.float32) / 255.0
+        # a frame at pose rel in the last past frame: that frame sits at inv(rel) in it
+        return warp_frames(ogm, invert_poses(rel), self.store.grid, np.empty_like(ogm),
+                           self.fill)
+
+    def __getitem__(self, idx):
+        p = self.past
+        picks = np.asarray(idx).reshape(-1)
+        wins = [self.index[i] for i in picks]
+        past = {m: self._norm(m, np.stack([self.latents[s][m][st:st + p] for s, st in wins]))
+                for m in self.modalities if m != "ogm"}
+        past["ogm"] = self._norm("ogm", self.ogm[picks, :p])
+        return {"past": past, "future": self._norm("ogm", self.ogm[picks, p:])}
+
+    def truth(self, store: OgmStore, picks) -> np.ndarray:
+        """The future frames of windows ``picks`` in their last past frames."""
+        p, f = self.past, self.future
+        return np.stack([self._resampled(s, st, p, p + f) for s, st in
+                         (self.index[i] for i in picks)])
+
 
 def latent_stats(latents: dict, modalities) -> dict:
     """Per-channel (mean, std) of the training latents, <np.float32: c> each (the channel axis
@@ -112,8 +178,5 @@ def val_probe(windows: LatentWindows, store: OgmStore, count: int) -> dict | Non
         return None
     picks = np.linspace(0, len(windows) - 1, min(count, len(windows))).round().astype(int)
     batch = windows[picks]
-    p, f = windows.past, windows.future
-    truth = np.stack([np.asarray(store.scene(s).ogm[st + p:st + p + f])
-                      for s, st in (windows.index[i] for i in picks)])
-    batch["truth"] = torch.from_numpy(truth.astype(np.float32) / np.float32(255.0))
+    batch["truth"] = torch.from_numpy(windows.truth(store, picks))
     return batch

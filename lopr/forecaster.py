@@ -6,6 +6,12 @@ by ``lopr.preprocess``: every camera, one image per map layer) -> normalise -> p
 the K samples batched as B*K sequences) -> pretrained OGM decoder -> occupancy probabilities,
 sharpened by a logit temperature chosen on val (:func:`sharpen`, ``lopr.calibrate``).
 
+With ``frame="last_past"`` (the ``cpu-mc`` recipe, ours) the past OGMs are first resampled
+into the last past ego frame (``ego_pose``: the past poses), the predictor forecasts in that
+frame, and each decoded future frame t is resampled into the ego frame extrapolated to t
+(``ogmbench.ego_motion``, ``ego_motion`` model; sample k of a stochastic model moves the ego
+``speed_scales[k % n]`` times as far).
+
 A forecaster checkpoint holds every weight it needs (autoencoders + predictor + latent
 normalisation) and its constructor config; ``ogmbench evaluate --checkpoint`` loads it.
 """
@@ -13,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -20,7 +27,9 @@ import torch.nn.functional as F
 from lopr.autoencoder import VAE
 from lopr.config import PAPER, AutoencoderConfig, PredictorConfig, latent_shapes
 from ogmbench.config import from_dict
+from ogmbench.ego_motion import FILLS, MOTION_MODELS, future_poses, invert_poses, warp_frames
 from ogmbench.forecaster import ForecasterError
+from ogmbench.grid import GridSpec
 from lopr.predictor import LoprPredictor
 from lopr.preprocess import encode_means
 
@@ -54,6 +63,9 @@ class _LoprBase(nn.Module):
         layout keep the 48-channel activations in cache; see docs/lopr.md ("Latency").
     :param sharpness: logit temperature of the decoded probabilities, p -> :func:`sharpen`
         (p, sharpness); 1 leaves them as decoded. Chosen on val by ``lopr.calibrate`` (ours).
+    :param frame: ``"ego"`` (the paper's) or ``"last_past"`` (see the module docstring).
+    :param fill, ego_motion, speed_scales: of ``frame="last_past"``: the fill of the cells that
+        come into view, the motion model, and the speed scale of each sample.
     """
 
     name = "lopr-base"
@@ -62,10 +74,18 @@ class _LoprBase(nn.Module):
 
     def __init__(self, grid=None, ogm_autoencoder=None, camera_autoencoder=None,
                  map_autoencoder=None, predictor=None, decode_batch: int = 16,
-                 sharpness: float = 1.0):
+                 sharpness: float = 1.0, frame: str = "ego", fill: str = "edge",
+                 ego_motion: str = "cv", speed_scales=(1.0,)):
         super().__init__()
         if not sharpness > 0:
             raise ForecasterError(f"{self.name}: sharpness must be > 0, got {sharpness}")
+        if frame not in ("ego", "last_past") or fill not in FILLS or ego_motion not in MOTION_MODELS:
+            raise ForecasterError(f"{self.name}: frame must be 'ego' or 'last_past', fill one of "
+                                  f"{FILLS}, ego_motion one of {MOTION_MODELS}")
+        if not len(speed_scales) or not all(v > 0 for v in speed_scales):
+            raise ForecasterError(f"{self.name}: speed_scales must be positive numbers")
+        self.frame, self.fill, self.ego_motion = frame, fill, ego_motion
+        self.speed_scales = tuple(float(v) for v in speed_scales)
         self.grid = grid
         self.decode_batch = decode_batch
         self.sharpness = float(sharpness)
@@ -83,6 +103,8 @@ class _LoprBase(nn.Module):
         # the OGM decoder runs on every predicted frame (K * horizon per window): channels-last
         # convolutions are the faster CPU path; loading weights copies into this layout
         self.autoencoders["ogm"].decoder.to(memory_format=torch.channels_last)
+        if frame == "last_past":  # the past poses place the past frames and extrapolate the ego
+            self.inputs = type(self).inputs + ("ego_pose",)
 
     def parameter_groups(self) -> dict[str, int]:
         """Parameters of the predictor and of each autoencoder (encoder + decoder)."""
@@ -95,7 +117,7 @@ class _LoprBase(nn.Module):
         """Past frames -> normalised latent means: ogm (B, P, c, 4, 4), camera / map
         (B, P, items, c, 4, 4) (every camera; one latent per map layer)."""
         out = {}
-        for m in self.inputs:
+        for m in self.predictor.cfg.inputs:
             b, p = batch[m].shape[:2]
             means = encode_means(self.autoencoders[m], m, batch[m].flatten(0, 1))
             means = means.reshape(b, p, *means.shape[1:])             # (B, P, items, c, 4, 4)
@@ -120,6 +142,8 @@ class _LoprBase(nn.Module):
         :return: <float32: B, K, horizon, H, W>, K = num_samples (1 for lopr-det)."""
         b, _, h, w = batch["ogm"].shape
         k = num_samples if self.stochastic else 1
+        if self.frame == "last_past":
+            batch = dict(batch, ogm=self.into_last_past_frame(batch))
         past = self.encode_past(batch)
         scene = self.predictor.encode_scene(past)
         past = {m: v.repeat_interleave(k, dim=0) for m, v in past.items()}   # (B*K, P, ...)
@@ -129,7 +153,41 @@ class _LoprBase(nn.Module):
         z = (torch.randn(b * k, z_dim, device=device) if self.stochastic
              else torch.zeros(b * k, z_dim, device=device))
         future = self.predictor.rollout(past, horizon, z, scene_emb=scene)   # (B*K, F, c, 4, 4)
-        return self.decode_ogm(future, (h, w)).reshape(b, k, horizon, h, w).float()
+        probs = self.decode_ogm(future, (h, w)).reshape(b, k, horizon, h, w).float()
+        return self.into_future_frames(probs, batch) if self.frame == "last_past" else probs
+
+    def _grid(self, h: int, w: int) -> GridSpec:
+        grid = self.grid or GridSpec(h, w)
+        return grid if grid.shape == (h, w) else GridSpec(h, w, grid.resolution)
+
+    def into_last_past_frame(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Past OGMs <float32: B, P, H, W>, each resampled into the last past ego frame by
+        the past poses ``ego_pose`` <float32: B, P, 3> (in that frame)."""
+        ogm = batch["ogm"].detach().cpu().numpy().astype(np.float32)
+        poses = batch["ego_pose"].detach().cpu().numpy().astype(np.float64)
+        grid, out = self._grid(*ogm.shape[-2:]), np.empty_like(ogm)
+        for i in range(len(ogm)):   # the last past frame's pose is the identity: a plain copy
+            warp_frames(ogm[i], invert_poses(poses[i]), grid, out[i], self.fill)
+        return torch.from_numpy(out).to(batch["ogm"].device)
+
+    def into_future_frames(self, probs: torch.Tensor, batch: dict[str, torch.Tensor]
+                           ) -> torch.Tensor:
+        """Forecast frames <float32: B, K, F, H, W> in the last past frame -> frame t resampled
+        into the ego frame extrapolated to t (sample k: ``speed_scales[k % n]`` times as far)."""
+        b, k, f, h, w = probs.shape
+        src = probs.cpu().numpy()
+        poses = batch["ego_pose"].detach().cpu().numpy().astype(np.float64)
+        stamps = batch["timestamp_us"].detach().cpu().numpy()
+        grid, out = self._grid(h, w), np.empty_like(src)
+        tau = 0.1 * np.arange(1, f + 1)  # the windows are 10 Hz
+        scales = self.speed_scales if self.stochastic else (1.0,)
+        for i in range(b):
+            for j in range(k):
+                # tau scaled: the same arc travelled speed_scale times as fast
+                target = future_poses(poses[i], stamps[i], tau * scales[j % len(scales)],
+                                      self.ego_motion)
+                warp_frames(src[i, j], target, grid, out[i, j], self.fill)
+        return torch.from_numpy(out).to(probs.device)
 
 
 class LoprDeterministic(_LoprBase):

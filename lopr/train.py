@@ -17,6 +17,7 @@ data live in ``lopr.data``, the Lightning modules and schedules in ``lopr.module
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import time
@@ -27,7 +28,8 @@ import torch
 
 from lopr.checkpoints import AE_FILE, load_autoencoders, save_autoencoders, write_forecaster
 from lopr.config import PRESETS, LoprConfig, latent_shapes
-from lopr.data import FrameData, LatentWindows, latent_stats, loader, val_probe
+from lopr.data import (FrameData, LastPastFrameWindows, LatentWindows, latent_stats, loader,
+                       val_probe)
 from lopr.forecaster import Lopr, LoprAll, LoprDeterministic
 from lopr.latents import encode_store, latents_path, load_latents
 from lopr.modules import (AutoencoderModule, BestWeights, PredictorModule, beta_schedule,
@@ -154,15 +156,38 @@ def train_predictor(request: TrainRequest, cfg: LoprConfig) -> Path:
     # fails now, not after an hour)
     inits = {name: _initial_weights(init_dir, name, ae_sha) if init_dir else None
              for name, _, _ in variants}
+    windows = _last_past_frame_windows(cfg, store, vaes, latents, val_latents, have)
     written, summaries = [], {}
     for name, cls, inputs in variants:
         ckpts, summary = _train_variant(request, cfg, name, cls, inputs, steps, store, vaes,
-                                        ae_configs, latents, val_latents, extra, inits[name])
+                                        ae_configs, latents, val_latents, extra, inits[name],
+                                        windows)
         written += ckpts
         summaries[name] = summary
     (out / "predictor_runs.json").write_text(json.dumps(
         {"checkpoints": [str(p) for p in written], "variants": summaries, **extra}, indent=1))
     return out / "lopr.safetensors"
+
+
+def _last_past_frame_windows(cfg: LoprConfig, store, vaes, latents, val_latents, have
+                             ) -> dict | None:
+    """For ``cfg.frame == "last_past"``: the train and val windows, encoded once for every
+    variant ({"train", "val"}: LastPastFrameWindows or None); None for the paper's frame."""
+    if cfg.frame != "last_past":
+        return None
+    t = cfg.predictor_training
+    stats = latent_stats(latents, have)
+    started = time.time()
+    out = {"train": LastPastFrameWindows(store, vaes["ogm"], latents, t.past, t.future, have,
+                                         stats, cfg.fill, stride=t.train_stride), "val": None}
+    if val_latents:  # a fixed, evenly spread subset of about 256 windows keeps validation cheap
+        count = len(LatentWindows(val_latents, t.past, t.future, have, stats))
+        out["val"] = LastPastFrameWindows(store, vaes["ogm"], val_latents, t.past, t.future,
+                                          have, stats, cfg.fill, stride=max(1, count // 256))
+    print(f"last past frame: {len(out['train'])} train and "
+          f"{len(out['val']) if out['val'] else 0} val windows encoded in "
+          f"{time.time() - started:.0f} s", flush=True)
+    return out
 
 
 def _initial_weights(init_dir: Path, name: str, ae_sha: str) -> dict:
@@ -186,7 +211,8 @@ def _initial_weights(init_dir: Path, name: str, ae_sha: str) -> dict:
 
 
 def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_configs, latents,
-                   val_latents, extra, init: dict | None = None) -> tuple[list[Path], dict]:
+                   val_latents, extra, init: dict | None = None, windows: dict | None = None
+                   ) -> tuple[list[Path], dict]:
     """Train one predictor (``lopr`` or ``lopr-all``) in ``<out>/<name>/`` and write its
     forecaster checkpoints (``lopr`` also writes ``lopr-det``); ``init`` (from
     :func:`_initial_weights`): start from those weights instead of a fresh model."""
@@ -217,11 +243,18 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                                     atol=1e-4)):
                 raise TrainingError(f"predictor_init: {init['path']} normalises {m} latents "
                                     "otherwise than this store's train split (another store?)")
-    data = LatentWindows(latents, t.past, t.future, inputs, stats)
-    val = LatentWindows(val_latents, t.past, t.future, inputs, stats) if val_latents else None
-    probe = val_probe(val, store, t.val_windows) if val is not None else None
-    if val is not None:  # a fixed, evenly spread subset keeps validation cheap
-        val.index = val.index[::max(1, len(val.index) // 256)]
+    if windows is not None:  # frame="last_past": encoded once, read with this variant's inputs
+        data, val = (None if w is None else copy.copy(w) for w in (windows["train"], windows["val"]))
+        for w in (data, val):
+            if w is not None:
+                w.modalities, w.stats = list(inputs), stats
+        probe = val_probe(val, store, t.val_windows) if val is not None else None
+    else:
+        data = LatentWindows(latents, t.past, t.future, inputs, stats)
+        val = LatentWindows(val_latents, t.past, t.future, inputs, stats) if val_latents else None
+        probe = val_probe(val, store, t.val_windows) if val is not None else None
+        if val is not None:  # a fixed, evenly spread subset keeps validation cheap
+            val.index = val.index[::max(1, len(val.index) // 256)]
     resume = request.resume and (run_dir / "checkpoints" / "last.ckpt").is_file()
     best = BestWeights(run_dir, fresh=not resume)
     module = PredictorModule(cfg, predictor, ogm_vae=vaes["ogm"], probe=probe, best=best)
@@ -254,7 +287,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                                      "note": "final weights (no val selection)"}
         write_forecaster(path, model_cls, predictor.eval(), vaes, ae_configs, store.grid,
                          {**common, "selected_on_val": chosen[path.stem],
-                          "stage": beta_schedule(chosen[path.stem]["step"] - 1, t)[0]})
+                          "stage": beta_schedule(chosen[path.stem]["step"] - 1, t)[0]},
+                         cfg.forecaster_options())
         written.append(path)
     summary = {"model": name, "stage": "predictor", "config": request.config,
                "steps": int(trainer.global_step),

@@ -223,3 +223,38 @@ def test_calibrate_refuses_a_folder_out_and_a_model_without_sharpness(tiny_store
     store = OgmStore.open(tiny_store / "tiny.zarr")
     with pytest.raises(OgmbenchError, match="no sharpness"):
         sweep_sharpness(create_forecaster("last-frame"), store, EvalConfig(split="val"))
+
+
+# --------------------------------------------------------------------------------------------
+# frame = "last_past" (the cpu-mc recipe)
+# --------------------------------------------------------------------------------------------
+
+def test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store):
+    from ogmbench.forecaster import load_checkpoint
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-autoencoder" / "autoencoder.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    mc = {**TINY, "frame": "last_past", "fill": "edge", "ego_motion": "cv",
+          "speed_scales": [0.8, 1.2],
+          "predictor_training": {**TINY["predictor_training"], "train_stride": 3}}
+    config = tiny_store / "mc.json"
+    config.write_text(json.dumps(mc))
+    out = _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
+                str(config), "--out", str(runs / "lopr-predictor-mc"), "--no-progress"])
+    assert "last past frame:" in out
+    for name in ("lopr-det", "lopr", "lopr-all"):
+        ckpt = load_checkpoint(runs / "lopr-predictor-mc" / f"{name}.safetensors", model=name)
+        assert ckpt.config["frame"] == "last_past" and ckpt.config["speed_scales"] == [0.8, 1.2]
+    res_path = tiny_store / "results" / "lopr-mc.json"
+    _run(["evaluate", "--model", "lopr", "--store", store, "--checkpoint",
+          str(runs / "lopr-predictor-mc" / "lopr.safetensors"), "--max-windows", "2",
+          "--samples", "2", "--out", str(res_path), "--no-progress"])
+    res = json.loads(res_path.read_text())
+    assert res["model"]["inputs"] == ["ogm", "ego_pose"]
+    bad = {**mc, "frame": "world"}
+    config.write_text(json.dumps(bad))
+    result = CliRunner().invoke(main, ["train", "--model", "lopr", "--stage", "predictor",
+                                       "--store", store, "--config", str(config), "--out",
+                                       str(runs / "lopr-predictor-bad"), "--no-progress"])
+    assert result.exit_code != 0 and "frame must be one of" in result.output
+    assert "Traceback" not in result.output
