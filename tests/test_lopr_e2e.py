@@ -258,3 +258,23 @@ def test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_po
                                        str(runs / "lopr-predictor-bad"), "--no-progress"])
     assert result.exit_code != 0 and "frame must be one of" in result.output
     assert "Traceback" not in result.output
+
+
+def test_copy_last_experiment_rolls_out_the_last_latent_and_scores_through_the_evaluator(
+        tiny_store, capsys):
+    import torch
+
+    from lopr.experiments.copy_last import copy_last_forecaster, main as copy_last_main
+    from ogmbench.store import OgmStore
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr-det.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    ckpt = str(runs / "lopr-predictor" / "lopr-det.safetensors")
+    model = copy_last_forecaster(ckpt, OgmStore.open(store).grid, 8.0, [0.9, 1.1])
+    past = torch.randn(2, 5, *model.predictor.latent_shapes["ogm"])
+    roll = model.predictor.rollout({"ogm": past}, 4, torch.randn(2, model.predictor.cfg.z_stoch))
+    torch.testing.assert_close(roll, past[:, -1:].expand(-1, 4, -1, -1, -1))
+    copy_last_main(["--store", store, "--checkpoint", ckpt, "--split", "val",
+                    "--speed-scales", "0.9,1.1"])
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert row["windows"] > 0 and row["IS_5->30"] > 0 and "2 speeds" in row["label"]
