@@ -28,5 +28,6 @@ def models():
                    else "no shipped checkpoint" if i.learned else "no weights")
         if i.shipped_parameters is not None:
             params = f"shipped {i.shipped_parameters:,} tensor values; {params}"
-        click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(i.inputs):<14}  "
+        inputs = i.shipped_inputs or i.inputs  # what `evaluate --model` reads by default
+        click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(inputs):<14}  "
                    f"{weights:<32}  {params}")

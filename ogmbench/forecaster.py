@@ -168,6 +168,7 @@ class ForecasterInfo:
     shipped: str | None = None  # file name of the shipped checkpoint, if any
     learned: bool = False
     shipped_parameters: int | None = None  # tensor elements of the shipped checkpoint
+    shipped_inputs: tuple[str, ...] | None = None  # what the shipped checkpoint's model reads
 
 
 def describe_forecasters() -> list[ForecasterInfo]:
@@ -195,7 +196,9 @@ def _shipped_facts(name: str) -> dict:
     """``shipped`` (file name) and ``shipped_parameters`` (elements of every tensor, read from
     the safetensors header; buffers such as normalisation statistics included) of the
     checkpoint shipped for ``name``, empty if none ships. The default config that
-    ``count_parameters`` sees is often another size (``paper`` presets)."""
+    ``count_parameters`` sees is often another size (``paper`` presets). ``shipped_inputs``:
+    the inputs of the model the shipped config builds (it may read more than the default, e.g.
+    LOPR's ``frame="last_past"`` also reads ``ego_pose``)."""
     shipped = shipped_checkpoint(name)
     if shipped is None:
         return {}
@@ -206,6 +209,11 @@ def _shipped_facts(name: str) -> dict:
         with safe_open(str(shipped.path), framework="pt") as f:
             facts["shipped_parameters"] = sum(math.prod(f.get_slice(k).get_shape())
                                               for k in f.keys())
+            header = json.loads((f.metadata() or {}).get("ogmbench", "{}"))
+        config = dict(header.get("config") or {})
+        if "grid" in header:
+            config["grid"] = GridSpec.from_dict(header["grid"])
+        facts["shipped_inputs"] = tuple(create_forecaster(name, **config).inputs)
     return facts
 
 

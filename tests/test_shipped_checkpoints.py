@@ -145,6 +145,10 @@ def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_pa
                                   "--out", str(tmp_path / "r.json"), "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "shipped checkpoint" in r.output
+    # `ogmbench models` shows what the shipped model reads, as the evaluator records it
+    model, _ = load_forecaster(name, checkpoint=shipped.path)
+    assert registry._shipped_facts(name)["shipped_inputs"] == tuple(model.inputs)
+    assert json.loads((tmp_path / "r.json").read_text())["model"]["inputs"] == list(model.inputs)
 
 
 def test_ship_checkpoint_copies_into_the_package_and_records_the_run(plugin, tmp_path):
