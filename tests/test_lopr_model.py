@@ -285,7 +285,15 @@ def test_decode_ogm_batched_channels_last_equals_plain_decoder():
 
 
 def test_config_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30"}
+    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc"}
+    mc = PRESETS["cpu-mc"]  # the cpu architecture, trained in the last past frame
+    assert (mc.ogm, mc.predictor) == (CPU.ogm, CPU.predictor) and mc.frame == "last_past"
+    assert mc.predictor_training.future == 30 and mc.predictor_init is None
+    assert len(mc.speed_scales) == 10 and min(mc.speed_scales) == 0.5 and max(mc.speed_scales) == 1.3
+    assert mc.forecaster_options()["frame"] == "last_past" and CPU.forecaster_options() == {}
+    assert LoprConfig.from_dict(json.loads(json.dumps(mc.to_dict()))) == mc
+    with pytest.raises(ValueError, match="frame must be one of"):
+        LoprConfig.from_dict({"frame": "world"})
     h30 = PRESETS["cpu-horizon30"]  # the cpu recipe's second predictor stage: only training
     assert (h30.ogm, h30.predictor) == (CPU.ogm, CPU.predictor)   # changes, same architecture
     assert h30.predictor_training.future == 30 and h30.predictor_init == "lopr-predictor"
