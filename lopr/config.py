@@ -308,8 +308,8 @@ CPU_HORIZON30 = dataclasses.replace(
 # resampled into the window's last past ego frame, where the static world stands still. The
 # forecast is moved into each future ego frame by constant-velocity extrapolation of the past
 # poses, with edge fill; lopr and lopr-all draw the ego's speed from 10 scales (0.5-1.3x), the
-# prior over the ego's own motion that best-of-K selects from. All three chosen on val by
-# python -m baselines.experiments.ego_motion_bounds and a probe of the copy-last predictor.
+# prior over the ego's own motion that best-of-K selects from. Fill and motion chosen on val by
+# python -m baselines.experiments.ego_motion_bounds; the speed scales set by hand (docs/lopr.md).
 CPU_MC = dataclasses.replace(
     CPU, frame="last_past", fill="edge", ego_motion="cv",
     speed_scales=tuple(round(0.5 + 0.8 * i / 9, 4) for i in range(10)),
