@@ -118,29 +118,35 @@ class LastPastFrameWindows(LatentWindows):
         super().__init__(latents, past, future, modalities, stats)
         self.store, self.fill = store, fill
         self.index = self.index[::max(1, stride)]
-        frames = []
+        self._scene = (None, None, None)  # (name, ogm, ego_pose) of the scene last read
+        n = past + future
+        per = max(1, batch // n)  # windows per encoder call
         encoded = []
-        for s, st in self.index:
-            frames.append(self._resampled(s, st, 0, past + future))
-            if len(frames) * (past + future) >= batch or (s, st) == self.index[-1]:
-                x = np.concatenate(frames)
-                with torch.no_grad():
-                    means = encode_means(vae, "ogm", x, batch)[:, 0].numpy()  # (n(P+F), c, h, w)
-                encoded.append(means.reshape(len(frames), past + future, *means.shape[1:]))
-                frames = []
+        for i in range(0, len(self.index), per):
+            x = np.concatenate([self._resampled(s, st, 0, n) for s, st in self.index[i:i + per]])
+            with torch.no_grad():
+                means = encode_means(vae, "ogm", x, batch)[:, 0].numpy()  # (windows * n, c, h, w)
+            encoded.append(means.reshape(-1, n, *means.shape[1:]))
         self.ogm = np.concatenate(encoded).astype(np.float32)         # (N, P+F, c, h, w)
+
+    def _scene_arrays(self, scene: str) -> tuple[np.ndarray, np.ndarray]:
+        """(ogm <uint8: T, H, W>, ego_pose <float64: T, 4, 4>) of ``scene``, read once for its
+        run of windows (the index is ordered by scene)."""
+        if self._scene[0] != scene:
+            sc = self.store.scene(scene)
+            self._scene = (scene, np.asarray(sc.ogm[:]), np.asarray(sc.ego_pose[:]))
+        return self._scene[1], self._scene[2]
 
     def _resampled(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
         """Frames ``start + first .. start + last - 1`` of a window in its last past frame,
         <float32: n, H, W>."""
-        sc = self.store.scene(scene)
+        ogm, pose = self._scene_arrays(scene)
         ref = start + self.past - 1
-        global_from_ego = np.asarray(sc.ego_pose[start + first:start + last])
-        rel = poses_in_last_frame(np.concatenate([global_from_ego,
-                                                  np.asarray(sc.ego_pose[ref])[None]]))[:-1]
-        ogm = np.asarray(sc.ogm[start + first:start + last]).astype(np.float32) / 255.0
+        rel = poses_in_last_frame(np.concatenate([pose[start + first:start + last],
+                                                  pose[ref][None]]))[:-1]
+        frames = ogm[start + first:start + last].astype(np.float32) / 255.0
         # a frame at pose rel in the last past frame: that frame sits at inv(rel) in it
-        return warp_frames(ogm, invert_poses(rel), self.store.grid, np.empty_like(ogm),
+        return warp_frames(frames, invert_poses(rel), self.store.grid, np.empty_like(frames),
                            self.fill)
 
     def __getitem__(self, idx):

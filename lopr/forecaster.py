@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from lopr.autoencoder import VAE
-from lopr.config import PAPER, AutoencoderConfig, PredictorConfig, latent_shapes
+from lopr.config import FRAMES, PAPER, AutoencoderConfig, PredictorConfig, latent_shapes
 from ogmbench.config import from_dict
 from ogmbench.ego_motion import FILLS, MOTION_MODELS, future_poses, invert_poses, warp_frames
 from ogmbench.forecaster import ForecasterError
@@ -79,8 +79,8 @@ class _LoprBase(nn.Module):
         super().__init__()
         if not sharpness > 0:
             raise ForecasterError(f"{self.name}: sharpness must be > 0, got {sharpness}")
-        if frame not in ("ego", "last_past") or fill not in FILLS or ego_motion not in MOTION_MODELS:
-            raise ForecasterError(f"{self.name}: frame must be 'ego' or 'last_past', fill one of "
+        if frame not in FRAMES or fill not in FILLS or ego_motion not in MOTION_MODELS:
+            raise ForecasterError(f"{self.name}: frame must be one of {FRAMES}, fill one of "
                                   f"{FILLS}, ego_motion one of {MOTION_MODELS}")
         if not len(speed_scales) or not all(v > 0 for v in speed_scales):
             raise ForecasterError(f"{self.name}: speed_scales must be positive numbers")
