@@ -190,8 +190,21 @@ class PredictorTraining:
     val_windows: int = 16
     val_samples: int = 10
     conditioned: bool = True   # also train lopr-all (camera + map) when the store has them
+    unconditioned: bool = True  # train lopr (OGM only; its deterministic stage gives lopr-det)
+    # z in the stochastic stages: 1 = the paper's CVAE (z from the posterior, latent MSE +
+    # beta * KL); K > 1 = best of many (ours): K prior draws per window, each rolled out, the
+    # loss is the closest one's latent MSE (lopr.losses.best_of_many_mse), no posterior, no KL
+    train_samples: int = 1
     # every n-th train window (LoprConfig.frame = "last_past" encodes each window's frames)
     train_stride: int = 1
+
+    def __post_init__(self):
+        if not (isinstance(self.train_samples, int) and self.train_samples >= 1):
+            raise ConfigError("PredictorTraining.train_samples must be an integer >= 1, got "
+                              f"{self.train_samples!r}")
+        if not (self.conditioned or self.unconditioned):
+            raise ConfigError("PredictorTraining: conditioned and unconditioned are both off, "
+                              "so no predictor would be trained")
 
 
 @dataclass(frozen=True)
@@ -317,4 +330,17 @@ CPU_MC = dataclasses.replace(
         CPU.predictor_training, future=30, det_steps=250, low_steps=175, high_steps=175,
         ramp_steps=50, mask_steps=300, val_every=100, train_stride=2))
 
-PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC}
+# `cpu-mc`'s lopr-all, trained on under best of many (ours; docs/lopr.md): the `cpu-mc`
+# predictor regresses its rollout towards the mean of the futures, which decodes to a blur
+# that best-of-K cannot undo. Starting from <out>/../lopr-predictor-mc/lopr-all.safetensors
+# (also a candidate, scored before the first step), each window's 4 prior draws are rolled out
+# and only the closest is trained. Batch 8 x 4 rollouts costs what cpu-mc's batch of 32 does.
+CPU_MC_BOM = dataclasses.replace(
+    CPU_MC, predictor_init="lopr-predictor-mc",
+    predictor_training=dataclasses.replace(
+        CPU_MC.predictor_training, unconditioned=False, train_samples=4, batch_size=8,
+        lr=2.5e-4, det_steps=0, low_steps=240, high_steps=0, ramp_steps=0, mask_start=0.0,
+        mask_end=0.0, mask_steps=0, val_every=60))
+
+PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC,
+           "cpu-mc-bom": CPU_MC_BOM}

@@ -101,6 +101,18 @@ def latent_mse(pred, target):
     return F.mse_loss(pred, target)
 
 
+def best_of_many_mse(pred, target, samples: int):
+    """Best-of-many latent MSE (ours, after Bhattacharyya et al., CVPR 2018): per window the
+    MSE of its closest of ``samples`` predictions, averaged over windows.
+
+    pred <B * samples, ...> (window b's samples at rows b * samples ... b * samples + samples - 1),
+    target <B, ...> -> scalar. Only the closest sample gets a gradient, so the samples need not
+    agree on the mean of the futures: the loss the best-of-K evaluation scores, not its average.
+    """
+    per_sample = (pred - target.repeat_interleave(samples, dim=0)).pow(2).flatten(1).mean(1)
+    return per_sample.view(len(target), samples).min(dim=1).values.mean()
+
+
 def posterior_kl(mean, logvar):
     """KL of q(z_stoch | z_0:T) to N(0, I), averaged over z_stoch's dimensions and the batch
     (mean, logvar <B, z_stoch>) -> scalar (the authors' reduction; a sum would weigh it

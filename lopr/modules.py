@@ -288,6 +288,8 @@ class PredictorModule(pl.LightningModule):
         tf = teacher_forcing_prob(step, self.tcfg)
         drop = mask_prob(step, self.tcfg) if conditioned else 0.0   # nothing to mask otherwise
         padding = self.predictor.scene_padding(past, drop) if conditioned else None
+        if stage != "deterministic" and self.tcfg.train_samples > 1:
+            return self._best_of_many_step(past, future, padding, tf, drop)
         if stage == "deterministic":  # z from the prior, no posterior (authors and paper)
             z = torch.randn(b, z_dim, device=future.device)
             kl = torch.zeros((), device=future.device)
@@ -305,6 +307,35 @@ class PredictorModule(pl.LightningModule):
         self.log_dict({"train/mse": mse, "train/kl": kl, "train/beta": beta,
                        "train/teacher_forcing": tf, "train/mask_prob": drop}, prog_bar=True)
         return loss
+
+    def _best_of_many_step(self, past, future, padding, tf: float, drop: float):
+        """``train_samples`` = K prior draws per window, K rollouts from one scene encoding;
+        the loss is each window's closest rollout's latent MSE (losses.best_of_many_mse)."""
+        k, b = self.tcfg.train_samples, len(future)
+        z = torch.randn(b * k, self.predictor.cfg.z_stoch, device=future.device)
+        rep = lambda v: None if v is None else v.repeat_interleave(k, dim=0)   # noqa: E731
+        scene = rep(self.predictor.encode_scene(past, padding))
+        pred = self.predictor.rollout({"ogm": rep(past["ogm"])}, future.shape[1], z,
+                                      scene_emb=scene, padding=rep(padding),
+                                      feed=self._feed(rep(future), tf))
+        loss = losses.best_of_many_mse(pred, future, k)
+        self.log_dict({"train/mse_best_of_many": loss, "train/teacher_forcing": tf,
+                       "train/mask_prob": drop}, prog_bar=True)
+        return loss
+
+    def offer_initial(self) -> None:
+        """Score the starting weights (a ``predictor_init`` checkpoint) on the probe and offer
+        them to the selection they compete in, so a fine-tune never ships worse weights on
+        val than the checkpoint it started from."""
+        scores = self.probe_scores()
+        if self.best is None or not scores:
+            return
+        self.last_scores = {**scores, "step": 0}
+        if self.tcfg.det_steps > 0:
+            self.best.offer("det", scores["IS_zero"], 0, self.predictor)
+        else:
+            k = max(1, self.tcfg.val_samples)
+            self.best.offer("stoch", scores[f"IS_best_of_{k}"], 0, self.predictor)
 
     # -- validation -----------------------------------------------------------------------
     def validation_step(self, batch, batch_idx):

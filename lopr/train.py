@@ -140,9 +140,12 @@ def train_predictor(request: TrainRequest, cfg: LoprConfig) -> Path:
     latents = load_latents(root, train_names)
     val_latents = load_latents(root, val_names) if val_names else {}
     have = [m for m in MODALITIES if m in vaes and all(m in v for v in latents.values())]
-    variants = [("lopr", Lopr, ("ogm",))]
+    variants = [("lopr", Lopr, ("ogm",))] if t.unconditioned else []
     if t.conditioned and set(have) >= {"camera", "map"}:
         variants.append(("lopr-all", LoprAll, ("ogm", "camera", "map")))
+    if not variants:
+        raise TrainingError(f"{store.path}: has no camera and map for lopr-all, and this "
+                            "config trains no lopr (PredictorTraining.unconditioned is off)")
     steps = request.max_steps or (t.det_steps + t.low_steps + t.high_steps)
     extra = {"autoencoder": str(ae_path), "autoencoder_sha256": ae_sha,
              "latents": str(latents_path(store.path, ae_sha)), "steps": steps,
@@ -166,7 +169,7 @@ def train_predictor(request: TrainRequest, cfg: LoprConfig) -> Path:
         summaries[name] = summary
     (out / "predictor_runs.json").write_text(json.dumps(
         {"checkpoints": [str(p) for p in written], "variants": summaries, **extra}, indent=1))
-    return out / "lopr.safetensors"
+    return out / f"{variants[0][0]}.safetensors"
 
 
 def _last_past_frame_windows(cfg: LoprConfig, store, vaes, latents, val_latents, have
@@ -263,6 +266,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                                 checkpoint_every=max(1, min(500, steps)),
                                 gradient_clip_val=1.0)
     started = time.time()
+    if init is not None and not resume and probe is not None:
+        module.offer_initial()   # the weights it starts from compete in the selection too
     trainer.fit(module, train_dataloaders=loader(data, t.batch_size, True, request.seed),
                 val_dataloaders=loader(val, 64, False) if val else None,
                 ckpt_path=resume_path(request, run_dir) if resume else None)
@@ -287,7 +292,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                                      "note": "final weights (no val selection)"}
         write_forecaster(path, model_cls, predictor.eval(), vaes, ae_configs, store.grid,
                          {**common, "selected_on_val": chosen[path.stem],
-                          "stage": beta_schedule(chosen[path.stem]["step"] - 1, t)[0]},
+                          "stage": "initial weights" if chosen[path.stem]["step"] == 0
+                          else beta_schedule(chosen[path.stem]["step"] - 1, t)[0]},
                          cfg.forecaster_options())
         written.append(path)
     summary = {"model": name, "stage": "predictor", "config": request.config,

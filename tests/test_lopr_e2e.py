@@ -278,3 +278,35 @@ def test_copy_last_experiment_rolls_out_the_last_latent_and_scores_through_the_e
                     "--speed-scales", "0.9,1.1"])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert row["windows"] > 0 and row["IS_5->30"] > 0 and "2 speeds" in row["label"]
+
+
+def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny_store):
+    """The cpu-mc-bom stage: lopr-all alone, from the last-past-frame run's checkpoint, under
+    the best-of-many loss; the starting weights are scored first (step 0) and stay a candidate,
+    so at lr 0 the written predictor is the one it started from and says so."""
+    from ogmbench.forecaster import load_checkpoint
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-predictor-mc" / "lopr-all.safetensors").is_file():
+        test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store)
+    bom = {**TINY, "frame": "last_past", "fill": "edge", "ego_motion": "cv",
+           "speed_scales": [0.8, 1.2], "predictor_init": "lopr-predictor-mc",
+           "predictor_training": {**TINY["predictor_training"], "train_stride": 3, "lr": 0.0,
+                                  "weight_decay": 0.0, "det_steps": 0, "low_steps": 2,
+                                  "high_steps": 0, "ramp_steps": 0, "mask_steps": 0,
+                                  "unconditioned": False, "train_samples": 3}}
+    config = tiny_store / "bom.json"
+    config.write_text(json.dumps(bom))
+    out_dir = runs / "lopr-predictor-bom"
+    _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
+          str(config), "--out", str(out_dir), "--no-progress"])
+    assert not (out_dir / "lopr.safetensors").exists()
+    assert not (out_dir / "lopr-det.safetensors").exists()
+    before = load_checkpoint(runs / "lopr-predictor-mc" / "lopr-all.safetensors")
+    after = load_checkpoint(out_dir / "lopr-all.safetensors", model="lopr-all")
+    keys = [k for k in before.state_dict if k.startswith("predictor.")]
+    assert keys and all((before.state_dict[k] == after.state_dict[k]).all() for k in keys)
+    assert after.extra["initialised_from"]["sha256"] == before.sha256
+    assert after.extra["selected_on_val"]["step"] == 0    # lr 0: no later step scores better
+    assert after.extra["stage"] == "initial weights"
+    log = (out_dir / "lopr-all" / "train_summary.json").read_text()
+    assert json.loads(log)["steps"] == 2

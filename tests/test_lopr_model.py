@@ -285,7 +285,12 @@ def test_decode_ogm_batched_channels_last_equals_plain_decoder():
 
 
 def test_config_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc"}
+    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc", "cpu-mc-bom"}
+    bom = PRESETS["cpu-mc-bom"]  # cpu-mc's lopr-all trained on from its checkpoint
+    assert (bom.ogm, bom.predictor, bom.frame) == (CPU.ogm, CPU.predictor, "last_past")
+    assert bom.predictor_init == "lopr-predictor-mc" and bom.predictor_training.train_samples == 4
+    assert not bom.predictor_training.unconditioned and bom.predictor_training.det_steps == 0
+    assert LoprConfig.from_dict(json.loads(json.dumps(bom.to_dict()))) == bom
     mc = PRESETS["cpu-mc"]  # the cpu architecture, trained in the last past frame
     assert (mc.ogm, mc.predictor) == (CPU.ogm, CPU.predictor) and mc.frame == "last_past"
     assert mc.predictor_training.future == 30 and mc.predictor_init is None
@@ -361,3 +366,32 @@ def test_sharpness_is_applied_to_predictions_and_must_be_positive():
     assert torch.allclose(sharp.predict(batch, 3), sharpen(plain.predict(batch, 3), 3.0))
     with pytest.raises(ValueError, match="sharpness"):
         create_forecaster("lopr-det", grid=grid, sharpness=0.0, **small)
+
+
+def test_best_of_many_mse_is_the_closest_samples_mse_and_only_it_gets_a_gradient():
+    """Brute force: per window, the minimum over its samples of the sample's MSE."""
+    import torch
+
+    from lopr.losses import best_of_many_mse
+    g = torch.Generator().manual_seed(3)
+    target = torch.randn(3, 4, 2, 2, generator=g)
+    pred = torch.randn(3 * 5, 4, 2, 2, generator=g, requires_grad=True)
+    loss = best_of_many_mse(pred, target, 5)
+    brute = []
+    for b in range(3):
+        brute.append(min(float(((pred[b * 5 + k] - target[b]) ** 2).mean()) for k in range(5)))
+    assert float(loss) == pytest.approx(sum(brute) / 3, rel=1e-6)
+    loss.backward()
+    touched = (pred.grad.flatten(1).abs().sum(1) > 0).view(3, 5).sum(1)
+    assert touched.tolist() == [1, 1, 1]
+    same = best_of_many_mse(target.repeat_interleave(2, 0), target, 2)
+    assert float(same) == 0.0
+
+
+def test_predictor_training_refuses_bad_train_samples_and_no_variant():
+    from lopr.config import PredictorTraining
+    from ogmbench.config import ConfigError
+    with pytest.raises(ConfigError, match="train_samples"):
+        PredictorTraining(train_samples=0)
+    with pytest.raises(ConfigError, match="no predictor"):
+        PredictorTraining(conditioned=False, unconditioned=False)
