@@ -195,6 +195,10 @@ class PredictorTraining:
     # beta * KL); K > 1 = best of many (ours): K prior draws per window, each rolled out, the
     # loss is the closest one's latent MSE (lopr.losses.best_of_many_mse), no posterior, no KL
     train_samples: int = 1
+    # with PredictorConfig.z_to_tokens: the std of each token's z input at the start of a run
+    # (z_tokens weights ~ N(0, std^2 / z_stoch)) instead of 0. Best of many needs samples that
+    # differ from the first step; otherwise the closest is picked by chance among equals.
+    z_tokens_init_std: float = 0.0
     # every n-th train window (LoprConfig.frame = "last_past" encodes each window's frames)
     train_stride: int = 1
 
@@ -202,6 +206,9 @@ class PredictorTraining:
         if not (isinstance(self.train_samples, int) and self.train_samples >= 1):
             raise ConfigError("PredictorTraining.train_samples must be an integer >= 1, got "
                               f"{self.train_samples!r}")
+        if not self.z_tokens_init_std >= 0:
+            raise ConfigError("PredictorTraining.z_tokens_init_std must be >= 0, got "
+                              f"{self.z_tokens_init_std!r}")
         if not (self.conditioned or self.unconditioned):
             raise ConfigError("PredictorTraining: conditioned and unconditioned are both off, "
                               "so no predictor would be trained")
@@ -335,12 +342,15 @@ CPU_MC = dataclasses.replace(
 # that best-of-K cannot undo. Starting from <out>/../lopr-predictor-mc/lopr-all.safetensors
 # (also a candidate, scored before the first step), each window's 4 prior draws are rolled out
 # and only the closest is trained. Batch 8 x 4 rollouts costs what cpu-mc's batch of 32 does.
+# z also enters every decoder token (z_to_tokens), at 0.2 of std from the first step: in the
+# cpu-mc checkpoint z barely moves the rollout, and best of many among equal samples is MSE.
 CPU_MC_BOM = dataclasses.replace(
     CPU_MC, predictor_init="lopr-predictor-mc",
     predictor_training=dataclasses.replace(
         CPU_MC.predictor_training, unconditioned=False, train_samples=4, batch_size=8,
         lr=2.5e-4, det_steps=0, low_steps=240, high_steps=0, ramp_steps=0, mask_start=0.0,
-        mask_end=0.0, mask_steps=0, val_every=60))
+        mask_end=0.0, mask_steps=0, val_every=60, z_tokens_init_std=0.2),
+    predictor=dataclasses.replace(CPU_MC.predictor, z_to_tokens=True))
 
 PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC,
            "cpu-mc-bom": CPU_MC_BOM}

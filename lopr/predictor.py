@@ -219,6 +219,16 @@ class LoprPredictor(nn.Module):
         mean, logvar = self.post_head(self.posterior(x)[:, 0]).chunk(2, dim=-1)
         return mean, logvar.clamp(-10.0, 10.0)
 
+    @torch.no_grad()
+    def init_z_tokens(self, std: float, generator: torch.Generator | None = None) -> None:
+        """z_tokens weights ~ N(0, std^2 / z_stoch), bias 0: for z ~ N(0, I) each token's z
+        input then has std ``std`` per dimension (it starts at 0, where z changes nothing)."""
+        if not self.cfg.z_to_tokens:
+            raise ValueError("init_z_tokens: this predictor has no z_tokens (z_to_tokens off)")
+        w = self.z_tokens.weight
+        w.copy_(torch.randn(w.shape, generator=generator) * std / self.cfg.z_stoch ** 0.5)
+        self.z_tokens.bias.zero_()
+
     def _token_input(self, ogm: torch.Tensor, z: torch.Tensor, start: int = 0):
         """Decoder input of the OGM frames ``ogm`` (B, T, c, h, w), the first at frame
         ``start``: embedding + position (+ z with ``z_to_tokens``) -> (B, T*Q, d)."""

@@ -290,6 +290,7 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
         test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store)
     bom = {**TINY, "frame": "last_past", "fill": "edge", "ego_motion": "cv",
            "speed_scales": [0.8, 1.2], "predictor_init": "lopr-predictor-mc",
+           "predictor": {**TINY["predictor"], "z_to_tokens": True},
            "predictor_training": {**TINY["predictor_training"], "train_stride": 3, "lr": 0.0,
                                   "weight_decay": 0.0, "det_steps": 0, "low_steps": 2,
                                   "high_steps": 0, "ramp_steps": 0, "mask_steps": 0,

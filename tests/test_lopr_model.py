@@ -287,7 +287,9 @@ def test_decode_ogm_batched_channels_last_equals_plain_decoder():
 def test_config_presets_and_files(tmp_path):
     assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc", "cpu-mc-bom"}
     bom = PRESETS["cpu-mc-bom"]  # cpu-mc's lopr-all trained on from its checkpoint
-    assert (bom.ogm, bom.predictor, bom.frame) == (CPU.ogm, CPU.predictor, "last_past")
+    assert (bom.ogm, bom.frame) == (CPU.ogm, "last_past") and bom.predictor.z_to_tokens
+    assert bom.predictor == dataclasses.replace(CPU.predictor, z_to_tokens=True)
+    assert bom.predictor_training.z_tokens_init_std > 0
     assert bom.predictor_init == "lopr-predictor-mc" and bom.predictor_training.train_samples == 4
     assert not bom.predictor_training.unconditioned and bom.predictor_training.det_steps == 0
     assert LoprConfig.from_dict(json.loads(json.dumps(bom.to_dict()))) == bom
@@ -395,3 +397,15 @@ def test_predictor_training_refuses_bad_train_samples_and_no_variant():
         PredictorTraining(train_samples=0)
     with pytest.raises(ConfigError, match="no predictor"):
         PredictorTraining(conditioned=False, unconditioned=False)
+
+
+def test_init_z_tokens_gives_each_token_input_the_asked_std():
+    from lopr.predictor import LoprPredictor
+    cfg = dataclasses.replace(CPU.predictor, z_to_tokens=True)
+    predictor = LoprPredictor(cfg, {"ogm": (8, 16, 16)})
+    z = torch.randn(4000, cfg.z_stoch, generator=torch.Generator().manual_seed(1))
+    assert float(predictor.z_tokens(z).abs().max()) == 0.0   # starts as a no-op
+    predictor.init_z_tokens(0.2, torch.Generator().manual_seed(0))
+    assert float(predictor.z_tokens(z).std()) == pytest.approx(0.2, rel=0.05)
+    with pytest.raises(ValueError, match="z_to_tokens"):
+        LoprPredictor(CPU.predictor, {"ogm": (8, 16, 16)}).init_z_tokens(0.2)
