@@ -311,3 +311,27 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
     assert after.extra["stage"] == "initial weights"
     log = (out_dir / "lopr-all" / "train_summary.json").read_text()
     assert json.loads(log)["steps"] == 2
+
+
+def test_z_noise_control_is_the_checkpoint_plus_the_seeded_z_projection(tiny_store):
+    """`python -m lopr.experiments.z_noise`: every weight of the source is kept, z_tokens is
+    the projection LoprPredictor.init_z_tokens draws from that seed, and it loads as the model."""
+    import torch
+
+    from lopr.experiments.z_noise import main as z_noise_main
+    from lopr.predictor import LoprPredictor
+    from ogmbench.forecaster import load_checkpoint, load_forecaster
+    runs = tiny_store / "runs"
+    if not (runs / "lopr-predictor-mc" / "lopr-all.safetensors").is_file():
+        test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store)
+    src, out = runs / "lopr-predictor-mc" / "lopr-all.safetensors", tiny_store / "z-noise.safetensors"
+    z_noise_main(["--checkpoint", str(src), "--out", str(out), "--std", "0.5", "--seed", "3"])
+    before, after = load_checkpoint(src), load_checkpoint(out, model="lopr-all")
+    assert all((after.state_dict[k] == v).all() for k, v in before.state_dict.items())
+    assert after.config["predictor"]["z_to_tokens"] and after.extra["z_noise_control"]["std"] == 0.5
+    model, _ = load_forecaster("lopr-all", checkpoint=out)
+    cfg = model.predictor.cfg
+    reference = LoprPredictor(cfg, model.predictor.latent_shapes)
+    reference.init_z_tokens(0.5, torch.Generator().manual_seed(3))
+    torch.testing.assert_close(model.predictor.z_tokens.weight, reference.z_tokens.weight)
+    assert float(model.predictor.z_tokens.weight.abs().sum()) > 0
