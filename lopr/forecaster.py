@@ -38,7 +38,7 @@ def _cfg(cls, value, default):
     return default if value is None else from_dict(cls, value, cls.__name__)
 
 
-def sharpen(p: torch.Tensor, sharpness: float) -> torch.Tensor:
+def sharpen(p: torch.Tensor, sharpness) -> torch.Tensor:
     """sigmoid(sharpness * logit(p)), p clipped to [1e-4, 1 - 1e-4] first; ``p`` itself when
     sharpness is 1.
 
@@ -46,11 +46,27 @@ def sharpen(p: torch.Tensor, sharpness: float) -> torch.Tensor:
     of decodes to values between 0 and 1, below IS's occupied threshold (0.85). Sharpness > 1
     pushes each cell away from 0.5 without moving the 0.5 boundary: symmetric
     (sharpen(1 - p) = 1 - sharpen(p)) and order-preserving.
+
+    :param p: <float: ..., T, H, W> probabilities.
+    :param sharpness: a float, or <float: T> one per frame (:func:`sharpness_schedule`).
     """
-    if sharpness == 1.0:
-        return p
+    if not torch.is_tensor(sharpness):
+        if sharpness == 1.0:
+            return p
+    else:
+        sharpness = sharpness.to(p)[:, None, None]                     # (T, 1, 1)
     eps = 1e-4
     return torch.sigmoid(sharpness * torch.logit(p.clamp(eps, 1.0 - eps)))
+
+
+def sharpness_schedule(start: float, end: float | None, frames: int, horizon: int):
+    """Per-frame sharpness of predicted frames 1..horizon, <torch.float64: horizon>: ``start``
+    at frame 1, linear to ``end`` at frame ``frames``, held after it; ``start`` alone (a float)
+    when ``end`` is None. Blur grows along a rollout, so a later frame may want more."""
+    if end is None or end == start:
+        return float(start)
+    t = torch.arange(horizon, dtype=torch.float64)
+    return start + (end - start) * torch.clamp(t / max(1, frames - 1), max=1.0)
 
 
 class _LoprBase(nn.Module):
@@ -63,6 +79,9 @@ class _LoprBase(nn.Module):
         layout keep the 48-channel activations in cache; see docs/lopr.md ("Latency").
     :param sharpness: logit temperature of the decoded probabilities, p -> :func:`sharpen`
         (p, sharpness); 1 leaves them as decoded. Chosen on val by ``lopr.calibrate`` (ours).
+    :param sharpness_end, sharpness_frames: with ``sharpness_end`` set, predicted frame t is
+        sharpened by ``sharpness`` at t = 1 rising linearly to ``sharpness_end`` at t =
+        ``sharpness_frames`` (:func:`sharpness_schedule`; ``lopr.calibrate --schedule``).
     :param frame: ``"ego"`` (the paper's) or ``"last_past"`` (see the module docstring).
     :param fill, ego_motion, speed_scales: of ``frame="last_past"``: the fill of the cells that
         come into view, the motion model, and the speed scale of each sample.
@@ -75,10 +94,14 @@ class _LoprBase(nn.Module):
     def __init__(self, grid=None, ogm_autoencoder=None, camera_autoencoder=None,
                  map_autoencoder=None, predictor=None, decode_batch: int = 16,
                  sharpness: float = 1.0, frame: str = "ego", fill: str = "edge",
-                 ego_motion: str = "cv", speed_scales=(1.0,)):
+                 ego_motion: str = "cv", speed_scales=(1.0,), sharpness_end: float | None = None,
+                 sharpness_frames: int = 30):
         super().__init__()
-        if not sharpness > 0:
-            raise ForecasterError(f"{self.name}: sharpness must be > 0, got {sharpness}")
+        if not (sharpness > 0 and (sharpness_end is None or sharpness_end > 0)
+                and sharpness_frames >= 1):
+            raise ForecasterError(f"{self.name}: sharpness and sharpness_end must be > 0 and "
+                                  f"sharpness_frames >= 1, got {sharpness}, {sharpness_end}, "
+                                  f"{sharpness_frames}")
         if frame not in FRAMES or fill not in FILLS or ego_motion not in MOTION_MODELS:
             raise ForecasterError(f"{self.name}: frame must be one of {FRAMES}, fill one of "
                                   f"{FILLS}, ego_motion one of {MOTION_MODELS}")
@@ -89,6 +112,8 @@ class _LoprBase(nn.Module):
         self.grid = grid
         self.decode_batch = decode_batch
         self.sharpness = float(sharpness)
+        self.sharpness_end = None if sharpness_end is None else float(sharpness_end)
+        self.sharpness_frames = int(sharpness_frames)
         pcfg = _cfg(PredictorConfig, predictor,
                     dataclasses.replace(PAPER.predictor, inputs=self.inputs))
         if tuple(pcfg.inputs) != tuple(self.inputs):
@@ -133,7 +158,8 @@ class _LoprBase(nn.Module):
                             for i in range(0, len(flat), self.decode_batch)])[:, 0]
         if frames.shape[-2:] != tuple(hw):
             frames = F.interpolate(frames[:, None], size=hw, mode="bilinear")[:, 0]
-        return sharpen(frames.reshape(n, t, *frames.shape[-2:]).clamp(0.0, 1.0), self.sharpness)
+        a = sharpness_schedule(self.sharpness, self.sharpness_end, self.sharpness_frames, t)
+        return sharpen(frames.reshape(n, t, *frames.shape[-2:]).clamp(0.0, 1.0), a)
 
     @torch.no_grad()
     def predict(self, batch: dict[str, torch.Tensor], horizon: int,

@@ -156,6 +156,38 @@ def test_calibrate_writes_the_val_best_sharpness_and_the_evaluator_agrees(tiny_s
         assert res["windows"]["count"] == best["windows"]
 
 
+def test_calibrate_schedule_writes_a_rising_sharpness_and_the_evaluator_agrees(tiny_store):
+    """`lopr.calibrate --schedule`: (start, end) pairs beside the constants; the written
+    checkpoint sharpens frame t on the chosen line, and the evaluator reproduces its row."""
+    from lopr.calibrate import calibrate, schedule_candidates
+    from ogmbench.forecaster import load_checkpoint
+    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
+    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
+        test_train_evaluate_leaderboard(tiny_store)
+    assert schedule_candidates((1.0, 4.0)) == [1.0, (1.0, 4.0), 4.0]
+    src, out = runs / "lopr-predictor" / "lopr.safetensors", tiny_store / "lopr-scheduled.safetensors"
+    record = calibrate("lopr", src, store, out, [1.0, (1.0, 8.0), (8.0, 1.0)])
+    rows = {(r["sharpness"], r["sharpness_end"]): r for r in record["sweep"]}
+    assert set(rows) == {(1.0, None), (1.0, 8.0), (8.0, 1.0)}
+    best = min(record["sweep"], key=lambda r: r["IS_5->30"])
+    ckpt = load_checkpoint(out, model="lopr")
+    assert (ckpt.config["sharpness"], ckpt.config["sharpness_end"]) == \
+        (best["sharpness"], best["sharpness_end"])
+    assert ckpt.config["sharpness_frames"] == 30
+    forced = tiny_store / "lopr-rising.safetensors"   # the rising row, whichever won
+    from ogmbench.forecaster import load_forecaster, save_checkpoint
+    model, _ = load_forecaster("lopr", checkpoint=out, sharpness=1.0, sharpness_end=8.0)
+    save_checkpoint(forced, model, ckpt.grid, config={**ckpt.config, "sharpness": 1.0,
+                                                      "sharpness_end": 8.0})
+    res_path = tiny_store / "results" / "lopr-rising-val.json"
+    _run(["evaluate", "--model", "lopr", "--store", store, "--checkpoint", str(forced),
+          "--split", "val", "--stride", "5", "--no-agent-metrics", "--out", str(res_path),
+          "--no-progress"])
+    scored = json.loads(res_path.read_text())["metrics"]["best_of_k"]["IS"]
+    assert scored["IS_5->30"]["mean"] == pytest.approx(rows[(1.0, 8.0)]["IS_5->30"], rel=1e-9)
+    assert rows[(1.0, 8.0)]["IS_5->30"] != rows[(1.0, None)]["IS_5->30"]
+
+
 def test_calibrate_refuses_the_test_split(tiny_store):
     from lopr.calibrate import calibrate
     from ogmbench.errors import OgmbenchError

@@ -409,3 +409,13 @@ def test_init_z_tokens_gives_each_token_input_the_asked_std():
     assert float(predictor.z_tokens(z).std()) == pytest.approx(0.2, rel=0.05)
     with pytest.raises(ValueError, match="z_to_tokens"):
         LoprPredictor(CPU.predictor, {"ogm": (8, 16, 16)}).init_z_tokens(0.2)
+
+
+def test_sharpness_schedule_is_linear_then_held_and_sharpens_each_frame_by_its_own():
+    from lopr.forecaster import sharpen, sharpness_schedule
+    assert sharpness_schedule(3.0, None, 30, 30) == 3.0 and sharpness_schedule(3.0, 3.0, 30, 5) == 3.0
+    a = sharpness_schedule(2.0, 8.0, 4, 6)
+    assert torch.allclose(a, torch.tensor([2.0, 4.0, 6.0, 8.0, 8.0, 8.0], dtype=torch.float64))
+    p = torch.rand(2, 3, 6, 5, 7, generator=torch.Generator().manual_seed(0))   # (B, K, T, H, W)
+    per_frame = torch.stack([sharpen(p[:, :, t], float(a[t])) for t in range(6)], dim=2)
+    torch.testing.assert_close(sharpen(p, a), per_frame)
