@@ -87,6 +87,12 @@ def schedule_candidates(values=CANDIDATES) -> list:
     return [a if a == b else (a, b) for a in values for b in values if b >= a]
 
 
+def _setting(row: dict):
+    """A sweep row's sharpness as the record names it: a float, or [start, end]."""
+    return row["sharpness"] if row["sharpness_end"] is None else \
+        [row["sharpness"], row["sharpness_end"]]
+
+
 def calibrate(name: str, checkpoint: str | Path, store: str | Path, out: str | Path,
               candidates=CANDIDATES, config: EvalConfig | None = None) -> dict:
     """Sweep ``candidates`` on val (:func:`sweep_sharpness`) and write ``out``: the checkpoint
@@ -105,8 +111,7 @@ def calibrate(name: str, checkpoint: str | Path, store: str | Path, out: str | P
     rows = sweep_sharpness(model, store_obj, config, candidates)
     key = f"IS_{config.past}->{config.future}"
     best = min(rows, key=lambda r: r[key])
-    chosen = best["sharpness"] if best["sharpness_end"] is None else \
-        [best["sharpness"], best["sharpness_end"]]
+    chosen = _setting(best)
     record = {"split": config.split, "stride": config.stride, "samples": config.samples,
               "store": str(store_obj.path), "criterion": key, "chosen": chosen,
               "calibrated_from": {"path": str(ckpt.path), "sha256": ckpt.sha256},
@@ -141,9 +146,7 @@ def main(argv=None) -> None:
     except (OgmbenchError, OSError) as err:
         sys.exit(f"lopr.calibrate: {err}")
     for row in record["sweep"]:
-        picked = row["sharpness"] if row["sharpness_end"] is None else \
-            [row["sharpness"], row["sharpness_end"]]
-        mark = "  <- chosen" if picked == record["chosen"] else ""
+        mark = "  <- chosen" if _setting(row) == record["chosen"] else ""
         print("  ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
                         for k, v in row.items() if v is not None) + mark)
     print(f"wrote {args.out} (sharpness {record['chosen']})")

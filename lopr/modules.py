@@ -328,14 +328,21 @@ class PredictorModule(pl.LightningModule):
         them to the selection they compete in, so a fine-tune never ships worse weights on
         val than the checkpoint it started from."""
         scores = self.probe_scores()
-        if self.best is None or not scores:
+        if scores:
+            self._offer(scores, 0)
+
+    def _offer(self, scores: dict, step: int) -> None:
+        """Record probe ``scores`` at ``step`` and offer the weights to their selection:
+        ``det`` (z = 0 IS) up to the end of the deterministic stage, ``stoch`` (best-of-K IS)
+        after it or when there is none."""
+        self.last_scores = {**scores, "step": step}
+        if self.best is None or self.global_rank != 0:
             return
-        self.last_scores = {**scores, "step": 0}
-        if self.tcfg.det_steps > 0:
-            self.best.offer("det", scores["IS_zero"], 0, self.predictor)
+        if 0 < self.tcfg.det_steps and step <= self.tcfg.det_steps:
+            self.best.offer("det", scores["IS_zero"], step, self.predictor)
         else:
             k = max(1, self.tcfg.val_samples)
-            self.best.offer("stoch", scores[f"IS_best_of_{k}"], 0, self.predictor)
+            self.best.offer("stoch", scores[f"IS_best_of_{k}"], step, self.predictor)
 
     # -- validation -----------------------------------------------------------------------
     def validation_step(self, batch, batch_idx):
@@ -390,12 +397,5 @@ class PredictorModule(pl.LightningModule):
         scores = self.probe_scores()
         if not scores:
             return
-        self.last_scores = {**scores, "step": int(self.global_step)}
         self.log_dict({f"val/{k}": v for k, v in scores.items()})
-        if self.best is not None and self.global_rank == 0:
-            k = max(1, self.tcfg.val_samples)
-            if self.global_step <= self.tcfg.det_steps:
-                self.best.offer("det", scores["IS_zero"], int(self.global_step), self.predictor)
-            else:
-                self.best.offer("stoch", scores[f"IS_best_of_{k}"], int(self.global_step),
-                                self.predictor)
+        self._offer(scores, int(self.global_step))
