@@ -201,6 +201,17 @@ class PredictorTraining:
     z_tokens_init_std: float = 0.0
     # every n-th train window (LoprConfig.frame = "last_past" encodes each window's frames)
     train_stride: int = 1
+    # frame="last_past" with best of many (ours): the loss adds decoded_weight x the L1 between
+    # the OGM decoder's frames and the true frames, on the cells each future frame sees
+    # (lopr.losses.seen_l1), over `decoded_frames` random frames of the F at each step; the
+    # closest sample is the one of lowest latent MSE + that term. Latent MSE regresses to the
+    # mean of the futures, which decodes to a blur; L1 on the frames regresses to their median.
+    decoded_weight: float = 0.0
+    decoded_frames: int = 6
+    # frame="last_past": score the val probe on the cells each future frame sees, as the
+    # evaluator does once it has moved the forecast into that frame (elsewhere the probe puts
+    # the truth's own value into the prediction, so those cells cost nothing)
+    probe_seen_only: bool = False
 
     def __post_init__(self):
         if not (isinstance(self.train_samples, int) and self.train_samples >= 1):
@@ -209,6 +220,14 @@ class PredictorTraining:
         if not self.z_tokens_init_std >= 0:
             raise ConfigError("PredictorTraining.z_tokens_init_std must be >= 0, got "
                               f"{self.z_tokens_init_std!r}")
+        if not (self.decoded_weight >= 0 and isinstance(self.decoded_frames, int)
+                and self.decoded_frames >= 1):
+            raise ConfigError("PredictorTraining: decoded_weight must be >= 0 and "
+                              "decoded_frames an integer >= 1, got "
+                              f"{self.decoded_weight!r}, {self.decoded_frames!r}")
+        if self.decoded_weight > 0 and self.train_samples < 2:
+            raise ConfigError("PredictorTraining.decoded_weight is a best-of-many term: it needs "
+                              f"train_samples >= 2, got {self.train_samples}")
         if not (self.conditioned or self.unconditioned):
             raise ConfigError("PredictorTraining: conditioned and unconditioned are both off, "
                               "so no predictor would be trained")
@@ -246,6 +265,10 @@ class LoprConfig:
                               f"{MOTION_MODELS}, got {self.fill!r}, {self.ego_motion!r}")
         if not self.speed_scales or not all(v > 0 for v in self.speed_scales):
             raise ConfigError("LoprConfig.speed_scales must be positive numbers")
+        t = self.predictor_training
+        if (t.decoded_weight > 0 or t.probe_seen_only) and self.frame != "last_past":
+            raise ConfigError("PredictorTraining.decoded_weight and probe_seen_only need "
+                              f'frame="last_past" (the cells a future frame sees), got {self.frame!r}')
 
     def forecaster_options(self) -> dict:
         """Constructor keywords of the forecasters this config's runs write (beyond weights)."""
@@ -352,5 +375,18 @@ CPU_MC_BOM = dataclasses.replace(
         mask_end=0.0, mask_steps=0, val_every=60, z_tokens_init_std=0.2),
     predictor=dataclasses.replace(CPU_MC.predictor, z_to_tokens=True))
 
+# `cpu-mc-bom` with a loss on the decoded frames (ours; docs/lopr.md, "Decoded frames"): the
+# latent MSE of the closest sample still pulls it to the mean of the futures, which decodes to
+# faded walls and agents; the L1 of its decoded frames to the true ones, on the cells each
+# future frame sees, pulls each cell to the median of its futures. decoded_weight 8 makes the
+# two terms equal at the start (measured on 4 batches from cpu-mc's lopr-all: latent MSE 0.45,
+# seen L1 0.058). 6 of the 30 frames decoded per step cost about what the rollout does. The val
+# probe scores the cells each future frame sees, as the evaluator does. 300 steps replace
+# cpu-mc-bom's 240 in the 2 h recipe.
+CPU_MC_DEC = dataclasses.replace(
+    CPU_MC_BOM, predictor_training=dataclasses.replace(
+        CPU_MC_BOM.predictor_training, decoded_weight=8.0, decoded_frames=6,
+        probe_seen_only=True, low_steps=300))
+
 PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC,
-           "cpu-mc-bom": CPU_MC_BOM}
+           "cpu-mc-bom": CPU_MC_BOM, "cpu-mc-dec": CPU_MC_DEC}

@@ -119,6 +119,8 @@ class LastPastFrameWindows(LatentWindows):
         self.store, self.fill = store, fill
         self.index = self.index[::max(1, stride)]
         self._scene = (None, None, None)  # (name, ogm, ego_pose) of the scene last read
+        self._held: dict = {}             # every scene's (ogm, ego_pose), see with_truth()
+        self.truth_in_batches = False
         n = past + future
         per = max(1, batch // n)  # windows per encoder call
         encoded = []
@@ -129,25 +131,40 @@ class LastPastFrameWindows(LatentWindows):
             encoded.append(means.reshape(-1, n, *means.shape[1:]))
         self.ogm = np.concatenate(encoded).astype(np.float32)         # (N, P+F, c, h, w)
 
+    def with_truth(self) -> "LastPastFrameWindows":
+        """Also put each window's true future frames and the cells they see into its batches
+        ("truth", "seen": see :meth:`truth`, :meth:`seen`). Every scene's frames are then held
+        in memory, since a shuffled batch reads a new scene for almost every window."""
+        self._held = {s: self._scene_arrays(s) for s in dict.fromkeys(s for s, _ in self.index)}
+        self.truth_in_batches = True
+        return self
+
     def _scene_arrays(self, scene: str) -> tuple[np.ndarray, np.ndarray]:
         """(ogm <uint8: T, H, W>, ego_pose <float64: T, 4, 4>) of ``scene``, read once for its
         run of windows (the index is ordered by scene)."""
+        if scene in self._held:
+            return self._held[scene]
         if self._scene[0] != scene:
             sc = self.store.scene(scene)
             self._scene = (scene, np.asarray(sc.ogm[:]), np.asarray(sc.ego_pose[:]))
         return self._scene[1], self._scene[2]
 
-    def _resampled(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
+    def _resampled(self, scene: str, start: int, first: int, last: int,
+                   seen: bool = False) -> np.ndarray:
         """Frames ``start + first .. start + last - 1`` of a window in its last past frame,
-        <float32: n, H, W>."""
+        <float32: n, H, W>; ``seen``: instead, which of its cells each of those frames sees,
+        <bool: n, H, W> (all four interpolation neighbours inside the frame's grid)."""
         ogm, pose = self._scene_arrays(scene)
         ref = start + self.past - 1
         rel = poses_in_last_frame(np.concatenate([pose[start + first:start + last],
                                                   pose[ref][None]]))[:-1]
         frames = ogm[start + first:start + last].astype(np.float32) / 255.0
+        if seen:  # a frame of ones; outside its grid the warp reads 0.5
+            frames = np.ones_like(frames)
         # a frame at pose rel in the last past frame: that frame sits at inv(rel) in it
-        return warp_frames(frames, invert_poses(rel), self.store.grid, np.empty_like(frames),
-                           self.fill)
+        out = warp_frames(frames, invert_poses(rel), self.store.grid, np.empty_like(frames),
+                          "unknown" if seen else self.fill)
+        return out > 0.999 if seen else out
 
     def __getitem__(self, idx):
         p = self.past
@@ -156,12 +173,24 @@ class LastPastFrameWindows(LatentWindows):
         past = {m: self._norm(m, np.stack([self.latents[s][m][st:st + p] for s, st in wins]))
                 for m in self.modalities if m != "ogm"}
         past["ogm"] = self._norm("ogm", self.ogm[picks, :p])
-        return {"past": past, "future": self._norm("ogm", self.ogm[picks, p:])}
+        out = {"past": past, "future": self._norm("ogm", self.ogm[picks, p:])}
+        if self.truth_in_batches:
+            out["truth"] = torch.from_numpy(self.truth(self.store, picks))
+            out["seen"] = torch.from_numpy(self.seen(picks))
+        return out
 
     def truth(self, store: OgmStore, picks) -> np.ndarray:
-        """The future frames of windows ``picks`` in their last past frames."""
+        """The future frames of windows ``picks`` in their last past frames,
+        <float32: n, F, H, W>."""
         p, f = self.past, self.future
         return np.stack([self._resampled(s, st, p, p + f) for s, st in
+                         (self.index[i] for i in picks)])
+
+    def seen(self, picks) -> np.ndarray:
+        """<bool: n, F, H, W>: the cells of each window's last past frame that its future
+        frame t sees (the rest of a resampled frame is ``fill``)."""
+        p, f = self.past, self.future
+        return np.stack([self._resampled(s, st, p, p + f, seen=True) for s, st in
                          (self.index[i] for i in picks)])
 
 
@@ -179,10 +208,13 @@ def latent_stats(latents: dict, modalities) -> dict:
 def val_probe(windows: LatentWindows, store: OgmStore, count: int) -> dict | None:
     """``count`` val windows spread evenly over ``windows``, with their ground-truth future
     OGMs for decoded IS: {"past": {m: ...}, "future": (n, F, c, 4, 4),
-    "truth": <float32: n, F, H, W> probabilities}; None when count is 0."""
+    "truth": <float32: n, F, H, W> probabilities, and for LastPastFrameWindows "seen"
+    <bool: n, F, H, W>}; None when count is 0."""
     if count <= 0:
         return None
     picks = np.linspace(0, len(windows) - 1, min(count, len(windows))).round().astype(int)
     batch = windows[picks]
     batch["truth"] = torch.from_numpy(windows.truth(store, picks))
+    if isinstance(windows, LastPastFrameWindows):
+        batch["seen"] = torch.from_numpy(windows.seen(picks))
     return batch

@@ -113,6 +113,19 @@ def best_of_many_mse(pred, target, samples: int):
     return per_sample.view(len(target), samples).min(dim=1).values.mean()
 
 
+def seen_l1(probs, truth, seen):
+    """Per-sample mean |probs - truth| over the cells a frame sees (ours, for
+    ``PredictorTraining.decoded_weight``).
+
+    probs, truth <B, F, H, W> probabilities; seen <bool: B, F, H, W> -> <B>. A sample that sees
+    no cell scores 0. Under L1 the best constant for a cell is the median of its futures, not
+    their mean: a wall that stays in most futures is predicted at 1, not faded.
+    """
+    weight = seen.to(probs.dtype).flatten(1)
+    err = ((probs - truth).abs().flatten(1) * weight).sum(1)
+    return err / weight.sum(1).clamp_min(1.0)
+
+
 def posterior_kl(mean, logvar):
     """KL of q(z_stoch | z_0:T) to N(0, I), averaged over z_stoch's dimensions and the batch
     (mean, logvar <B, z_stoch>) -> scalar (the authors' reduction; a sum would weigh it

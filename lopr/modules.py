@@ -289,7 +289,7 @@ class PredictorModule(pl.LightningModule):
         drop = mask_prob(step, self.tcfg) if conditioned else 0.0   # nothing to mask otherwise
         padding = self.predictor.scene_padding(past, drop) if conditioned else None
         if stage != "deterministic" and self.tcfg.train_samples > 1:
-            return self._best_of_many_step(past, future, padding, tf, drop)
+            return self._best_of_many_step(batch, padding, tf, drop)
         if stage == "deterministic":  # z from the prior, no posterior (authors and paper)
             z = torch.randn(b, z_dim, device=future.device)
             kl = torch.zeros((), device=future.device)
@@ -308,9 +308,11 @@ class PredictorModule(pl.LightningModule):
                        "train/teacher_forcing": tf, "train/mask_prob": drop}, prog_bar=True)
         return loss
 
-    def _best_of_many_step(self, past, future, padding, tf: float, drop: float):
+    def _best_of_many_step(self, batch, padding, tf: float, drop: float):
         """``train_samples`` = K prior draws per window, K rollouts from one scene encoding;
-        the loss is each window's closest rollout's latent MSE (losses.best_of_many_mse)."""
+        the loss is each window's closest rollout's latent MSE (losses.best_of_many_mse), or
+        with ``decoded_weight`` its latent MSE + the decoded frames' L1 (:meth:`_decoded_l1`)."""
+        past, future = batch["past"], batch["future"]
         k, b = self.tcfg.train_samples, len(future)
         z = torch.randn(b * k, self.predictor.cfg.z_stoch, device=future.device)
         rep = lambda v: None if v is None else v.repeat_interleave(k, dim=0)   # noqa: E731
@@ -318,10 +320,40 @@ class PredictorModule(pl.LightningModule):
         pred = self.predictor.rollout({"ogm": rep(past["ogm"])}, future.shape[1], z,
                                       scene_emb=scene, padding=rep(padding),
                                       feed=self._feed(rep(future), tf))
-        loss = losses.best_of_many_mse(pred, future, k)
-        self.log_dict({"train/mse_best_of_many": loss, "train/teacher_forcing": tf,
-                       "train/mask_prob": drop}, prog_bar=True)
+        logs = {"train/teacher_forcing": tf, "train/mask_prob": drop}
+        if self.tcfg.decoded_weight <= 0:
+            loss = losses.best_of_many_mse(pred, future, k)
+            self.log_dict({"train/mse_best_of_many": loss, **logs}, prog_bar=True)
+            return loss
+        w = self.tcfg.decoded_weight
+        mse = (pred - rep(future)).pow(2).flatten(1).mean(1)             # (B*K,)
+        frames = torch.randperm(future.shape[1])[:self.tcfg.decoded_frames].sort().values
+        with torch.no_grad():   # choose the closest sample without keeping K decoders' graphs
+            l1_all = self._decoded_l1(pred.detach(), batch, frames, k)
+            total = (mse.detach() + w * l1_all).view(b, k)
+            rows = total.argmin(1) + torch.arange(b, device=mse.device) * k
+        l1 = self._decoded_l1(pred[rows], batch, frames, 1)
+        loss = (mse[rows] + w * l1).mean()
+        self.log_dict({"train/loss_best_of_many": loss, "train/mse_best_of_many": mse[rows].mean(),
+                       "train/decoded_l1": l1.mean(), **logs}, prog_bar=True)
         return loss
+
+    def _decoded_l1(self, pred, batch, frames, k: int):
+        """losses.seen_l1 of the frozen OGM decoder's frames ``frames`` of rollouts ``pred``
+        <B * k, F, c, h, w> against the batch's true frames (window b: rows b*k .. b*k+k-1)
+        -> <B * k>. The decoder is frozen but differentiated through."""
+        vae = self._frozen["vae"].to(pred.device).eval()
+        for p in vae.parameters():
+            p.requires_grad_(False)
+        lat = self.predictor.denormalize("ogm", pred[:, frames])
+        truth = batch["truth"][:, frames]
+        probs = vae.decode(lat.flatten(0, 1))
+        if probs.shape[-2:] != truth.shape[-2:]:
+            probs = F.interpolate(probs, size=truth.shape[-2:], mode="bilinear")
+        probs = probs[:, 0].view(len(pred), len(frames), *truth.shape[-2:])
+        truth = truth.to(pred.device).repeat_interleave(k, dim=0)
+        seen = batch["seen"][:, frames].to(pred.device).repeat_interleave(k, dim=0)
+        return losses.seen_l1(probs, truth, seen)
 
     def offer_initial(self) -> None:
         """Score the starting weights (a ``predictor_init`` checkpoint) on the probe and offer
@@ -377,7 +409,10 @@ class PredictorModule(pl.LightningModule):
         probs = vae.decode(self.predictor.denormalize("ogm", roll).flatten(0, 1))[:, 0]
         if probs.shape[-2:] != truth.shape[-2:]:
             probs = F.interpolate(probs[:, None], size=truth.shape[-2:], mode="bilinear")[:, 0]
-        probs = probs.clamp(0, 1).reshape(reps, n, f, *truth.shape[-2:]).cpu().numpy()
+        probs = probs.clamp(0, 1).reshape(reps, n, f, *truth.shape[-2:]).cpu()
+        if self.tcfg.probe_seen_only:   # unseen cells: the truth's value, so they cost nothing
+            probs = torch.where(probe["seen"][None], probs, truth[None])
+        probs = probs.numpy()
         is_frames = np.stack([metrics.image_similarity(probs[r].reshape(n * f, *truth.shape[-2:]),
                                                        truth.reshape(n * f, *truth.shape[-2:])
                                                        .numpy()).reshape(n, f)

@@ -251,6 +251,8 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
         for w in (data, val):
             if w is not None:
                 w.modalities, w.stats = list(inputs), stats
+        if t.decoded_weight > 0:   # the decoded-frame loss reads the true frames
+            data = data.with_truth()
         probe = val_probe(val, store, t.val_windows) if val is not None else None
     else:
         data = LatentWindows(latents, t.past, t.future, inputs, stats)
