@@ -208,6 +208,9 @@ class PredictorTraining:
     # mean of the futures, which decodes to a blur; L1 on the frames regresses to their median.
     decoded_weight: float = 0.0
     decoded_frames: int = 6
+    # that L1 as the mean of the truth's three IS classes' mean errors (lopr.losses.seen_l1),
+    # not the mean over cells, where occupied cells (about 2 % of them) weigh almost nothing
+    decoded_class_balanced: bool = False
     # frame="last_past": score the val probe on the cells each future frame sees, as the
     # evaluator does once it has moved the forecast into that frame (elsewhere the probe puts
     # the truth's own value into the prediction, so those cells cost nothing)
@@ -388,5 +391,13 @@ CPU_MC_DEC = dataclasses.replace(
         CPU_MC_BOM.predictor_training, decoded_weight=8.0, decoded_frames=6,
         probe_seen_only=True, low_steps=300))
 
+# `cpu-mc-dec` with the decoded L1 balanced over the truth's three IS classes (ours): per cell,
+# the occupied cells (about 2 % of them) weigh almost nothing in `cpu-mc-dec`'s L1, while IS
+# weighs the occupied class as much as free space. decoded_weight 4.5 makes the two terms
+# equal at the start again (measured on 6 batches: latent MSE 0.44, balanced L1 0.094).
+CPU_MC_DEC_CB = dataclasses.replace(
+    CPU_MC_DEC, predictor_training=dataclasses.replace(
+        CPU_MC_DEC.predictor_training, decoded_weight=4.5, decoded_class_balanced=True))
+
 PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC,
-           "cpu-mc-bom": CPU_MC_BOM, "cpu-mc-dec": CPU_MC_DEC}
+           "cpu-mc-bom": CPU_MC_BOM, "cpu-mc-dec": CPU_MC_DEC, "cpu-mc-dec-cb": CPU_MC_DEC_CB}

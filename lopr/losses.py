@@ -113,17 +113,32 @@ def best_of_many_mse(pred, target, samples: int):
     return per_sample.view(len(target), samples).min(dim=1).values.mean()
 
 
-def seen_l1(probs, truth, seen):
+def seen_l1(probs, truth, seen, classes: tuple[float, float] | None = None):
     """Per-sample mean |probs - truth| over the cells a frame sees (ours, for
     ``PredictorTraining.decoded_weight``).
 
     probs, truth <B, F, H, W> probabilities; seen <bool: B, F, H, W> -> <B>. A sample that sees
     no cell scores 0. Under L1 the best constant for a cell is the median of its futures, not
     their mean: a wall that stays in most futures is predicted at 1, not faded.
+
+    :param classes: (occupied_from, free_below): instead, the mean over the IS classes of the
+        truth (occupied ``truth >= occupied_from``, free ``truth < free_below``, occluded
+        otherwise) of each class's mean error, over the classes the sample's seen cells hold.
+        IS sums its three classes with equal weight, however few cells a class has.
     """
-    weight = seen.to(probs.dtype).flatten(1)
-    err = ((probs - truth).abs().flatten(1) * weight).sum(1)
-    return err / weight.sum(1).clamp_min(1.0)
+    if classes is None:
+        masks = [seen]
+    else:
+        occupied, free = truth >= classes[0], truth < classes[1]
+        masks = [seen & occupied, seen & free, seen & ~occupied & ~free]
+    err = (probs - truth).abs().flatten(1)
+    total, present = torch.zeros(len(probs), dtype=probs.dtype, device=probs.device), 0
+    for mask in masks:
+        weight = mask.to(probs.dtype).flatten(1)
+        cells = weight.sum(1)
+        total = total + (err * weight).sum(1) / cells.clamp_min(1.0)
+        present = present + (cells > 0).to(probs.dtype)
+    return total / torch.as_tensor(present).clamp_min(1.0)
 
 
 def posterior_kl(mean, logvar):

@@ -25,6 +25,7 @@ from lopr.autoencoder import VAE, MultiScaleDiscriminator
 from lopr.config import LoprConfig, PredictorTraining
 from lopr.predictor import LoprPredictor
 from ogmbench import metrics
+from ogmbench.evaluate import EvalConfig
 
 
 # ============================================================================================
@@ -252,6 +253,7 @@ class PredictorModule(pl.LightningModule):
         self._frozen = {"vae": ogm_vae, "probe": probe}   # plain dict: not submodules
         self.best = best
         self.last_scores: dict = {}
+        self.initial_scores: dict = {}   # the probe of a predictor_init's weights (offer_initial)
         self.start_step = 0
 
     def on_train_start(self):
@@ -353,7 +355,10 @@ class PredictorModule(pl.LightningModule):
         probs = probs[:, 0].view(len(pred), len(frames), *truth.shape[-2:])
         truth = truth.to(pred.device).repeat_interleave(k, dim=0)
         seen = batch["seen"][:, frames].to(pred.device).repeat_interleave(k, dim=0)
-        return losses.seen_l1(probs, truth, seen)
+        ev = EvalConfig()   # the evaluator's IS classes
+        classes = ((ev.occupied_threshold, ev.free_threshold)
+                   if self.tcfg.decoded_class_balanced else None)
+        return losses.seen_l1(probs, truth, seen, classes)
 
     def offer_initial(self) -> None:
         """Score the starting weights (a ``predictor_init`` checkpoint) on the probe and offer
@@ -361,6 +366,7 @@ class PredictorModule(pl.LightningModule):
         val than the checkpoint it started from."""
         scores = self.probe_scores()
         if scores:
+            self.initial_scores = {**scores, "step": 0}
             self._offer(scores, 0)
 
     def _offer(self, scores: dict, step: int) -> None:

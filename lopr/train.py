@@ -310,6 +310,7 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                "resumed": resume, "selected": chosen,
                "initialised_from": started_from,
                "last_val": module.last_scores,
+               "initial_val": module.initial_scores or None,
                **clock_summary(trainer)}
     write_train_report(run_dir, summary)
     return written, summary

@@ -312,10 +312,12 @@ def test_copy_last_experiment_rolls_out_the_last_latent_and_scores_through_the_e
     assert row["windows"] > 0 and row["IS_5->30"] > 0 and "2 speeds" in row["label"]
 
 
-def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny_store):
+@pytest.mark.parametrize("decoded", [False, True], ids=["latent", "decoded"])
+def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny_store, decoded):
     """The cpu-mc-bom stage: lopr-all alone, from the last-past-frame run's checkpoint, under
     the best-of-many loss; the starting weights are scored first (step 0) and stay a candidate,
-    so at lr 0 the written predictor is the one it started from and says so."""
+    so at lr 0 the written predictor is the one it started from and says so. ``decoded``: with
+    cpu-mc-dec's decoded-frame L1 and seen-only probe."""
     from ogmbench.forecaster import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor-mc" / "lopr-all.safetensors").is_file():
@@ -327,9 +329,12 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
                                   "weight_decay": 0.0, "det_steps": 0, "low_steps": 2,
                                   "high_steps": 0, "ramp_steps": 0, "mask_steps": 0,
                                   "unconditioned": False, "train_samples": 3}}
-    config = tiny_store / "bom.json"
+    if decoded:
+        bom["predictor_training"].update(decoded_weight=2.0, decoded_frames=2,
+                                         probe_seen_only=True)
+    config = tiny_store / f"bom-{decoded}.json"
     config.write_text(json.dumps(bom))
-    out_dir = runs / "lopr-predictor-bom"
+    out_dir = runs / f"lopr-predictor-bom-{decoded}"
     _run(["train", "--model", "lopr", "--stage", "predictor", "--store", store, "--config",
           str(config), "--out", str(out_dir), "--no-progress"])
     assert not (out_dir / "lopr.safetensors").exists()
@@ -341,8 +346,9 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
     assert after.extra["initialised_from"]["sha256"] == before.sha256
     assert after.extra["selected_on_val"]["step"] == 0    # lr 0: no later step scores better
     assert after.extra["stage"] == "initial weights"
-    log = (out_dir / "lopr-all" / "train_summary.json").read_text()
-    assert json.loads(log)["steps"] == 2
+    summary = json.loads((out_dir / "lopr-all" / "train_summary.json").read_text())
+    assert summary["steps"] == 2
+    assert summary["initial_val"]["IS_best_of_2"] == after.extra["selected_on_val"]["score"]
 
 
 def test_z_noise_control_is_the_checkpoint_plus_the_seeded_z_projection(tiny_store):

@@ -77,6 +77,26 @@ def test_resampled_windows_hold_the_static_world_still_and_encode_the_last_frame
     assert batch["past"]["ogm"].shape == (2, 5, 8, 4, 4) and batch["future"].shape == (2, 10, 8, 4, 4)
 
 
+def test_seen_cells_are_those_each_future_frame_covers_and_batches_carry_them(tmp_path):
+    """The ego drives 1 cell a frame along +x: future frame t (1-based) covers the last past
+    frame's columns t.. 31 (the first t columns are behind it, out of its view)."""
+    store = _wall_store(tmp_path / "s.zarr")
+    vae = VAE(AutoencoderConfig(in_channels=1, latent_channels=8, **TINY_AE)).eval()
+    root = encode_store(store, {"ogm": vae}, "0" * 64, log=lambda *_: None)
+    latents = load_latents(root, ["drive"])
+    with torch.no_grad():
+        ds = LastPastFrameWindows(store, vae, latents, 5, 6, ["ogm"], latent_stats(latents, ["ogm"]),
+                                  "edge", stride=7)
+    seen = ds.seen([0, 1])
+    assert seen.shape == (2, 6, 32, 32) and seen.dtype == bool
+    for t in range(1, 7):
+        assert not seen[:, t - 1, :, :t].any() and seen[:, t - 1, :, t:].all(), t
+    assert "truth" not in ds[[0]]
+    batch = ds.with_truth()[[1, 0]]
+    np.testing.assert_array_equal(batch["seen"].numpy(), seen[::-1])
+    np.testing.assert_array_equal(batch["truth"].numpy(), ds.truth(store, [1, 0]))
+
+
 def _model(frame: str, **kw) -> LoprDeterministic:
     torch.manual_seed(0)
     ae = dict(in_channels=1, latent_channels=8, **TINY_AE)

@@ -285,7 +285,13 @@ def test_decode_ogm_batched_channels_last_equals_plain_decoder():
 
 
 def test_config_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc", "cpu-mc-bom"}
+    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc", "cpu-mc-bom", "cpu-mc-dec"}
+    dec = PRESETS["cpu-mc-dec"]  # cpu-mc-bom, plus the decoded-frame L1 and the seen-only probe
+    assert dec.predictor == PRESETS["cpu-mc-bom"].predictor and dec.ogm == CPU.ogm
+    assert dataclasses.replace(dec.predictor_training, decoded_weight=0.0, probe_seen_only=False,
+                               low_steps=240) == PRESETS["cpu-mc-bom"].predictor_training
+    assert dec.predictor_training.decoded_weight > 0 and dec.predictor_training.probe_seen_only
+    assert LoprConfig.from_dict(json.loads(json.dumps(dec.to_dict()))) == dec
     bom = PRESETS["cpu-mc-bom"]  # cpu-mc's lopr-all trained on from its checkpoint
     assert (bom.ogm, bom.frame) == (CPU.ogm, "last_past") and bom.predictor.z_to_tokens
     assert bom.predictor == dataclasses.replace(CPU.predictor, z_to_tokens=True)
@@ -390,11 +396,82 @@ def test_best_of_many_mse_is_the_closest_samples_mse_and_only_it_gets_a_gradient
     assert float(same) == 0.0
 
 
+@settings(max_examples=40, deadline=None)
+@given(b=st.integers(1, 3), f=st.integers(1, 3), seed=st.integers(0, 10_000))
+def test_seen_l1_is_the_mean_error_over_the_seen_cells_of_each_sample(b, f, seed):
+    """Brute force over the cells; a sample that sees nothing scores 0."""
+    import numpy as np
+
+    from lopr.losses import seen_l1
+    rng = np.random.default_rng(seed)
+    probs, truth = rng.random((b, f, 4, 5)), rng.random((b, f, 4, 5))
+    seen = rng.random((b, f, 4, 5)) < 0.6
+    seen[0] = False
+    got = seen_l1(torch.from_numpy(probs), torch.from_numpy(truth), torch.from_numpy(seen))
+    for i in range(b):
+        cells = [abs(probs[i].flat[j] - truth[i].flat[j]) for j in range(seen[i].size)
+                 if seen[i].flat[j]]
+        assert float(got[i]) == pytest.approx(sum(cells) / len(cells) if cells else 0.0)
+
+
+def test_best_of_many_with_decoded_frames_equals_brute_force_over_every_sample():
+    """PredictorModule._best_of_many_step with decoded_weight w: the closest sample is chosen
+    without a gradient, then decoded again with one. Brute force decodes every sample with
+    its gradient and takes each window's minimum of latent MSE + w * seen L1: the same loss
+    and the same gradients."""
+    from lopr.config import replace
+    from lopr.losses import seen_l1
+    from lopr.modules import PredictorModule
+    vae = VAE(dataclasses.replace(TINY_AE, latent_channels=8, latent_size=4)).eval()
+    cfg = replace(PAPER, frame="last_past", predictor=dataclasses.asdict(
+        dataclasses.replace(SMALL, quadrants=2)), predictor_training={
+        "train_samples": 3, "decoded_weight": 2.0, "decoded_frames": 2, "future": 4})
+    predictor = LoprPredictor(cfg.predictor, {"ogm": (8, 4, 4)})
+    torch.nn.init.normal_(predictor.head.weight, std=0.3)
+    predictor.eval()
+    g = torch.Generator().manual_seed(0)
+    b, k, hw = 2, 3, vae.decode(torch.zeros(1, 8, 4, 4)).shape[-2:]
+    batch = {"past": {"ogm": torch.randn(b, 5, 8, 4, 4, generator=g)},
+             "future": torch.randn(b, 4, 8, 4, 4, generator=g),
+             "truth": torch.rand(b, 4, *hw, generator=g),
+             "seen": torch.rand(b, 4, *hw, generator=g) < 0.7}
+    module = PredictorModule(cfg, predictor, ogm_vae=vae)
+    module.log_dict = lambda *a, **kw: None      # no trainer here
+    torch.manual_seed(5)
+    loss = module._best_of_many_step(batch, None, 0.0, 0.0)
+    loss.backward()
+    grads = [p.grad.clone() for p in predictor.parameters() if p.grad is not None]
+    predictor.zero_grad()
+    torch.manual_seed(5)        # the same draws, in the same order: z, then the frames
+    z = torch.randn(b * k, cfg.predictor.z_stoch)
+    frames = torch.randperm(4)[:2].sort().values
+    rep = lambda v: v.repeat_interleave(k, dim=0)   # noqa: E731
+    pred = predictor.rollout({"ogm": rep(batch["past"]["ogm"])}, 4, z)
+    mse = (pred - rep(batch["future"])).pow(2).flatten(1).mean(1)
+    probs = vae.decode(predictor.denormalize("ogm", pred[:, frames]).flatten(0, 1))[:, 0]
+    l1 = seen_l1(probs.view(b * k, 2, *hw), rep(batch["truth"][:, frames]),
+                 rep(batch["seen"][:, frames]))
+    brute = (mse + 2.0 * l1).view(b, k).min(dim=1).values.mean()
+    brute.backward()
+    assert float(loss) == pytest.approx(float(brute), rel=1e-5)
+    want = [p.grad for p in predictor.parameters() if p.grad is not None]
+    assert len(want) == len(grads) > 0
+    for got, ref in zip(grads, want):
+        torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-4)
+    assert all(not p.requires_grad for p in vae.parameters())   # the decoder stays frozen
+
+
 def test_predictor_training_refuses_bad_train_samples_and_no_variant():
-    from lopr.config import PredictorTraining
+    from lopr.config import PredictorTraining, replace
     from ogmbench.config import ConfigError
     with pytest.raises(ConfigError, match="train_samples"):
         PredictorTraining(train_samples=0)
+    with pytest.raises(ConfigError, match="decoded_weight is a best-of-many term"):
+        PredictorTraining(decoded_weight=1.0)
+    with pytest.raises(ConfigError, match="decoded_frames"):
+        PredictorTraining(decoded_frames=0)
+    with pytest.raises(ConfigError, match="last_past"):
+        replace(PAPER, predictor_training={"probe_seen_only": True})
     with pytest.raises(ConfigError, match="no predictor"):
         PredictorTraining(conditioned=False, unconditioned=False)
 
