@@ -253,7 +253,7 @@ class PredictorModule(pl.LightningModule):
         self._frozen = {"vae": ogm_vae, "probe": probe}   # plain dict: not submodules
         self.best = best
         self.last_scores: dict = {}
-        self.initial_scores: dict = {}   # the probe of a predictor_init's weights (offer_initial)
+        self.initial_scores: dict = {}   # {label: probe} of the starting weights (offer_initial)
         self.start_step = 0
 
     def on_train_start(self):
@@ -360,13 +360,13 @@ class PredictorModule(pl.LightningModule):
                    if self.tcfg.decoded_class_balanced else None)
         return losses.seen_l1(probs, truth, seen, classes)
 
-    def offer_initial(self) -> None:
-        """Score the starting weights (a ``predictor_init`` checkpoint) on the probe and offer
-        them to the selection they compete in, so a fine-tune never ships worse weights on
-        val than the checkpoint it started from."""
+    def offer_initial(self, label: str = "predictor_init") -> None:
+        """Score the starting weights (a ``predictor_init`` checkpoint, ``label`` says which
+        form of them) on the probe and offer them to the selection they compete in, so a
+        fine-tune never ships worse weights on val than the ones it started from."""
         scores = self.probe_scores()
         if scores:
-            self.initial_scores = {**scores, "step": 0}
+            self.initial_scores[label] = {**scores, "step": 0}
             self._offer(scores, 0)
 
     def _offer(self, scores: dict, step: int) -> None:

@@ -268,11 +268,14 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                                 checkpoint_every=max(1, min(500, steps)),
                                 gradient_clip_val=1.0)
     started = time.time()
-    if init is not None and not resume and probe is not None:
+    offer_start = init is not None and not resume and probe is not None
+    if offer_start:
         module.offer_initial()   # the weights it starts from compete in the selection too
     if t.z_tokens_init_std > 0 and predictor.cfg.z_to_tokens and not resume:
         # after the offer: the init itself has z_tokens = 0
         predictor.init_z_tokens(t.z_tokens_init_std, torch.Generator().manual_seed(request.seed))
+        if offer_start:  # and the stage's real start, with its random z projection
+            module.offer_initial("predictor_init + random z_tokens")
     trainer.fit(module, train_dataloaders=loader(data, t.batch_size, True, request.seed),
                 val_dataloaders=loader(val, 64, False) if val else None,
                 ckpt_path=resume_path(request, run_dir) if resume else None)

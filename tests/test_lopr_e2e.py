@@ -331,7 +331,7 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
                                   "unconditioned": False, "train_samples": 3}}
     if decoded:
         bom["predictor_training"].update(decoded_weight=2.0, decoded_frames=2,
-                                         probe_seen_only=True)
+                                         probe_seen_only=True, z_tokens_init_std=0.3)
     config = tiny_store / f"bom-{decoded}.json"
     config.write_text(json.dumps(bom))
     out_dir = runs / f"lopr-predictor-bom-{decoded}"
@@ -348,7 +348,11 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
     assert after.extra["stage"] == "initial weights"
     summary = json.loads((out_dir / "lopr-all" / "train_summary.json").read_text())
     assert summary["steps"] == 2
-    assert summary["initial_val"]["IS_best_of_2"] == after.extra["selected_on_val"]["score"]
+    starts = {label: v["IS_best_of_2"] for label, v in summary["initial_val"].items()}
+    # with a random z projection, the stage's real start is offered too; lr 0 keeps the best
+    assert set(starts) == ({"predictor_init", "predictor_init + random z_tokens"} if decoded
+                           else {"predictor_init"})
+    assert after.extra["selected_on_val"]["score"] == min(starts.values())
 
 
 def test_z_noise_control_is_the_checkpoint_plus_the_seeded_z_projection(tiny_store):

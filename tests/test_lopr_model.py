@@ -285,7 +285,12 @@ def test_decode_ogm_batched_channels_last_equals_plain_decoder():
 
 
 def test_config_presets_and_files(tmp_path):
-    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc", "cpu-mc-bom", "cpu-mc-dec"}
+    assert set(PRESETS) == {"paper", "cpu", "cpu-horizon30", "cpu-mc", "cpu-mc-bom", "cpu-mc-dec",
+                            "cpu-mc-dec-cb"}
+    cb = PRESETS["cpu-mc-dec-cb"]  # the shipped lopr-all's stage: cpu-mc-dec, class-balanced
+    assert dataclasses.replace(cb.predictor_training, decoded_weight=8.0,
+                               decoded_class_balanced=False) == PRESETS["cpu-mc-dec"].predictor_training
+    assert cb.predictor_training.decoded_class_balanced and cb.predictor_init == "lopr-predictor-mc"
     dec = PRESETS["cpu-mc-dec"]  # cpu-mc-bom, plus the decoded-frame L1 and the seen-only probe
     assert dec.predictor == PRESETS["cpu-mc-bom"].predictor and dec.ogm == CPU.ogm
     assert dataclasses.replace(dec.predictor_training, decoded_weight=0.0, probe_seen_only=False,
