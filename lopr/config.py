@@ -211,9 +211,10 @@ class PredictorTraining:
     # that L1 as the mean of the truth's three IS classes' mean errors (lopr.losses.seen_l1),
     # not the mean over cells, where occupied cells (about 2 % of them) weigh almost nothing
     decoded_class_balanced: bool = False
-    # frame="last_past": score the val probe on the cells each future frame sees, as the
-    # evaluator does once it has moved the forecast into that frame (elsewhere the probe puts
-    # the truth's own value into the prediction, so those cells cost nothing)
+    # frame="last_past": score the val probe on the cells each future frame sees, roughly as
+    # the evaluator does once it has moved the forecast into that frame (elsewhere the probe
+    # puts the truth's own value into the prediction; IS's nearest-cell distances can still
+    # reach those cells from seen ones)
     probe_seen_only: bool = False
 
     def __post_init__(self):

@@ -132,13 +132,14 @@ def seen_l1(probs, truth, seen, classes: tuple[float, float] | None = None):
         occupied, free = truth >= classes[0], truth < classes[1]
         masks = [seen & occupied, seen & free, seen & ~occupied & ~free]
     err = (probs - truth).abs().flatten(1)
-    total, present = torch.zeros(len(probs), dtype=probs.dtype, device=probs.device), 0
+    total = torch.zeros(len(probs), dtype=probs.dtype, device=probs.device)
+    present = torch.zeros_like(total)               # classes with a seen cell, per sample
     for mask in masks:
         weight = mask.to(probs.dtype).flatten(1)
         cells = weight.sum(1)
         total = total + (err * weight).sum(1) / cells.clamp_min(1.0)
         present = present + (cells > 0).to(probs.dtype)
-    return total / torch.as_tensor(present).clamp_min(1.0)
+    return total / present.clamp_min(1.0)
 
 
 def posterior_kl(mean, logvar):

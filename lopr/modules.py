@@ -251,6 +251,11 @@ class PredictorModule(pl.LightningModule):
         self.cfg, self.tcfg = cfg, cfg.predictor_training
         self.predictor = predictor
         self._frozen = {"vae": ogm_vae, "probe": probe}   # plain dict: not submodules
+        if ogm_vae is not None:   # decoded only, never trained here
+            ogm_vae.eval().requires_grad_(False)
+        ev = EvalConfig()         # the evaluator's IS classes, for decoded_class_balanced
+        self._is_classes = ((ev.occupied_threshold, ev.free_threshold)
+                            if self.tcfg.decoded_class_balanced else None)
         self.best = best
         self.last_scores: dict = {}
         self.initial_scores: dict = {}   # {label: probe} of the starting weights (offer_initial)
@@ -336,7 +341,8 @@ class PredictorModule(pl.LightningModule):
             rows = total.argmin(1) + torch.arange(b, device=mse.device) * k
         l1 = self._decoded_l1(pred[rows], batch, frames, 1)
         loss = (mse[rows] + w * l1).mean()
-        self.log_dict({"train/loss_best_of_many": loss, "train/mse_best_of_many": mse[rows].mean(),
+        # the chosen sample's latent MSE: chosen on MSE + w * L1, so not cpu-mc-bom's curve
+        self.log_dict({"train/loss_best_of_many": loss, "train/mse_chosen": mse[rows].mean(),
                        "train/decoded_l1": l1.mean(), **logs}, prog_bar=True)
         return loss
 
@@ -344,9 +350,7 @@ class PredictorModule(pl.LightningModule):
         """losses.seen_l1 of the frozen OGM decoder's frames ``frames`` of rollouts ``pred``
         <B * k, F, c, h, w> against the batch's true frames (window b: rows b*k .. b*k+k-1)
         -> <B * k>. The decoder is frozen but differentiated through."""
-        vae = self._frozen["vae"].to(pred.device).eval()
-        for p in vae.parameters():
-            p.requires_grad_(False)
+        vae = self._frozen["vae"].to(pred.device)
         lat = self.predictor.denormalize("ogm", pred[:, frames])
         truth = batch["truth"][:, frames]
         probs = vae.decode(lat.flatten(0, 1))
@@ -355,10 +359,7 @@ class PredictorModule(pl.LightningModule):
         probs = probs[:, 0].view(len(pred), len(frames), *truth.shape[-2:])
         truth = truth.to(pred.device).repeat_interleave(k, dim=0)
         seen = batch["seen"][:, frames].to(pred.device).repeat_interleave(k, dim=0)
-        ev = EvalConfig()   # the evaluator's IS classes
-        classes = ((ev.occupied_threshold, ev.free_threshold)
-                   if self.tcfg.decoded_class_balanced else None)
-        return losses.seen_l1(probs, truth, seen, classes)
+        return losses.seen_l1(probs, truth, seen, self._is_classes)
 
     def offer_initial(self, label: str = "predictor_init") -> None:
         """Score the starting weights (a ``predictor_init`` checkpoint, ``label`` says which

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from lopr.autoencoder import VAE
@@ -77,10 +78,12 @@ def test_resampled_windows_hold_the_static_world_still_and_encode_the_last_frame
     assert batch["past"]["ogm"].shape == (2, 5, 8, 4, 4) and batch["future"].shape == (2, 10, 8, 4, 4)
 
 
-def test_seen_cells_are_those_each_future_frame_covers_and_batches_carry_them(tmp_path):
-    """The ego drives 1 cell a frame along +x: future frame t (1-based) covers the last past
-    frame's columns t.. 31 (the first t columns are behind it, out of its view)."""
-    store = _wall_store(tmp_path / "s.zarr")
+@pytest.mark.parametrize("speed", [1.0, 1.5])
+def test_seen_cells_are_those_each_future_frame_covers_and_batches_carry_them(tmp_path, speed):
+    """The ego drives ``speed`` cells a frame along +x: future frame t (1-based) covers the
+    last past frame's columns c >= speed * t (those behind it are out of its view; at 1.5 a
+    cell half a cell outside is interpolated with the outside, so it is not seen)."""
+    store = _wall_store(tmp_path / "s.zarr", speed_cells=speed)
     vae = VAE(AutoencoderConfig(in_channels=1, latent_channels=8, **TINY_AE)).eval()
     root = encode_store(store, {"ogm": vae}, "0" * 64, log=lambda *_: None)
     latents = load_latents(root, ["drive"])
@@ -89,8 +92,10 @@ def test_seen_cells_are_those_each_future_frame_covers_and_batches_carry_them(tm
                                   "edge", stride=7)
     seen = ds.seen([0, 1])
     assert seen.shape == (2, 6, 32, 32) and seen.dtype == bool
+    cols = np.arange(32)
     for t in range(1, 7):
-        assert not seen[:, t - 1, :, :t].any() and seen[:, t - 1, :, t:].all(), t
+        want = np.broadcast_to(cols >= speed * t, (2, 32, 32))
+        np.testing.assert_array_equal(seen[:, t - 1], want, err_msg=f"frame {t}")
     assert "truth" not in ds[[0]]
     batch = ds.with_truth()[[1, 0]]
     np.testing.assert_array_equal(batch["seen"].numpy(), seen[::-1])

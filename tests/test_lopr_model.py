@@ -413,13 +413,23 @@ def test_seen_l1_is_the_mean_error_over_the_seen_cells_of_each_sample(b, f, seed
     seen = rng.random((b, f, 4, 5)) < 0.6
     seen[0] = False
     got = seen_l1(torch.from_numpy(probs), torch.from_numpy(truth), torch.from_numpy(seen))
+    balanced = seen_l1(torch.from_numpy(probs), torch.from_numpy(truth), torch.from_numpy(seen),
+                       classes=(0.85, 0.2))
     for i in range(b):
-        cells = [abs(probs[i].flat[j] - truth[i].flat[j]) for j in range(seen[i].size)
-                 if seen[i].flat[j]]
-        assert float(got[i]) == pytest.approx(sum(cells) / len(cells) if cells else 0.0)
+        cells = [j for j in range(seen[i].size) if seen[i].flat[j]]
+        err = {j: abs(probs[i].flat[j] - truth[i].flat[j]) for j in cells}
+        assert float(got[i]) == pytest.approx(sum(err.values()) / len(cells) if cells else 0.0)
+        by_class = {}   # the truth's IS class of each seen cell
+        for j in cells:
+            c = "occupied" if truth[i].flat[j] >= 0.85 else "free" if truth[i].flat[j] < 0.2 \
+                else "occluded"
+            by_class.setdefault(c, []).append(err[j])
+        means = [sum(v) / len(v) for v in by_class.values()]
+        assert float(balanced[i]) == pytest.approx(sum(means) / len(means) if means else 0.0)
 
 
-def test_best_of_many_with_decoded_frames_equals_brute_force_over_every_sample():
+@pytest.mark.parametrize("balanced", [False, True], ids=["per-cell", "class-balanced"])
+def test_best_of_many_with_decoded_frames_equals_brute_force_over_every_sample(balanced):
     """PredictorModule._best_of_many_step with decoded_weight w: the closest sample is chosen
     without a gradient, then decoded again with one. Brute force decodes every sample with
     its gradient and takes each window's minimum of latent MSE + w * seen L1: the same loss
@@ -430,7 +440,8 @@ def test_best_of_many_with_decoded_frames_equals_brute_force_over_every_sample()
     vae = VAE(dataclasses.replace(TINY_AE, latent_channels=8, latent_size=4)).eval()
     cfg = replace(PAPER, frame="last_past", predictor=dataclasses.asdict(
         dataclasses.replace(SMALL, quadrants=2)), predictor_training={
-        "train_samples": 3, "decoded_weight": 2.0, "decoded_frames": 2, "future": 4})
+        "train_samples": 3, "decoded_weight": 2.0, "decoded_frames": 2, "future": 4,
+        "decoded_class_balanced": balanced})
     predictor = LoprPredictor(cfg.predictor, {"ogm": (8, 4, 4)})
     torch.nn.init.normal_(predictor.head.weight, std=0.3)
     predictor.eval()
@@ -455,7 +466,7 @@ def test_best_of_many_with_decoded_frames_equals_brute_force_over_every_sample()
     mse = (pred - rep(batch["future"])).pow(2).flatten(1).mean(1)
     probs = vae.decode(predictor.denormalize("ogm", pred[:, frames]).flatten(0, 1))[:, 0]
     l1 = seen_l1(probs.view(b * k, 2, *hw), rep(batch["truth"][:, frames]),
-                 rep(batch["seen"][:, frames]))
+                 rep(batch["seen"][:, frames]), (0.85, 0.2) if balanced else None)
     brute = (mse + 2.0 * l1).view(b, k).min(dim=1).values.mean()
     brute.backward()
     assert float(loss) == pytest.approx(float(brute), rel=1e-5)
