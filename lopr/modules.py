@@ -214,9 +214,11 @@ class BestWeights:
         with safe_open(str(self.path(kind)), framework="pt") as f:
             return json.loads(f.metadata()["best"])
 
-    def offer(self, kind: str, score: float | None, step: int, predictor: LoprPredictor) -> bool:
+    def offer(self, kind: str, score: float | None, step: int, predictor: LoprPredictor,
+              label: str | None = None) -> bool:
         """Keep ``predictor``'s weights if ``score`` (lower is better) beats the kept one;
-        a None score (no val windows) always replaces a None score."""
+        a None score (no val windows) always replaces a None score. ``label`` names the
+        weights in the meta (two starting points share step 0)."""
         from safetensors.torch import save_file
         old = self.meta(kind)
         if old is not None and (old["score"] is None) != (score is None):
@@ -226,7 +228,8 @@ class BestWeights:
             return False
         state = {k: v.detach().cpu().contiguous() for k, v in predictor.state_dict().items()}
         tmp = self.path(kind).with_suffix(".tmp")
-        save_file(state, str(tmp), metadata={"best": json.dumps({"score": score, "step": step})})
+        meta = {"score": score, "step": step, **({"label": label} if label else {})}
+        save_file(state, str(tmp), metadata={"best": json.dumps(meta)})
         tmp.replace(self.path(kind))
         return True
 
@@ -368,9 +371,9 @@ class PredictorModule(pl.LightningModule):
         scores = self.probe_scores()
         if scores:
             self.initial_scores[label] = {**scores, "step": 0}
-            self._offer(scores, 0)
+            self._offer(scores, 0, label)
 
-    def _offer(self, scores: dict, step: int) -> None:
+    def _offer(self, scores: dict, step: int, label: str | None = None) -> None:
         """Record probe ``scores`` at ``step`` and offer the weights to their selection:
         ``det`` (z = 0 IS) up to the end of the deterministic stage, ``stoch`` (best-of-K IS)
         after it or when there is none."""
@@ -378,10 +381,10 @@ class PredictorModule(pl.LightningModule):
         if self.best is None or self.global_rank != 0:
             return
         if 0 < self.tcfg.det_steps and step <= self.tcfg.det_steps:
-            self.best.offer("det", scores["IS_zero"], step, self.predictor)
+            self.best.offer("det", scores["IS_zero"], step, self.predictor, label)
         else:
             k = max(1, self.tcfg.val_samples)
-            self.best.offer("stoch", scores[f"IS_best_of_{k}"], step, self.predictor)
+            self.best.offer("stoch", scores[f"IS_best_of_{k}"], step, self.predictor, label)
 
     # -- validation -----------------------------------------------------------------------
     def validation_step(self, batch, batch_idx):

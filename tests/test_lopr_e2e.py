@@ -353,6 +353,7 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
     assert set(starts) == ({"predictor_init", "predictor_init + random z_tokens"} if decoded
                            else {"predictor_init"})
     assert after.extra["selected_on_val"]["score"] == min(starts.values())
+    assert starts[after.extra["selected_on_val"]["label"]] == min(starts.values())   # which start
 
 
 def test_z_noise_control_is_the_checkpoint_plus_the_seeded_z_projection(tiny_store):
