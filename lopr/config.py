@@ -272,7 +272,8 @@ class LoprConfig:
         t = self.predictor_training
         if (t.decoded_weight > 0 or t.probe_seen_only) and self.frame != "last_past":
             raise ConfigError("PredictorTraining.decoded_weight and probe_seen_only need "
-                              f'frame="last_past" (the cells a future frame sees), got {self.frame!r}')
+                              'frame="last_past" (the cells a future frame sees), got '
+                              f"{self.frame!r}")
 
     def forecaster_options(self) -> dict:
         """Constructor keywords of the forecasters this config's runs write (beyond weights)."""

@@ -149,22 +149,30 @@ class LastPastFrameWindows(LatentWindows):
             self._scene = (scene, np.asarray(sc.ogm[:]), np.asarray(sc.ego_pose[:]))
         return self._scene[1], self._scene[2]
 
-    def _resampled(self, scene: str, start: int, first: int, last: int,
-                   seen: bool = False) -> np.ndarray:
-        """Frames ``start + first .. start + last - 1`` of a window in its last past frame,
-        <float32: n, H, W>; ``seen``: instead, which of its cells each of those frames sees,
-        <bool: n, H, W> (all four interpolation neighbours inside the frame's grid)."""
-        ogm, pose = self._scene_arrays(scene)
+    def _last_from_frames(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
+        """<float64: n, 3>: the poses of the last past frame in frames ``start + first ..
+        start + last - 1`` of a window, the ``source_from_target`` of warp_frames."""
+        pose = self._scene_arrays(scene)[1]
         ref = start + self.past - 1
         rel = poses_in_last_frame(np.concatenate([pose[start + first:start + last],
                                                   pose[ref][None]]))[:-1]
-        frames = ogm[start + first:start + last].astype(np.float32) / 255.0
-        if seen:  # a frame of ones; outside its grid the warp reads 0.5
-            frames = np.ones_like(frames)
         # a frame at pose rel in the last past frame: that frame sits at inv(rel) in it
-        out = warp_frames(frames, invert_poses(rel), self.store.grid, np.empty_like(frames),
-                          "unknown" if seen else self.fill)
-        return out > 0.999 if seen else out
+        return invert_poses(rel)
+
+    def _resampled(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
+        """Frames ``start + first .. start + last - 1`` of a window in its last past frame,
+        <float32: n, H, W>."""
+        frames = self._scene_arrays(scene)[0][start + first:start + last].astype(np.float32) / 255.0
+        return warp_frames(frames, self._last_from_frames(scene, start, first, last),
+                           self.store.grid, np.empty_like(frames), self.fill)
+
+    def _seen_mask(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
+        """<bool: n, H, W>: the cells of the last past frame that each of those frames sees
+        (all four interpolation neighbours inside the frame's grid)."""
+        poses = self._last_from_frames(scene, start, first, last)
+        ones = np.ones((len(poses), *self.store.grid.shape), np.float32)
+        # outside its grid the warp reads 0.5, so a cell with any neighbour outside is < 1
+        return warp_frames(ones, poses, self.store.grid, np.empty_like(ones), "unknown") > 0.999
 
     def __getitem__(self, idx):
         p = self.past
@@ -190,7 +198,7 @@ class LastPastFrameWindows(LatentWindows):
         """<bool: n, F, H, W>: the cells of each window's last past frame that its future
         frame t sees (the rest of a resampled frame is ``fill``)."""
         p, f = self.past, self.future
-        return np.stack([self._resampled(s, st, p, p + f, seen=True) for s, st in
+        return np.stack([self._seen_mask(s, st, p, p + f) for s, st in
                          (self.index[i] for i in picks)])
 
 

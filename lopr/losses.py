@@ -109,8 +109,14 @@ def best_of_many_mse(pred, target, samples: int):
     target <B, ...> -> scalar. Only the closest sample gets a gradient, so the samples need not
     agree on the mean of the futures: the loss the best-of-K evaluation scores, not its average.
     """
-    per_sample = (pred - target.repeat_interleave(samples, dim=0)).pow(2).flatten(1).mean(1)
+    per_sample = per_sample_mse(pred, target, samples)
     return per_sample.view(len(target), samples).min(dim=1).values.mean()
+
+
+def per_sample_mse(pred, target, samples: int):
+    """pred <B * samples, ...>, target <B, ...> -> <B * samples>: each sample's latent MSE to
+    its window's target (window b: rows b * samples ... b * samples + samples - 1)."""
+    return (pred - target.repeat_interleave(samples, dim=0)).pow(2).flatten(1).mean(1)
 
 
 def seen_l1(probs, truth, seen, classes: tuple[float, float] | None = None):

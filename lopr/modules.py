@@ -336,7 +336,7 @@ class PredictorModule(pl.LightningModule):
             self.log_dict({"train/mse_best_of_many": loss, **logs}, prog_bar=True)
             return loss
         w = self.tcfg.decoded_weight
-        mse = (pred - rep(future)).pow(2).flatten(1).mean(1)             # (B*K,)
+        mse = losses.per_sample_mse(pred, future, k)                     # (B*K,)
         frames = torch.randperm(future.shape[1])[:self.tcfg.decoded_frames].sort().values
         with torch.no_grad():   # choose the closest sample without keeping K decoders' graphs
             l1_all = self._decoded_l1(pred.detach(), batch, frames, k)
@@ -353,16 +353,21 @@ class PredictorModule(pl.LightningModule):
         """losses.seen_l1 of the frozen OGM decoder's frames ``frames`` of rollouts ``pred``
         <B * k, F, c, h, w> against the batch's true frames (window b: rows b*k .. b*k+k-1)
         -> <B * k>. The decoder is frozen but differentiated through."""
-        vae = self._frozen["vae"].to(pred.device)
-        lat = self.predictor.denormalize("ogm", pred[:, frames])
         truth = batch["truth"][:, frames]
-        probs = vae.decode(lat.flatten(0, 1))
-        if probs.shape[-2:] != truth.shape[-2:]:
-            probs = F.interpolate(probs, size=truth.shape[-2:], mode="bilinear")
-        probs = probs[:, 0].view(len(pred), len(frames), *truth.shape[-2:])
+        probs = self._decode(pred[:, frames].flatten(0, 1), truth.shape[-2:])
+        probs = probs.view(len(pred), len(frames), *truth.shape[-2:])
         truth = truth.to(pred.device).repeat_interleave(k, dim=0)
         seen = batch["seen"][:, frames].to(pred.device).repeat_interleave(k, dim=0)
         return losses.seen_l1(probs, truth, seen, self._is_classes)
+
+    def _decode(self, latents, hw) -> torch.Tensor:
+        """Normalised OGM latents <N, c, h, w> -> the frozen decoder's probabilities
+        <N, H, W>, resized to the truth's ``hw`` if the decoder's grid differs."""
+        probs = self._frozen["vae"].to(latents.device).decode(
+            self.predictor.denormalize("ogm", latents))
+        if probs.shape[-2:] != tuple(hw):
+            probs = F.interpolate(probs, size=tuple(hw), mode="bilinear")
+        return probs[:, 0]
 
     def offer_initial(self, label: str = "predictor_init") -> None:
         """Score the starting weights (a ``predictor_init`` checkpoint, ``label`` says which
@@ -406,7 +411,6 @@ class PredictorModule(pl.LightningModule):
         if vae is None or probe is None:
             return {}
         device = self.device
-        vae.to(device).eval()
         past = {m: v.to(device) for m, v in probe["past"].items()}
         future, truth = probe["future"].to(device), probe["truth"]
         n, f = future.shape[:2]
@@ -416,10 +420,8 @@ class PredictorModule(pl.LightningModule):
         reps = 1 + k
         past_rep = {m: v.repeat(reps, *[1] * (v.dim() - 1)) for m, v in past.items()}
         roll = self.predictor.rollout(past_rep, f, z)                  # (n*(1+K), F, c, 4, 4)
-        probs = vae.decode(self.predictor.denormalize("ogm", roll).flatten(0, 1))[:, 0]
-        if probs.shape[-2:] != truth.shape[-2:]:
-            probs = F.interpolate(probs[:, None], size=truth.shape[-2:], mode="bilinear")[:, 0]
-        probs = probs.clamp(0, 1).reshape(reps, n, f, *truth.shape[-2:]).cpu()
+        probs = self._decode(roll.flatten(0, 1), truth.shape[-2:]).clamp(0, 1)
+        probs = probs.reshape(reps, n, f, *truth.shape[-2:]).cpu()
         if self.tcfg.probe_seen_only:   # unseen cells: the truth's value, so they cost nothing
             probs = torch.where(probe["seen"][None], probs, truth[None])
         probs = probs.numpy()
