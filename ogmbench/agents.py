@@ -165,7 +165,7 @@ def _frame_box_cells(boxes, margin, res, h, w):  # pragma: no cover - numba
     for i in range(n):
         length = boxes[i, 3] + 2 * margin
         width = boxes[i, 4] + 2 * margin
-        side = int(np.hypot(length, width) / res) + 3
+        side = int(math.hypot(length, width) / res) + 3
         cap += side * side
     cells = np.empty(cap, np.int64)
     m = 0
@@ -173,12 +173,12 @@ def _frame_box_cells(boxes, margin, res, h, w):  # pragma: no cover - numba
         x, y, yaw = boxes[i, 0], boxes[i, 1], boxes[i, 6]
         length = boxes[i, 3] + 2 * margin
         width = boxes[i, 4] + 2 * margin
-        reach = np.hypot(length, width) / 2
-        c0 = max(int(np.floor((x - reach) / res)) + w // 2, 0)
-        c1 = min(int(np.floor((x + reach) / res)) + w // 2, w - 1)
-        r0 = max(h // 2 - 1 - int(np.floor((y + reach) / res)), 0)
-        r1 = min(h // 2 - 1 - int(np.floor((y - reach) / res)), h - 1)
-        c, s = np.cos(yaw), np.sin(yaw)
+        reach = math.hypot(length, width) / 2
+        c0 = max(int(math.floor((x - reach) / res)) + w // 2, 0)
+        c1 = min(int(math.floor((x + reach) / res)) + w // 2, w - 1)
+        r0 = max(h // 2 - 1 - int(math.floor((y + reach) / res)), 0)
+        r1 = min(h // 2 - 1 - int(math.floor((y - reach) / res)), h - 1)
+        c, s = math.cos(yaw), math.sin(yaw)
         start = m
         for r in range(r0, r1 + 1):
             cy = (h // 2 - 1 - r + 0.5) * res - y
@@ -188,8 +188,8 @@ def _frame_box_cells(boxes, margin, res, h, w):  # pragma: no cover - numba
                     cells[m] = r * w + col
                     m += 1
         if m == start:  # no cell centre inside: the cell of the centre, if in the grid
-            col = int(np.floor(x / res)) + w // 2
-            r = h // 2 - 1 - int(np.floor(y / res))
+            col = int(math.floor(x / res)) + w // 2
+            r = h // 2 - 1 - int(math.floor(y / res))
             if 0 <= r < h and 0 <= col < w:
                 cells[m] = r * w + col
                 m += 1

@@ -28,6 +28,7 @@ import math
 import cv2
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.grid import GridSpec
 
 MOTION_MODELS = ("static", "cv", "ctrv", "damped", "ca")
@@ -41,7 +42,7 @@ def invert_poses(poses: np.ndarray) -> np.ndarray:
     :return: <np.float64: N, 3>.
     """
     p = np.asarray(poses, dtype=np.float64)
-    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    c, s = libm.cos(p[:, 2]), libm.sin(p[:, 2])
     x = -(c * p[:, 0] + s * p[:, 1])
     y = s * p[:, 0] - c * p[:, 1]
     return np.stack([x, y, -p[:, 2]], axis=1)
@@ -105,7 +106,7 @@ def future_poses(poses: np.ndarray, timestamp_us: np.ndarray, tau: np.ndarray, m
     elif motion == "ctrv":
         g = tau
     elif motion == "damped":
-        g = damping_s * (1.0 - np.exp(-tau / damping_s))
+        g = damping_s * (1.0 - libm.exp(-tau / damping_s))
     elif motion == "ca":
         if abs(v) < 1e-6 or a * v >= 0:  # standing, or speeding up (no stop ahead)
             g = tau + (0.5 * a / v * tau ** 2 if abs(v) >= 1e-6 else 0.0)
@@ -119,8 +120,8 @@ def future_poses(poses: np.ndarray, timestamp_us: np.ndarray, tau: np.ndarray, m
     # position on the arc: s * (sin(yaw), 1 - cos(yaw)) / yaw, with the straight-line limit
     small = np.abs(yaw) < 1e-9
     safe = np.where(small, 1.0, yaw)
-    x = np.where(small, s, s * np.sin(safe) / safe)
-    y = np.where(small, 0.5 * s * yaw, s * (1.0 - np.cos(safe)) / safe)
+    x = np.where(small, s, s * libm.sin(safe) / safe)
+    y = np.where(small, 0.5 * s * yaw, s * (1.0 - libm.cos(safe)) / safe)
     return np.stack([x, y, yaw], axis=1)
 
 

@@ -45,6 +45,7 @@ from torch.utils.data import BatchSampler, DataLoader, SequentialSampler
 from tqdm import tqdm
 
 import ogmbench
+from ogmbench import libm
 from ogmbench import agents as agent_metrics
 from ogmbench import metrics
 from ogmbench.forecaster import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
@@ -325,7 +326,8 @@ def scene_bootstrap_se(values: np.ndarray, scenes, resamples: int = 1000, seed: 
     draws = np.random.default_rng(seed).integers(0, s, size=(resamples, s))
     weights = np.zeros((resamples, s))  # how often each scene is drawn in each resample
     np.add.at(weights, (np.repeat(np.arange(resamples), s), draws.ravel()), 1.0)
-    total, count = weights @ sums, weights @ counts
+    # libm.matmul, not @: BLAS rounds by CPU, and the SE should be the same bits everywhere
+    total, count = libm.matmul(weights, sums), libm.matmul(weights, counts)
     with np.errstate(invalid="ignore", divide="ignore"):
         means = total / count
     se = np.array([np.std(col[np.isfinite(col)], ddof=1) if np.isfinite(col).sum() > 1 else np.nan

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.grid import GridSpec, relative_pose_se2
 from ogmbench.validation import as_transform
 
@@ -263,5 +264,5 @@ class OccupancyFilter:
     def probability(self) -> np.ndarray:
         """Occupancy probability of every cell, <np.float32: H, W> in [0, 1]."""
         if self.params.mode == "log_odds":
-            return (1.0 / (1.0 + np.exp(-self.evidence[0]))).astype(np.float32)
+            return (1.0 / (1.0 + libm.exp(-self.evidence[0]))).astype(np.float32)
         return pignistic_probability(self.evidence)

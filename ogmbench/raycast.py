@@ -15,6 +15,7 @@ cells are marked before any ray is traced, so the result does not depend on poin
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba as nb
@@ -273,14 +274,14 @@ def trace_empty_sectors(u, v, su, sv, n_sectors, reach, state):
     counts = np.zeros(n_sectors, dtype=np.int64)
     two_pi = 2.0 * np.pi
     for i in range(u.shape[0]):
-        s = int((np.arctan2(v[i] - sv, u[i] - su) + np.pi) / two_pi * n_sectors)
+        s = int((math.atan2(v[i] - sv, u[i] - su) + np.pi) / two_pi * n_sectors)
         if s >= n_sectors:
             s = n_sectors - 1
         counts[s] += 1
     for s in range(n_sectors):
         if counts[s] == 0:
             azimuth = (s + 0.5) / n_sectors * two_pi - np.pi
-            trace_free(su, sv, su + reach * np.cos(azimuth), sv + reach * np.sin(azimuth),
+            trace_free(su, sv, su + reach * math.cos(azimuth), sv + reach * math.sin(azimuth),
                        True, state)
 
 

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 from torch.utils.data import Dataset
 
+from ogmbench import libm
 from ogmbench.errors import OgmbenchError
 from ogmbench.store import OgmStore, StoreError
 
@@ -368,7 +369,7 @@ def poses_in_last_frame(global_from_ego: np.ndarray) -> np.ndarray:
     out = np.empty((len(m), 3), np.float32)
     out[:, 0] = rel_t[:, 0]
     out[:, 1] = rel_t[:, 1]
-    out[:, 2] = np.arctan2(rel_r[:, 1, 0], rel_r[:, 0, 0])
+    out[:, 2] = libm.arctan2(rel_r[:, 1, 0], rel_r[:, 0, 0])
     out[-1] = 0.0
     return out
 

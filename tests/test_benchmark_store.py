@@ -1,7 +1,9 @@
 """The benchmark-store recipe's fingerprints: equal for equal stores, and they see a change."""
 import numpy as np
 
-from ogmbench.bench.benchmark_store import BENCH, UNSEEN, store_fingerprint
+from ogmbench.bench.benchmark_store import (BENCH, DRIFT_TOLERANCE, TILE, UNSEEN, check_against,
+                                            store_fingerprint)
+from ogmbench.grid import GridSpec
 from ogmbench.sources.base import hash_split
 from tests.conftest import SceneSpec, write_synthetic_store
 
@@ -27,3 +29,36 @@ def test_recipes_give_the_documented_splits():
         return {s: sum(hash_split(n) == s for n in names) for s in ("train", "val", "test")}
     assert splits(BENCH) == {"train": 27, "val": 5, "test": 8}
     assert splits(UNSEEN)["test"] == 7
+
+
+def test_check_reports_drift_per_scene_against_the_tolerance(tmp_path):
+    scenes = {"a": SceneSpec(frames=12, split="train"), "b": SceneSpec(frames=9, split="test")}
+    grid = GridSpec(128, 128, 0.5)  # 16 tiles a frame
+    ref = write_synthetic_store(tmp_path / "ref.zarr", scenes, seed=3, grid=grid)
+    new = write_synthetic_store(tmp_path / "new.zarr", scenes, seed=3, grid=grid)
+    want = {"scenes": store_fingerprint(ref.path)}
+    shape = ref.grid.shape
+    assert check_against(want, {"scenes": store_fingerprint(new.path)}, shape) == (0, [])
+
+    ogm = new.scene("b").group["ogm"]
+    frame = np.asarray(ogm[4])
+    frame[0, 0] ^= 1                  # one cell in one tile: drift = one tile's share, passes
+    ogm[4] = frame
+    status, lines = check_against(want, {"scenes": store_fingerprint(new.path)}, shape)
+    tile_share = TILE * TILE / (9 * shape[0] * shape[1])
+    assert tile_share <= DRIFT_TOLERANCE
+    assert status == 0 and len(lines) == 1 and "scene b" not in lines[0] and lines[0].startswith("  b:")
+    assert f"{100 * tile_share:.3f} %" in lines[0] and "(1 tiles" in lines[0] and "within" in lines[0]
+
+    frame = np.asarray(ogm[5])
+    frame[:] ^= 1                     # a whole frame: beyond the tolerance, fails
+    ogm[5] = frame
+    status, lines = check_against(want, {"scenes": store_fingerprint(new.path)}, shape)
+    assert status == 1 and "beyond" in lines[0]
+
+    poses = new.scene("a").group["ego_pose"]
+    p = np.asarray(poses[:])
+    p[0, 0, 3] += 1e-9                # another array than the grids differs: fails
+    poses[:] = p
+    status, lines = check_against(want, {"scenes": store_fingerprint(new.path)}, shape)
+    assert status == 1 and any(line.startswith("  a: differs in ego_pose") for line in lines)

@@ -1,62 +1,89 @@
-"""The simulator's output is pinned: speed work must not change a byte.
+"""The simulator's output is pinned, and the same on every x86-64 CPU.
 
-The reference digests were produced by the simulator at the commit "sim: pedestrians sidestep
-and yield..." (the one the benchmark store is built from), in this project's environment.
-Floating-point results and JPEG bytes can differ with other numpy / OpenCV builds, so the test
-skips (and says so) where those versions differ from the ones the digests were made with.
-A deliberate change of what the simulator writes (not of how fast) updates a digest here, in
+``tests/data/sim_reference.json`` holds the decoded content (``ogmbench.sim.content``: points,
+labels, poses, boxes, image pixels, range images, traffic arrays, per frame) of three small jobs:
+one nuScenes scene and one Waymo segment of 2 s, and 20 s of a pedestrian-heavy scene's traffic.
+Every array is compared exactly (the simulator is bit-stable, docs/simulator.md); a failure names
+the stream, the array and the first differing frame, and says by how much it differs.
+
+Floating-point results and JPEG bytes can differ with other numpy / OpenCV *builds*, so the
+golden checks skip (and say so) where those versions differ from the ones the reference was made
+with. A deliberate change of what the simulator writes (not of how fast) rewrites the reference
+with ``python scripts/cpu_dispatch_probe.py --write-reference tests/data/sim_reference.json`` in
 the same commit, with the reason in its message.
+
+The dispatch test needs no reference: the same jobs run in subprocesses with the machine's full
+dispatch and with every CPU-dependent path restricted or perturbed (numpy's baseline loops,
+numba's generic CPU, OpenCV unoptimised, another OpenBLAS kernel family, and numpy's
+transcendental ufuncs nudged by one ulp, which is how an AVX-512 CPU's SVML loops differ from an
+AVX2 CPU's), and must give identical content.
 """
-import hashlib
-import os
+import importlib.util
+import json
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from ogmbench.sim.content import compare_content, content_from_json, dataset_content, traffic_content
 from ogmbench.sim.run import SimConfig, simulate
 from ogmbench.sim.scene import make_scene
 
-MADE_WITH = {"numpy": "1.26.4", "cv2": "4.11.0"}
-REFERENCE = {
-    "nuscenes": "c2c53115b05c45138530e5b19e2b74acc73aec2dadc6efe4f9259d987028cee7",
-    # updated when segments gained second returns, camera projections and "lasers" in the
-    # config record (TOP's first return, poses, FRONT images and labels compared unchanged)
-    "waymo": "c386368be72ebcf513e30d69c908cdcfb5f61768598310c1b29bb06e1ca283ec",
-    "traffic": "03edfbebec40d2c737fdca3d032430058a2cfc87851c413bfe5420d8365b70fb",
-}
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = json.loads((Path(__file__).parent / "data" / "sim_reference.json").read_text())
 
 
-def tree_digest(root) -> str:
-    """SHA-256 over every file's relative path and content, in sorted order."""
-    h = hashlib.sha256()
-    for d, _, files in sorted(os.walk(root)):
-        for f in sorted(files):
-            p = os.path.join(d, f)
-            h.update(os.path.relpath(p, root).encode() + b"\0")
-            with open(p, "rb") as fh:
-                h.update(hashlib.sha256(fh.read()).digest())
-    return h.hexdigest()
+def _probe():
+    spec = importlib.util.spec_from_file_location("cpu_dispatch_probe", ROOT / "scripts" / "cpu_dispatch_probe.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
-@pytest.fixture(autouse=True)
-def _same_environment():
+@pytest.fixture
+def same_builds():
     have = {"numpy": np.__version__, "cv2": cv2.__version__}
-    if have != MADE_WITH:
-        pytest.skip(f"reference digests were made with {MADE_WITH}, this environment has {have}")
+    if have != REFERENCE["made_with"]:
+        pytest.skip(f"the reference was made with {REFERENCE['made_with']}, this environment has {have}")
+
+
+def _assert_same(want, have):
+    diff = compare_content(want, have)
+    assert not diff, "content differs from the reference:\n" + "\n".join(diff)
 
 
 @pytest.mark.parametrize("fmt", ["nuscenes", "waymo"])
-def test_files_match_reference(tmp_path, fmt):
-    simulate(SimConfig(out=str(tmp_path / "o"), format=fmt, scenes=1, seconds=2.0, seed=3, workers=1,
+def test_content_matches_reference(tmp_path, fmt, same_builds):
+    out = tmp_path / "o"
+    simulate(SimConfig(out=str(out), format=fmt, scenes=1, seconds=2.0, seed=3, workers=1,
                        camera_width=160, camera_height=90, all_cameras=(fmt == "nuscenes")), progress=False)
-    assert tree_digest(tmp_path / "o") == REFERENCE[fmt]
+    _assert_same(content_from_json(REFERENCE[f"sim-{fmt}"]), dataset_content(str(out)))
 
 
-def test_traffic_matches_reference():
+def test_traffic_matches_reference(same_builds):
     # 20 s of a pedestrian-heavy scene (seed 12 froze pedestrians before they sidestepped)
-    tr = make_scene(12, 0, 20.0).traj
-    h = hashlib.sha256()
-    for a in (tr.pose, tr.speed, tr.present, tr.extra["blocker"]):
-        h.update(np.ascontiguousarray(a).tobytes())
-    assert h.hexdigest() == REFERENCE["traffic"]
+    _assert_same(content_from_json(REFERENCE["traffic"]), traffic_content(make_scene(12, 0, 20.0).traj))
+
+
+def test_compare_names_the_array_and_frame(tmp_path):
+    # the failure message is what a maintainer reads: it must point at the difference
+    traj = make_scene(12, 0, 4.0).traj
+    want = traffic_content(traj)
+    traj.speed[7, 3] = np.nextafter(traj.speed[7, 3], np.inf)
+    diff = compare_content(want, traffic_content(traj))
+    assert len(diff) == 1 and "array speed differs in 1 of" in diff[0] and "first at frame 7" in diff[0]
+
+
+def test_same_content_under_restricted_dispatch(tmp_path):
+    probe = _probe()
+    cache = str(tmp_path / "numba-generic")  # one generic-CPU compile for both jobs
+    for job in ("traffic", "sim-nuscenes"):
+        got = {}
+        for variant in ("host", probe.RESTRICTED):
+            res = tmp_path / f"{job}-{len(got)}.json"
+            proc = probe.run_variant(job, variant, str(res), numba_cache=cache)
+            assert proc.returncode == 0, proc.stderr[-2000:]
+            got[variant] = content_from_json(json.loads(res.read_text()))
+        diff = compare_content(got["host"], got[probe.RESTRICTED])
+        assert not diff, f"{job} under {probe.RESTRICTED}:\n" + "\n".join(diff)

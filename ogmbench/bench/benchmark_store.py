@@ -14,13 +14,18 @@ three map layers), the same as::
     ogmbench build-grids --dataset nuscenes --dataroot DIR/sim-bench --version v1.0-mini \\
         --out DIR/bench.zarr
 
-then writes ``DIR/<store>.fingerprint.json``: the sha256 of every scene's arrays. ``--check``
-compares them with the fingerprints committed in ``docs/benchmark_store.json``, so a rebuilt store
-can be shown to be the one the checkpoints saw.
+then writes ``DIR/<store>.fingerprint.json``: the sha256 of every scene's arrays, and a one-byte
+signature of every 32 x 32-cell tile of every ``ogm`` frame. ``--check`` compares them with the
+fingerprints committed in ``docs/benchmark_store.json``. The simulator and build-grids are
+bit-stable across x86-64 CPUs (docs/simulator.md), so a rebuilt store is expected to be
+identical. Where it is not (another numpy or OpenCV build, another kind of CPU), the check
+prints per scene the arrays that differ and the drift of the grids: at most the share of cells
+in the tiles whose signature differs, against ``DRIFT_TOLERANCE``.
 """
 from __future__ import annotations
 
 import argparse
+import base64
 import hashlib
 import json
 import sys
@@ -30,6 +35,8 @@ from pathlib import Path
 import numpy as np
 
 VERSION = "v1.0-mini"
+TILE = 32              # cells per side of an ogm tile signature
+DRIFT_TOLERANCE = 0.01  # share of grid cells a rebuilt scene may differ in and still pass --check
 ARRAYS = ("ogm", "camera", "map", "timestamp_us", "ego_pose",
           "boxes", "box_offsets", "box_instance", "box_category", "box_points")
 
@@ -67,8 +74,68 @@ def store_fingerprint(path: str | Path) -> dict:
             entry[key] = hashlib.sha256(data.tobytes()).hexdigest()
             if key == "ogm":
                 entry["frames"] = int(data.shape[0])
+                entry["ogm_tiles"] = base64.b64encode(ogm_tile_signatures(data)).decode()
         out[name] = entry
     return out
+
+
+def ogm_tile_signatures(ogm: np.ndarray) -> bytes:
+    """One byte (blake2b) per TILE x TILE tile of every frame, frame-major then row-major.
+
+    :param ogm: <np.uint8: T, H, W> (H, W multiples of TILE, or the last tiles are smaller).
+    """
+    t, h, w = ogm.shape
+    out = bytearray()
+    for k in range(t):
+        for r in range(0, h, TILE):
+            for c in range(0, w, TILE):
+                out += hashlib.blake2b(np.ascontiguousarray(ogm[k, r:r + TILE, c:c + TILE]).tobytes(),
+                                       digest_size=1).digest()
+    return bytes(out)
+
+
+def scene_drift(want: dict, have: dict, shape: tuple[int, int]) -> dict:
+    """How a rebuilt scene differs from its reference fingerprint: the arrays whose sha256
+    differs, and the grids' drift: the differing tiles and the share of cells they hold (an upper
+    bound on the share of differing cells; a tile's one-byte signature misses 1 change in 256)."""
+    arrays = sorted(k for k in set(want) | set(have)
+                    if k not in ("ogm_tiles", "split", "frames") and want.get(k) != have.get(k))
+    out = {"arrays": arrays, "tiles": 0, "cells_at_most": 0.0}
+    if "ogm" in arrays and "ogm_tiles" in want and "ogm_tiles" in have and want.get("frames") == have.get("frames"):
+        a = np.frombuffer(base64.b64decode(want["ogm_tiles"]), np.uint8)
+        b = np.frombuffer(base64.b64decode(have["ogm_tiles"]), np.uint8)
+        h, w = shape
+        rows, cols = -(-h // TILE), -(-w // TILE)
+        cells = np.array([min(TILE, h - r * TILE) * min(TILE, w - c * TILE)
+                          for r in range(rows) for c in range(cols)], np.float64)
+        differ = (a != b).reshape(-1, rows * cols)
+        out["tiles"] = int(differ.sum())
+        out["cells_at_most"] = float((differ * cells).sum() / (cells.sum() * len(differ)))
+    elif "ogm" in arrays:
+        out["cells_at_most"] = 1.0  # no tile signatures to compare (other frames or an old reference)
+    return out
+
+
+def check_against(reference: dict, fingerprint: dict, shape: tuple[int, int]) -> tuple[int, list[str]]:
+    """Compare a rebuilt store's fingerprint with its reference: (status, lines to print).
+    Status 0 when every scene is identical, or differs only in its grids by at most
+    DRIFT_TOLERANCE of the cells; else 1."""
+    want, have = reference["scenes"], fingerprint["scenes"]
+    lines, status = [], 0
+    for name in sorted(set(want) | set(have)):
+        if name not in have or name not in want:
+            lines.append(f"  {name}: only in the {'reference' if name in want else 'rebuilt store'}")
+            status = 1
+            continue
+        if want[name] == have[name]:
+            continue
+        d = scene_drift(want[name], have[name], shape)
+        ok = d["arrays"] in ([], ["ogm"]) and d["cells_at_most"] <= DRIFT_TOLERANCE
+        status |= not ok
+        lines.append(f"  {name}: differs in {', '.join(d['arrays']) or 'tile signatures only'}; grid drift "
+                     f"at most {100 * d['cells_at_most']:.3f} % of cells ({d['tiles']} tiles of {TILE}x{TILE}) "
+                     f"{'within' if ok else 'beyond'} the tolerance of {100 * DRIFT_TOLERANCE:g} %")
+    return status, lines
 
 
 def build(recipe: StoreRecipe, out: Path, workers: int = 2, progress: bool = True,
@@ -115,14 +182,19 @@ def main(argv: list[str] | None = None) -> int:
             if want is None:
                 print(f"{recipe.name}: no reference fingerprint in {reference_file}")
                 status = 1
-            elif want != fp:
-                bad = sorted(s for s in set(want["scenes"]) | set(fp["scenes"])
-                             if want["scenes"].get(s) != fp["scenes"].get(s))
-                print(f"{recipe.name}: differs from the reference in {len(bad)} scene(s): "
-                      f"{', '.join(bad[:5])}")
-                status = 1
+                continue
+            from ogmbench.store import OgmStore
+
+            shape = OgmStore.open(store).grid.shape
+            bad, lines = check_against(want, fp, shape)
+            n = len(fp["scenes"])
+            if not lines:
+                print(f"{recipe.name}: identical to the reference ({n} scenes)")
             else:
-                print(f"{recipe.name}: identical to the reference ({len(fp['scenes'])} scenes)")
+                print(f"{recipe.name}: {len(lines)} of {n} scene(s) differ from the reference"
+                      f"{' (all within the drift tolerance)' if not bad else ''}:")
+                print("\n".join(lines))
+            status |= bad
     return status
 
 

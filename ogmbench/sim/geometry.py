@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from ogmbench import libm
+
 
 def arc_length(poly: np.ndarray) -> np.ndarray:
     """Cumulative length along a polyline. :return: <np.float64: n> starting at 0."""
@@ -52,7 +54,7 @@ def smooth_offset(poly: np.ndarray, d: float, window: float = 4.0) -> np.ndarray
     if len(p) > 2 * k + 1:
         pad = np.concatenate([np.repeat(p[:1], k, 0), p, np.repeat(p[-1:], k, 0)])
         ker = np.ones(2 * k + 1) / (2 * k + 1)
-        p = np.stack([np.convolve(pad[:, 0], ker, "valid"), np.convolve(pad[:, 1], ker, "valid")], axis=1)
+        p = np.stack([libm.convolve_valid(pad[:, 0], ker), libm.convolve_valid(pad[:, 1], ker)], axis=1)
     return offset(p, d)
 
 
@@ -71,7 +73,7 @@ def rect_polygon(cx: float, cy: float, length: float, width: float, yaw: float) 
     c, s = math.cos(yaw), math.sin(yaw)
     hl, hw = length / 2, width / 2
     local = np.array([[hl, -hw], [hl, hw], [-hl, hw], [-hl, -hw]])
-    return local @ np.array([[c, s], [-s, c]]) + np.array([cx, cy])
+    return libm.matmul(local, np.array([[c, s], [-s, c]])) + np.array([cx, cy])
 
 
 class Path:
@@ -86,7 +88,7 @@ class Path:
         self.length = float(self.s[-1])
         self.ds = self.length / (len(self.points) - 1)   # resample() spaces vertices evenly
         d = np.diff(self.points, axis=0)
-        seg = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        seg = np.unwrap(libm.arctan2(d[:, 1], d[:, 0]))
         # heading at vertices (mean of the adjacent segments), interpolated like the position,
         # so yaw turns smoothly instead of stepping at every vertex
         self._heading = np.concatenate([seg[:1], 0.5 * (seg[1:] + seg[:-1]), seg[-1:]])
@@ -145,8 +147,8 @@ def obb_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
     cb = rect_polygon(b[0], b[1], b[3] + 2 * margin, b[4] + 2 * margin, b[2])
     for yaw in (a[2], b[2]):
         for ax in ((math.cos(yaw), math.sin(yaw)), (-math.sin(yaw), math.cos(yaw))):
-            pa = ca @ ax
-            pb = cb @ ax
+            pa = libm.matmul(ca, ax)
+            pb = libm.matmul(cb, ax)
             if pa.max() <= pb.min() or pb.max() <= pa.min():
                 return False
     return True

@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import math
 
-import llvmlite.ir as llvm_ir
 import numba as nb
 import numpy as np
-from numba.core import types as nb_types
-from numba.core.extending import intrinsic
 
+from ogmbench import libm
+from ogmbench.libm import fused_multiply_add
 from ogmbench.sim.terrain import TILE_CELLS, march_ground
 
 N_BINS = 720  # 0.5 degree azimuth bins
@@ -88,19 +87,6 @@ def build_bins(ox, oy, centre, half, cos_y, sin_y, max_range, n_bins):
             items[fill[bb]] = i
             fill[bb] += 1
     return start, items, dmin
-
-
-@intrinsic
-def fused_multiply_add(typingctx, a, b, c):
-    """a * b + c rounded once (IEEE fma, LLVM's ``llvm.fma.f64``) for float64 a, b, c."""
-    sig = nb_types.float64(nb_types.float64, nb_types.float64, nb_types.float64)
-
-    def codegen(context, builder, signature, args):
-        f64 = llvm_ir.DoubleType()
-        fn = builder.module.declare_intrinsic("llvm.fma", [f64], llvm_ir.FunctionType(f64, [f64, f64, f64]))
-        return builder.call(fn, args)
-
-    return sig, codegen
 
 
 @nb.njit(cache=True, inline="always")
@@ -346,8 +332,8 @@ class BoxScene:
         self.size = np.asarray(size, dtype=np.float64)
         self.half = np.ascontiguousarray(self.size / 2)
         self.yaw = np.asarray(yaw, dtype=np.float64)
-        self.cos = np.cos(self.yaw)
-        self.sin = np.sin(self.yaw)
+        self.cos = libm.cos(self.yaw)
+        self.sin = libm.sin(self.yaw)
         self.label = np.asarray(label, dtype=np.int64)
         self.rgb = np.asarray(rgb, dtype=np.uint8)
         self.instance = np.asarray(instance, dtype=np.int64)

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.grid import transform_matrix
 from ogmbench.sim import labels as L
 from ogmbench.sim.agents import EGO_CENTRE_AHEAD_OF_REAR_AXLE, Trajectories, simulate_traffic
@@ -159,7 +160,7 @@ def _seat_statics(world: World) -> None:
     """Lower every static box onto the terrain: its base 5 cm below the lowest ground under its
     footprint (corners and centre), so none floats; the ground hides what is sunk."""
     st = world.statics
-    c, s = np.cos(st.yaw), np.sin(st.yaw)
+    c, s = libm.cos(st.yaw), libm.sin(st.yaw)
     xs, ys = [st.centre[:, 0]], [st.centre[:, 1]]
     for a in (-0.5, 0.5):
         for b in (-0.5, 0.5):

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.grid import transform_matrix
 from ogmbench.sim import labels as L
 from ogmbench.sim.raycast import BoxScene, face_normals, rotate_row
@@ -236,7 +237,7 @@ def scan(spec: LidarSpec, dirs_sensor: np.ndarray, global_from_sensor: np.ndarra
         label <np.uint8: n>, instance <np.int64: n>, valid <bool: n>).
     """
     r = global_from_sensor[:3, :3]
-    dirs = dirs_sensor @ r.T
+    dirs = libm.matmul(dirs_sensor, r.T)
     t, hit, normal, code = boxes.cast(global_from_sensor[:3, 3], dirs, world, spec.max_range)
     n = len(t)
     # dropout (random, plus grazing returns that come back too weak) and range noise: drawn in
@@ -258,7 +259,7 @@ def hdl32e_directions(spec: LidarSpec, phase: float) -> tuple[np.ndarray, np.nda
     """
     el = np.radians(np.asarray(spec.elevations_deg))
     az = phase + np.arange(spec.azimuth_steps) * (2 * math.pi / spec.azimuth_steps)
-    cos_e, sin_e, cos_a, sin_a = np.cos(el), np.sin(el), np.cos(az), np.sin(az)
+    cos_e, sin_e, cos_a, sin_a = libm.cos(el), libm.sin(el), libm.cos(az), libm.sin(az)
     dirs = np.empty((spec.azimuth_steps, len(el), 3))
     np.multiply(cos_e[None, :], cos_a[:, None], out=dirs[:, :, 0])
     np.multiply(cos_e[None, :], sin_a[:, None], out=dirs[:, :, 1])
@@ -310,7 +311,7 @@ def nuscenes_sweep(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene
     """One LIDAR_TOP sweep as nuScenes stores it (points in the sensor frame; nuScenes
     intensities are 0..255)."""
     dirs, ring, col = hdl32e_directions(spec, float(rng.uniform(0, 2 * math.pi / spec.azimuth_steps)))
-    rng_m, inten, label, inst, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, boxes,
+    rng_m, inten, label, inst, valid = scan(spec, dirs, libm.matmul(global_from_ego, spec.ego_from_sensor), boxes,
                                             world, rng)
     pts, index = nuscenes_points(dirs, rng_m, inten, ring, valid)
     return LidarReturn(pts, label[index], inst[index], ring[index], col[index])
@@ -335,7 +336,7 @@ def _waymo_directions(spec: LidarSpec) -> np.ndarray:
     az = ((W - np.arange(W) - 0.5) / W * 2 - 1) * math.pi - yaw
     incl = np.radians(np.asarray(spec.elevations_deg))
     E, A = np.meshgrid(incl, az, indexing="ij")
-    return np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
+    return np.stack([libm.cos(E) * libm.cos(A), libm.cos(E) * libm.sin(A), libm.sin(E)], axis=-1).reshape(-1, 3)
 
 
 def waymo_range_image(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
@@ -347,7 +348,7 @@ def waymo_range_image(spec: LidarSpec, global_from_ego: np.ndarray, boxes: BoxSc
     """
     H, W = len(spec.elevations_deg), spec.azimuth_steps
     dirs = waymo_top_directions(spec)
-    rng_m, inten, label, inst, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, boxes,
+    rng_m, inten, label, inst, valid = scan(spec, dirs, libm.matmul(global_from_ego, spec.ego_from_sensor), boxes,
                                             world, rng)
     img = np.zeros((H * W, 4), np.float32)
     img[:, 0] = np.where(valid, rng_m, -1.0)
@@ -379,7 +380,7 @@ def waymo_second_return(spec: LidarSpec, global_from_ego: np.ndarray, boxes: Box
         behind = BoxScene(boxes.centre[keep], boxes.size[keep], boxes.yaw[keep], boxes.label[keep],
                           boxes.rgb[keep], boxes.instance[keep])
         dirs = waymo_top_directions(spec)[through]
-        rng_m, inten, lab, ins, valid = scan(spec, dirs, global_from_ego @ spec.ego_from_sensor, behind,
+        rng_m, inten, lab, ins, valid = scan(spec, dirs, libm.matmul(global_from_ego, spec.ego_from_sensor), behind,
                                              world, rng)
         img[through, 0] = np.where(valid, rng_m, -1.0)
         img[through, 1] = np.where(valid, 0.5 * inten, 0.0)  # the part that passed is weaker
@@ -402,7 +403,7 @@ def camera_projection(image: np.ndarray, spec: LidarSpec, cam: "CameraSpec", cam
     idx = np.where(r > 0)[0]
     p = waymo_top_directions(spec)[idx] * r[idx, None]
     e = spec.ego_from_sensor
-    pc = p @ e[:3, :3].T + e[:3, 3] - np.asarray(cam.translation)
+    pc = libm.matmul(p, e[:3, :3].T) + e[:3, 3] - np.asarray(cam.translation)
     ahead = pc[:, 0] > 0.1
     idx, pc = idx[ahead], pc[ahead]
     u = cam.width / 2 - cam.focal * pc[:, 1] / pc[:, 0]
@@ -415,7 +416,7 @@ def camera_projection(image: np.ndarray, spec: LidarSpec, cam: "CameraSpec", cam
     return out.reshape(H, W, 6)
 
 
-SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
+SUN = np.array([0.45, 0.3, 0.84]) / libm.norm([0.45, 0.3, 0.84])
 SKY_HORIZON = np.array([185.0, 205.0, 230.0])
 SKY_ZENITH = np.array([80.0, 130.0, 205.0])
 
@@ -425,7 +426,7 @@ def shade(base_rgb: np.ndarray, normal: np.ndarray) -> np.ndarray:
 
     :param base_rgb: <float: n, 3>. :param normal: <float: n, 3>. :return: <np.float64: n, 3>.
     """
-    lam = np.maximum(normal @ SUN, 0.0)
+    lam = np.maximum(libm.matmul(normal, SUN), 0.0) if len(normal) else np.zeros(0)
     return base_rgb * (0.45 + 0.55 * lam)[:, None]
 
 
@@ -464,7 +465,7 @@ def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
         depth <np.float64: H, W> ray length, world_dirs <np.float64: H*W, 3> with
         ``world_dirs=True``, else None).
     """
-    g_from_c = global_from_ego @ cam.ego_from_sensor
+    g_from_c = libm.matmul(global_from_ego, cam.ego_from_sensor)
     rotation = np.ascontiguousarray(g_from_c[:3, :3])
     rays = cam.pixel_rays()
     t, hit, _, code, face = boxes.cast_faces(g_from_c[:3, 3], rays, world, max_range, exclude, normals=False,
@@ -476,7 +477,7 @@ def render(cam: CameraSpec, global_from_ego: np.ndarray, boxes: BoxScene, world,
     face_col = shade(face_rgb, face_normals(boxes.cos, boxes.sin)) if m else np.zeros((0, 3))
     table = np.concatenate([np.clip(np.round(face_col), 0, 255).astype(np.uint8), _GROUND_COLOURS])
     rgb = _compose(hit, face, code, rays, rotation, table, 6 * m, SKY_HORIZON, SKY_ZENITH).reshape(cam.height, cam.width, 3)
-    dirs = rays @ g_from_c[:3, :3].T if world_dirs else None
+    dirs = libm.matmul(rays, g_from_c[:3, :3].T) if world_dirs else None
     return rgb, hit.reshape(cam.height, cam.width), t.reshape(cam.height, cam.width), dirs
 
 

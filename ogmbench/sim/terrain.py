@@ -24,6 +24,7 @@ import cv2
 import numba as nb
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.sim import labels as L
 
 TERRAINS = ("flat", "varied")
@@ -56,7 +57,7 @@ def generate_height(rng: np.random.Generator, ground: np.ndarray, origin: tuple[
     wavelength = rng.uniform(120.0, 300.0)
     phase = rng.uniform(0, 2 * math.pi)
     k = 2 * math.pi / wavelength
-    h = g0 * s - (g1 / k) * (np.cos(k * s + phase) - math.cos(phase))
+    h = g0 * s - (g1 / k) * (libm.cos(k * s + phase) - math.cos(phase))
     features = []
     road = (ground != L.GROUND_TERRAIN) & (ground != L.GROUND_SIDEWALK)
     rr, cc = np.nonzero(road[::25, ::25])
@@ -69,10 +70,10 @@ def generate_height(rng: np.random.Generator, ground: np.ndarray, origin: tuple[
         d = np.clip((s - s0) / length, -0.5, 0.5)
         if kind == "hump":   # up and down again (a dip when slope < 0): peak slope pi a / L
             a = slope * length / math.pi
-            h += a * 0.5 * (1 + np.cos(2 * math.pi * d))
+            h += a * 0.5 * (1 + libm.cos(2 * math.pi * d))
         else:                # a change of level: peak slope pi a / (2 L)
             a = 2 * slope * length / math.pi
-            h += a * 0.5 * (1 + np.sin(math.pi * d))
+            h += a * 0.5 * (1 + libm.sin(math.pi * d))
         features.append({"kind": kind, "s": s0, "length": float(length), "rise": float(a)})
     # crown: distance to the road edge, capped
     cross = rng.uniform(0.015, 0.025)

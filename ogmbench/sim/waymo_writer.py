@@ -21,6 +21,7 @@ import numpy as np
 from waymo_open_dataset import dataset_pb2, label_pb2
 from waymo_open_dataset.protos import map_pb2
 
+from ogmbench import libm
 from ogmbench.formats.tfrecord import TFRecordWriter
 from ogmbench.grid import invert_transform
 from ogmbench.sim import labels as L
@@ -223,7 +224,7 @@ def _labels(sc: SceneSim, fr, t: float, g_local: np.ndarray, inst: np.ndarray) -
     for i in range(1, len(sc.traj.specs)):
         if not present[i] or counts[i] == 0:
             continue
-        p = ego_from_global @ np.array([pose[i, 0], pose[i, 1], base[i], 1.0])
+        p = libm.matmul(ego_from_global, np.array([pose[i, 0], pose[i, 1], base[i], 1.0]))
         if math.hypot(p[0], p[1]) > LABEL_RANGE:
             continue
         spec = sc.traj.specs[i]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.sim import labels as L
 from ogmbench.sim.geometry import (Path, arc_length, normals, offset, rect_polygon, resample, smooth_offset,
                                    strip_polygon, tangents)
@@ -176,7 +177,7 @@ class _Road:
 def _speed_cap(path: Path, limit: float, a_lat: float = 2.0, b: float = 1.5) -> np.ndarray:
     """Allowed speed per path vertex: curvature cap, propagated backwards with deceleration b."""
     p = path.points
-    h = np.unwrap(np.arctan2(np.gradient(p[:, 1]), np.gradient(p[:, 0])))
+    h = np.unwrap(libm.arctan2(np.gradient(p[:, 1]), np.gradient(p[:, 0])))
     ds = np.gradient(path.s)
     kappa = np.abs(np.gradient(h)) / np.maximum(ds, 1e-6)
     kappa = np.max(np.stack([np.roll(kappa, k) for k in range(-3, 4)]), axis=0)  # peak, not mean
@@ -187,10 +188,11 @@ def _speed_cap(path: Path, limit: float, a_lat: float = 2.0, b: float = 1.5) -> 
 
 
 def _bezier(p0, h0, p3, h3, n=40) -> np.ndarray:
-    d = 0.4 * float(np.linalg.norm(p3 - p0))
+    d = 0.4 * float(libm.norm(p3 - p0))
     p1, p2 = p0 + h0 * d, p3 - h3 * d
     t = np.linspace(0, 1, n)[:, None]
-    return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * p1 + 3 * (1 - t) * t ** 2 * p2 + t ** 3 * p3
+    # cubes through libm (numpy's power is CPU-dispatched); squares are exact multiplications
+    return libm.power(1 - t, 3.0) * p0 + 3 * (1 - t) ** 2 * t * p1 + 3 * (1 - t) * t ** 2 * p2 + libm.power(t, 3.0) * p3
 
 
 def _dashed(poly: np.ndarray, on: float = 3.0, off: float = 6.0) -> list[np.ndarray]:
@@ -287,7 +289,7 @@ class _Builder:
     def stop_line(self, p_right: np.ndarray, p_left: np.ndarray, along: np.ndarray, cws: list[int]) -> None:
         mid = (p_right + p_left) / 2
         yaw = math.atan2(along[1], along[0])
-        self.stop_lines.append(rect_polygon(mid[0], mid[1], 0.5, float(np.linalg.norm(p_left - p_right)), yaw))
+        self.stop_lines.append(rect_polygon(mid[0], mid[1], 0.5, float(libm.norm(p_left - p_right)), yaw))
         self.stop_line_cw.append(cws)
 
     def add_route(self, pts: np.ndarray, limit: float, stops=(), entry=-1,
@@ -322,7 +324,7 @@ def _build_linear(b: _Builder, rng, curved: bool, limit: float) -> tuple[int, ..
         s = np.arange(0, total + 1, 1.0)
         hdg = np.where(s < lead, 0.0, np.where(s < lead + arc, (s - lead) / radius * np.sign(sweep), sweep))
         hdg = hdg + phi
-        pts = np.cumsum(np.stack([np.cos(hdg), np.sin(hdg)], axis=1), axis=0)
+        pts = np.cumsum(np.stack([libm.cos(hdg), libm.sin(hdg)], axis=1), axis=0)
         pts -= pts[int(lead + arc / 2)]   # bend in the middle of the scene
     else:
         t = np.arange(-300, 301, 1.0)
@@ -385,7 +387,7 @@ def _add_ped_crossing_route(b, a, bb, ci, cw, curb_a, curb_b, centre, nrm):
     pts = smooth_offset(pts, -0.6)
     path = Path(pts)
     # enter/exit where the path crosses the curbs: signed lateral coordinate along `nrm`
-    lat = (path.points - centre) @ nrm
+    lat = libm.matmul(path.points - centre, nrm)
     inside = np.where((lat < curb_a + 0.3) & (lat > -curb_b - 0.3))[0]
     if len(inside) == 0:
         return

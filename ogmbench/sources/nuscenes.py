@@ -7,9 +7,12 @@
 - Sweeps: the scene's LIDAR_TOP ``sample_data`` chain (key frames and sweeps, ~20 Hz), walked by
   ``next`` from the first sample's record. ``ego_from_sensor`` from its ``calibrated_sensor``,
   ``global_from_ego`` from its ``ego_pose``; points read with ``LidarPointCloud.from_file``.
-- Boxes: per sweep, the devkit's ``NuScenes.get_boxes(sample_data_token)`` (key-frame
-  annotations; between key frames, centre and rotation interpolated from the previous key
-  frame's annotation of the same instance), moved into that sweep's ego frame. Velocity: on an
+- Boxes: per sweep, what the devkit's ``NuScenes.get_boxes(sample_data_token)`` gives (key-frame
+  annotations; between key frames, centre interpolated linearly and rotation by slerp from the
+  previous key frame's annotation of the same instance), moved into that sweep's ego frame. The
+  interpolation is :func:`annotation_poses`, the devkit's formulas in ``ogmbench.libm``
+  arithmetic: pyquaternion's ``np.dot``/``np.arccos`` round differently on AVX-512 and AVX2 CPUs,
+  and the store must not (tests check it against ``get_boxes``). Velocity: on an
   interpolated box the velocity of that interpolation (the two annotations' displacement over
   their time apart), else ``NuScenes.box_velocity``; NaN where the devkit has none.
 - Cameras: each channel's chain walked the same way; JPEGs decoded with OpenCV.
@@ -21,13 +24,15 @@
 from __future__ import annotations
 
 import functools
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ogmbench.grid import GridSpec, invert_transform, transform_matrix
+from ogmbench import libm
+from ogmbench.grid import GridSpec, invert_transform, rotation_from_quaternion, transform_matrix
 from ogmbench.sources.base import (AgentBoxes, CameraImage, FrameError, LidarSweep, SceneInfo,
                                    SourceError, SweepLimits, check_sweep, decode_rgb, hash_split,
                                    jpeg_reduction)
@@ -39,6 +44,63 @@ _LIDAR = "LIDAR_TOP"
 # LIDAR_TOP is a Velodyne HDL-32E: 32 beams (ring 0..31), intensity 0..255, rated to 100 m; a
 # return beyond 300 m cannot come from it.
 LIDAR_TOP_LIMITS = SweepLimits(max_range_m=300.0, intensity=(0.0, 255.0), rings=32, ring_row=4)
+
+
+def slerp_wxyz(q0, q1, amount: float) -> np.ndarray:
+    """pyquaternion's ``Quaternion.slerp(q0, q1, amount)`` (what ``NuScenes.get_boxes`` calls), in
+    scalar libm arithmetic: unit quaternions, the shorter arc, a normalised lerp above a dot
+    product of 0.9995.
+
+    :param q0, q1: <float: 4> [w, x, y, z]. :return: <np.float64: 4> unit quaternion.
+    """
+    a = [float(v) for v in q0]
+    b = [float(v) for v in q1]
+    a = [v / math.sqrt(sum(x * x for x in a)) for v in a]
+    b = [v / math.sqrt(sum(x * x for x in b)) for v in b]
+    amount = min(max(float(amount), 0.0), 1.0)
+    dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    if dot < 0.0:
+        a, dot = [-v for v in a], -dot
+    if dot > 0.9995:
+        q = [x + amount * (y - x) for x, y in zip(a, b)]
+    else:
+        theta_0 = math.acos(dot)
+        theta = theta_0 * amount
+        s1 = math.sin(theta) / math.sin(theta_0)
+        s0 = math.cos(theta) - dot * s1
+        q = [s0 * x + s1 * y for x, y in zip(a, b)]
+    n = math.sqrt(sum(v * v for v in q))
+    return np.array([v / n for v in q])
+
+
+def annotation_poses(nusc, sample_data_token: str) -> list[tuple[dict, np.ndarray, np.ndarray]]:
+    """The boxes ``NuScenes.get_boxes(sample_data_token)`` gives, as (annotation record, centre
+    <np.float64: 3> in the global frame, rotation <np.float64: 4> [w, x, y, z]): a key frame's (or
+    a scene's first sample's) annotations as they are; between key frames, each annotation of the
+    next key frame whose instance the previous key frame has, interpolated at the sweep's time
+    (clamped into the two key frames' interval) as the devkit does."""
+    sd = nusc.get("sample_data", sample_data_token)
+    sample = nusc.get("sample", sd["sample_token"])
+    anns = [nusc.get("sample_annotation", token) for token in sample["anns"]]
+    if not sample["prev"] or sd["is_key_frame"]:
+        return [(a, np.asarray(a["translation"], np.float64), np.asarray(a["rotation"], np.float64))
+                for a in anns]
+    prev = nusc.get("sample", sample["prev"])
+    prev_by_instance = {}
+    for token in prev["anns"]:
+        rec = nusc.get("sample_annotation", token)
+        prev_by_instance[rec["instance_token"]] = rec
+    t0, t1 = prev["timestamp"], sample["timestamp"]
+    t = max(t0, min(t1, sd["timestamp"]))
+    out = []
+    for a in anns:
+        p = prev_by_instance.get(a["instance_token"])
+        if p is None:
+            out.append((a, np.asarray(a["translation"], np.float64), np.asarray(a["rotation"], np.float64)))
+            continue
+        centre = np.array([np.interp(t, [t0, t1], [c0, c1]) for c0, c1 in zip(p["translation"], a["translation"])])
+        out.append((a, centre, slerp_wxyz(p["rotation"], a["rotation"], (t - t0) / (t1 - t0))))
+    return out
 
 
 class _MapMaskNotLoaded:
@@ -210,11 +272,11 @@ class NuScenesSceneReader:
         return out
 
     def boxes_at(self, sample_data_token: str, global_from_ego: np.ndarray) -> AgentBoxes:
-        """The annotated boxes at one LIDAR_TOP sweep (``NuScenes.get_boxes``) in its ego frame."""
+        """The annotated boxes at one LIDAR_TOP sweep (:func:`annotation_poses`) in its ego frame."""
         nusc = self.nusc
         sd = nusc.get("sample_data", sample_data_token)
         sample = nusc.get("sample", sd["sample_token"])
-        boxes = nusc.get_boxes(sample_data_token)
+        boxes = annotation_poses(nusc, sample_data_token)
         # get_boxes interpolates exactly when this holds (and the instance was in the previous
         # key frame); then the interpolation's own velocity is the box's.
         prev_by_instance, dt = {}, 0.0
@@ -230,19 +292,18 @@ class NuScenesSceneReader:
         center, size, yaw = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
         velocity = np.full((n, 2), np.nan)
         category, instance = [], []
-        for i, box in enumerate(boxes):
-            ann = nusc.get("sample_annotation", box.token)
-            center[i] = rot @ np.asarray(box.center, np.float64) + ego_from_global[:3, 3]
-            w, length, h = box.wlh
+        for i, (ann, centre_global, q_wxyz) in enumerate(boxes):
+            center[i] = libm.matmul(rot, centre_global) + ego_from_global[:3, 3]
+            w, length, h = ann["size"]
             size[i] = (length, w, h)
-            r = rot @ box.rotation_matrix
-            yaw[i] = np.arctan2(r[1, 0], r[0, 0])
+            r = libm.matmul(rot, rotation_from_quaternion(q_wxyz))
+            yaw[i] = libm.arctan2(r[1, 0], r[0, 0])
             before = prev_by_instance.get(ann["instance_token"])
             if before is not None and dt > 0:
                 v_global = (np.asarray(ann["translation"]) - np.asarray(before["translation"])) / dt
             else:
-                v_global = nusc.box_velocity(box.token)
-            velocity[i] = (rot @ np.asarray(v_global, np.float64))[:2]
+                v_global = nusc.box_velocity(ann["token"])
+            velocity[i] = libm.matmul(rot, v_global)[:2]
             category.append(ann["category_name"])
             instance.append(ann["instance_token"])
         return AgentBoxes(center, size, yaw, velocity, tuple(category), tuple(instance))

@@ -1,0 +1,217 @@
+"""Which CPU-dependent code paths change the simulator's (or build-grids') output?
+
+Runs one small job (a simulated nuScenes or Waymo scene, the traffic model, or build-grids on a
+simulated scene) in a fresh subprocess per *variant* and compares its decoded content
+(``ogmbench.sim.content``) with the host run's:
+
+- ``host``: the machine as it is;
+- ``npy-baseline``: ``NPY_DISABLE_CPU_FEATURES`` = every dispatched feature this CPU has, so numpy
+  runs its baseline (SSE3) loops;
+- ``numba-generic``: ``NUMBA_CPU_NAME=generic`` (no FMA, no AVX in numba's code);
+- ``cv2-unoptimised``: ``cv2.setUseOptimized(False)``;
+- ``openblas-<core>``: ``OPENBLAS_CORETYPE`` set to another kernel family;
+- ``ulp-<ufunc>``: that numpy ufunc's float results nudged by one ulp (``np.nextafter``). A CPU
+  with other SIMD kernels (AVX-512's SVML loops in numpy) gives results that differ from this
+  machine's in the last bit, so a job whose output changes here is not bit-stable across CPUs
+  even where this CPU cannot run the other kernels;
+- ``restricted``: all of these at once (``RESTRICTED``; what tests/test_sim_reference.py runs).
+  Parts of a variant are joined with ``+``.
+
+    python scripts/cpu_dispatch_probe.py --job sim-nuscenes [--variants host,npy-baseline,...]
+
+Prints one line per variant: identical, or the differing streams and arrays.
+
+    python scripts/cpu_dispatch_probe.py --write-reference tests/data/sim_reference.json
+
+writes the host's content of the jobs tests/test_sim_reference.py pins (``REFERENCE_JOBS``), for a
+deliberate change of what the simulator writes (say why in the commit message).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+ULP_UFUNCS = ("sin", "cos", "tan", "arcsin", "arccos", "arctan", "arctan2", "sinh", "cosh", "tanh",
+              "exp", "exp2", "expm1", "log", "log2", "log10", "log1p", "cbrt", "power", "hypot")
+OPENBLAS_CORES = ("Sandybridge", "Nehalem", "Prescott")
+JOBS = ("sim-nuscenes", "sim-waymo", "traffic", "build")
+REFERENCE_JOBS = ("sim-nuscenes", "sim-waymo", "traffic")
+
+
+def dispatched_features() -> list[str]:
+    from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]
+
+
+RESTRICTED = "npy-baseline+numba-generic+cv2-unoptimised+openblas-Prescott+ulp-all"
+
+
+def variant_env(variant: str, numba_cache: str | None = None) -> dict:
+    """The environment of a child run of ``variant`` (parts joined by ``+``)."""
+    env = dict(os.environ)
+    for part in variant.split("+"):
+        if part == "npy-baseline":
+            env["NPY_DISABLE_CPU_FEATURES"] = " ".join(dispatched_features())
+        elif part == "numba-generic":
+            env["NUMBA_CPU_NAME"] = "generic"
+            env["NUMBA_CACHE_DIR"] = numba_cache or tempfile.mkdtemp(prefix="numba-generic-")
+        elif part.startswith("openblas-"):
+            env["OPENBLAS_CORETYPE"] = part.split("-", 1)[1]
+    return env
+
+
+class _Nudged:
+    """A numpy ufunc whose float results are one ulp up (attributes such as ``nin`` forwarded)."""
+
+    def __init__(self, ufunc):
+        self._ufunc = ufunc
+
+    def __getattr__(self, name):
+        return getattr(self._ufunc, name)
+
+    def __call__(self, *args, **kw):
+        import numpy as np
+
+        r = self._ufunc(*args, **kw)
+        if isinstance(r, np.ndarray) and r.dtype.kind == "f":
+            return np.nextafter(r, np.inf).astype(r.dtype, copy=False)
+        if isinstance(r, (float, np.floating)):
+            return type(r)(np.nextafter(r, np.inf))
+        return r
+
+
+def _nudge_ufuncs(names) -> None:
+    """Replace numpy's ufuncs ``names`` by ``_Nudged`` wrappers, after the libraries that index
+    ufuncs at import time are loaded. Only code that calls them through ``np.<name>`` from Python
+    sees it; numba kernels call libm."""
+    import numpy as np
+
+    import ogmbench.build, ogmbench.sim.run, ogmbench.sim.scene  # noqa: F401,E401 (import first)
+    for name in names:
+        setattr(np, name, _Nudged(getattr(np, name)))
+
+
+def run_job(job: str, out: str) -> dict:
+    """The job itself (in the child): returns its content as JSON."""
+    from ogmbench.sim.content import content_to_json, dataset_content, traffic_content
+
+    if job == "traffic":
+        from ogmbench.sim.scene import make_scene
+
+        return content_to_json(traffic_content(make_scene(12, 0, 20.0).traj))
+    from ogmbench.sim.run import SimConfig, simulate
+
+    fmt = "waymo" if job == "sim-waymo" else "nuscenes"
+    root = os.path.join(out, f"sim-{job}")
+    simulate(SimConfig(out=root, format=fmt, scenes=1, seconds=2.0, seed=3, workers=1,
+                       camera_width=160, camera_height=90, all_cameras=(fmt == "nuscenes")),
+             progress=False)
+    if job != "build":
+        return content_to_json(dataset_content(root))
+    import numpy as np
+
+    from ogmbench.build import BuildConfig, build_store
+    from ogmbench.sim.content import _Collector
+    from ogmbench.sources.nuscenes import NuScenesSource
+    from ogmbench.store import OgmStore
+
+    build_store(NuScenesSource(root, "v1.0-mini"), os.path.join(out, f"{job}.zarr"), BuildConfig(),
+                workers=1, progress=False)
+    store = OgmStore.open(os.path.join(out, f"{job}.zarr"))
+    col = _Collector()
+    for name in store.scene_names():
+        g = store.scene(name).group
+        for key in sorted(g.array_keys()):
+            a = np.asarray(g[key][:])
+            for k in range(a.shape[0] if a.ndim else 1):
+                col.add(f"store/{name}/{key}", str(k), {key: a[k] if a.ndim else a})
+    from ogmbench.sim.content import content_to_json as to_json
+
+    return to_json(col.result())
+
+
+def child(args) -> int:
+    for part in args.child.split("+"):
+        if part.startswith("ulp-"):
+            _nudge_ufuncs(ULP_UFUNCS if part == "ulp-all" else [part[4:]])
+        elif part == "cv2-unoptimised":
+            import cv2
+
+            cv2.setUseOptimized(False)
+    with tempfile.TemporaryDirectory() as tmp:
+        content = run_job(args.job, tmp)
+    with open(args.result, "w") as f:
+        json.dump(content, f)
+    return 0
+
+
+def run_variant(job: str, variant: str, result: str, numba_cache: str | None = None):
+    """Run ``job`` under ``variant`` in a fresh interpreter; its content JSON goes to ``result``.
+    :return: the CompletedProcess."""
+    return subprocess.run([sys.executable, os.path.abspath(__file__), "--job", job, "--child", variant,
+                           "--result", result], env=variant_env(variant, numba_cache),
+                          capture_output=True, text=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--job", choices=JOBS, default="sim-nuscenes")
+    p.add_argument("--variants", default=None,
+                   help="comma-separated (default: host, npy-baseline, numba-generic, "
+                        "cv2-unoptimised, openblas-*, ulp-* for every transcendental ufunc)")
+    p.add_argument("--write-reference", metavar="JSON", help="write the golden content of REFERENCE_JOBS")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--result", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        return child(args)
+    if args.write_reference:
+        import cv2
+        import numpy as np
+
+        out = {"made_with": {"numpy": np.__version__, "cv2": cv2.__version__}}
+        with tempfile.TemporaryDirectory() as tmp:
+            for job in REFERENCE_JOBS:
+                out[job] = run_job(job, tmp)
+        with open(args.write_reference, "w") as f:
+            json.dump(out, f, separators=(",", ":"))
+        print(f"wrote {args.write_reference}")
+        return 0
+    from ogmbench.sim.content import compare_content, content_from_json
+
+    variants = (args.variants.split(",") if args.variants else
+                ["host", "npy-baseline", "numba-generic", "cv2-unoptimised"]
+                + [f"openblas-{c}" for c in OPENBLAS_CORES] + [f"ulp-{u}" for u in ULP_UFUNCS] + [RESTRICTED])
+    if variants[0] != "host":
+        variants.insert(0, "host")
+    results = {}
+    status = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for v in variants:
+            res = os.path.join(tmp, f"{v}.json")
+            proc = run_variant(args.job, v, res)
+            if proc.returncode:
+                print(f"{v}: failed ({proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode})")
+                status = 1
+                continue
+            with open(res) as f:
+                results[v] = content_from_json(json.load(f))
+            if v == "host":
+                print(f"host: {sum(len(a['_frames']) for a in results[v].values())} frames in "
+                      f"{len(results[v])} streams", flush=True)
+                continue
+            diff = compare_content(results["host"], results[v])
+            print(f"{v}: {'identical' if not diff else f'{len(diff)} differing array(s)'}", flush=True)
+            for line in diff[:12]:
+                print(f"    {line}")
+            status |= bool(diff)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
