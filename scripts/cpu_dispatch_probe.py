@@ -10,6 +10,8 @@ simulated scene) in a fresh subprocess per *variant* and compares its decoded co
 - ``numba-generic``: ``NUMBA_CPU_NAME=generic`` (no FMA, no AVX in numba's code);
 - ``cv2-unoptimised``: ``cv2.setUseOptimized(False)``;
 - ``openblas-<core>``: ``OPENBLAS_CORETYPE`` set to another kernel family;
+- ``torch-default``: ``ATEN_CPU_CAPABILITY=default`` (torch's kernels without AVX2/AVX-512);
+- ``onednn-sse41``: ``ONEDNN_MAX_CPU_ISA=SSE41`` (oneDNN's convolutions without AVX);
 - ``ulp-<ufunc>``: that numpy ufunc's float results nudged by one ulp (``np.nextafter``). A CPU
   with other SIMD kernels (AVX-512's SVML loops in numpy) gives results that differ from this
   machine's in the last bit, so a job whose output changes here is not bit-stable across CPUs
@@ -38,7 +40,8 @@ import tempfile
 ULP_UFUNCS = ("sin", "cos", "tan", "arcsin", "arccos", "arctan", "arctan2", "sinh", "cosh", "tanh",
               "exp", "exp2", "expm1", "log", "log2", "log10", "log1p", "cbrt", "power", "hypot")
 OPENBLAS_CORES = ("Sandybridge", "Nehalem", "Prescott")
-JOBS = ("sim-nuscenes", "sim-waymo", "traffic", "build")
+JOBS = ("sim-nuscenes", "sim-waymo", "traffic", "build", "evaluate")
+EVALUATED = ("last-frame", "cv-warp", "simvp", "lopr-det")  # the evaluate job's models
 REFERENCE_JOBS = ("sim-nuscenes", "sim-waymo", "traffic")
 
 
@@ -62,6 +65,10 @@ def variant_env(variant: str, numba_cache: str | None = None) -> dict:
             env["NUMBA_CACHE_DIR"] = numba_cache or tempfile.mkdtemp(prefix="numba-generic-")
         elif part.startswith("openblas-"):
             env["OPENBLAS_CORETYPE"] = part.split("-", 1)[1]
+        elif part == "torch-default":
+            env["ATEN_CPU_CAPABILITY"] = "default"
+        elif part == "onednn-sse41":
+            env["ONEDNN_MAX_CPU_ISA"] = "SSE41"
     return env
 
 
@@ -108,10 +115,11 @@ def run_job(job: str, out: str) -> dict:
 
     fmt = "waymo" if job == "sim-waymo" else "nuscenes"
     root = os.path.join(out, f"sim-{job}")
-    simulate(SimConfig(out=root, format=fmt, scenes=1, seconds=2.0, seed=3, workers=1,
+    seconds = 6.0 if job == "evaluate" else 2.0  # 61 frames: a few 5 + 30 frame windows
+    simulate(SimConfig(out=root, format=fmt, scenes=1, seconds=seconds, seed=3, workers=1,
                        camera_width=160, camera_height=90, all_cameras=(fmt == "nuscenes")),
              progress=False)
-    if job != "build":
+    if job in ("sim-nuscenes", "sim-waymo"):
         return content_to_json(dataset_content(root))
     import numpy as np
 
@@ -120,19 +128,44 @@ def run_job(job: str, out: str) -> dict:
     from ogmbench.sources.nuscenes import NuScenesSource
     from ogmbench.store import OgmStore
 
-    build_store(NuScenesSource(root, "v1.0-mini"), os.path.join(out, f"{job}.zarr"), BuildConfig(),
-                workers=1, progress=False)
-    store = OgmStore.open(os.path.join(out, f"{job}.zarr"))
+    path = os.path.join(out, f"{job}.zarr")
+    build_store(NuScenesSource(root, "v1.0-mini"), path, BuildConfig(), workers=1, progress=False)
+    store = OgmStore.open(path)
     col = _Collector()
+    if job == "evaluate":
+        from ogmbench.evaluate import EvalConfig, evaluate_model
+
+        split = store.scene(store.scene_names()[0]).split
+        for model in EVALUATED:
+            res = os.path.join(out, f"{model}.json")
+            evaluate_model(model, path, EvalConfig(split=split, stride=5, samples=2, bootstrap_resamples=200),
+                           out=res, progress=False)
+            with open(res) as f:
+                leaves = {}
+                _numeric_leaves(json.load(f).get("metrics", {}), "", leaves)
+            col.add(f"evaluate/{model}", "results", {k: np.asarray(v, np.float64) for k, v in leaves.items()})
+        return content_to_json(col.result())
     for name in store.scene_names():
         g = store.scene(name).group
         for key in sorted(g.array_keys()):
             a = np.asarray(g[key][:])
             for k in range(a.shape[0] if a.ndim else 1):
                 col.add(f"store/{name}/{key}", str(k), {key: a[k] if a.ndim else a})
-    from ogmbench.sim.content import content_to_json as to_json
+    return content_to_json(col.result())
 
-    return to_json(col.result())
+
+def _numeric_leaves(obj, prefix: str, out: dict) -> None:
+    """The numbers of a results JSON's metrics, by dotted path (lists of numbers kept whole)."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _numeric_leaves(v, f"{prefix}{k}.", out)
+    elif isinstance(obj, list) and obj and all(isinstance(v, (int, float)) or v is None for v in obj):
+        out[prefix[:-1]] = [float("nan") if v is None else v for v in obj]
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _numeric_leaves(v, f"{prefix}{i}.", out)
+    elif isinstance(obj, (int, float)) and not isinstance(obj, bool):
+        out[prefix[:-1]] = [obj]
 
 
 def child(args) -> int:

@@ -132,9 +132,10 @@ def check_against(reference: dict, fingerprint: dict, shape: tuple[int, int]) ->
         d = scene_drift(want[name], have[name], shape)
         ok = d["arrays"] in ([], ["ogm"]) and d["cells_at_most"] <= DRIFT_TOLERANCE
         status |= not ok
+        how = (f"at most {100 * d['cells_at_most']:.3f} % of cells ({d['tiles']} tiles of {TILE}x{TILE})"
+               if "ogm_tiles" in want[name] else "unknown (the reference has no tile signatures)")
         lines.append(f"  {name}: differs in {', '.join(d['arrays']) or 'tile signatures only'}; grid drift "
-                     f"at most {100 * d['cells_at_most']:.3f} % of cells ({d['tiles']} tiles of {TILE}x{TILE}) "
-                     f"{'within' if ok else 'beyond'} the tolerance of {100 * DRIFT_TOLERANCE:g} %")
+                     f"{how}, {'within' if ok else 'beyond'} the tolerance of {100 * DRIFT_TOLERANCE:g} %")
     return status, lines
 
 
