@@ -177,3 +177,62 @@ def test_map_expansion_mask(nusc):
         assert mask[4, 63:65, 63:65].any()           # in a lane
         big = m.get_map_mask((x, y, 400.0, 400.0), 0.0, layers, (200, 200))
         assert big[2].any()                          # sidewalks along the road
+
+
+def test_annotation_poses_equal_the_devkits_get_boxes(nusc):
+    """build-grids' box interpolation (libm arithmetic) against the devkit's own get_boxes, on
+    every LIDAR_TOP sample_data: key frames and the interpolated sweeps between them."""
+    from ogmbench.sources.nuscenes import annotation_poses
+
+    interpolated = 0
+    for sd in nusc.sample_data:
+        if sd["channel"] != "LIDAR_TOP":
+            continue
+        ours, theirs = annotation_poses(nusc, sd["token"]), nusc.get_boxes(sd["token"])
+        assert [a["token"] for a, _, _ in ours] == [b.token for b in theirs]
+        for (_, centre, q), box in zip(ours, theirs):
+            qb = box.orientation.q * (1 if np.dot(q, box.orientation.q) >= 0 else -1)
+            np.testing.assert_allclose(centre, box.center, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(q, qb, rtol=0, atol=1e-12)
+        interpolated += not sd["is_key_frame"] and len(ours) > 0
+    assert interpolated > 10
+
+
+def test_devkit_lidarseg_calls_run(nusc, tmp_path):
+    """The devkit finds a sweep's labels by its sample_data token, as in the real dataset."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    lidar = [sd for sd in nusc.sample_data if sd["channel"] == "LIDAR_TOP"]
+    assert all(nusc.get("lidarseg", sd["token"])["sample_data_token"] == sd["token"] for sd in lidar)
+    key = next(sd for sd in lidar if sd["is_key_frame"])
+    nusc.render_sample_data(key["token"], show_lidarseg=True, out_path=str(tmp_path / "ls.png"), verbose=False)
+    nusc.render_pointcloud_in_image(key["sample_token"], show_lidarseg=True, out_path=str(tmp_path / "pc.png"),
+                                    verbose=False)
+    assert (tmp_path / "ls.png").stat().st_size > 0 and (tmp_path / "pc.png").stat().st_size > 0
+    nusc.get_sample_lidarseg_stats(key["sample_token"], sort_by="count")
+    counts = np.bincount(np.fromfile(os.path.join(nusc.dataroot, nusc.get("lidarseg", key["token"])["filename"]),
+                                     np.uint8))
+    assert counts.sum() == len(np.fromfile(os.path.join(nusc.dataroot, key["filename"]), np.float32)) // 5
+
+
+def test_every_devkit_map_location_loads(nusc):
+    from nuscenes.map_expansion.map_api import NuScenesMap, locations
+
+    used = {nusc.get("log", s["log_token"])["location"] for s in nusc.scene}
+    for name in locations:
+        m = NuScenesMap(dataroot=nusc.dataroot, map_name=name)
+        assert (len(m.drivable_area) > 0) == (name in used)
+
+
+def test_devkit_egoposes_on_map_test_passes(nusc, monkeypatch):
+    """The devkit's own map test (nuscenes/map_expansion/tests/test_all_maps.py): every ego pose
+    of every scene on the drivable area of its location's map."""
+    import unittest
+
+    from nuscenes.map_expansion.tests.test_all_maps import TestAllMaps
+
+    monkeypatch.setenv("NUSCENES", nusc.dataroot)
+    result = unittest.TestResult()
+    TestAllMaps("test_egoposes_on_map").run(result)
+    assert result.testsRun == 1 and not result.failures and not result.errors, result.failures + result.errors

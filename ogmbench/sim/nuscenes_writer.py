@@ -27,7 +27,7 @@ import numpy as np
 from ogmbench.sim import labels as L
 from ogmbench.sim import sensors as S
 from ogmbench.sim.map_expansion import scene_map_geometry, token, write_map_json
-from ogmbench.sim.scene import SceneSim
+from ogmbench.sim.scene import LOCATIONS, SceneSim
 
 LIDAR_HZ, CAMERA_HZ, SAMPLE_HZ = 20, 12, 2
 ANNOTATION_RANGE = 60.0  # m from the ego, as nuScenes annotates within its sensors' reach
@@ -97,7 +97,9 @@ def write_scene(sc: SceneSim, dataroot: str, version: str, seconds: float, cam_s
                 ret.points.tofile(os.path.join(dataroot, fname))
                 seg = f"lidarseg/{version}/{sd_toks[k]}_lidarseg.bin"
                 ret.label.astype(np.uint8).tofile(os.path.join(dataroot, seg))
-                T["lidarseg"].append({"token": tok("lidarseg", k), "sample_data_token": sd_toks[k], "filename": seg})
+                # the devkit finds a sweep's labels by its sample_data token (lidarseg.token ==
+                # sample_data_token in the real dataset)
+                T["lidarseg"].append({"token": sd_toks[k], "sample_data_token": sd_toks[k], "filename": seg})
                 width = height = 0
                 if key:
                     _annotate(sc, T, tok, sample_i, t, ret, ann_counts)
@@ -198,6 +200,9 @@ def write_tables(dataroot: str, version: str, per_scene: list[dict], channels: l
         tables["map"].append({"token": mtok, "log_tokens": by_loc[loc], "category": "semantic_prior",
                               "filename": fname})
         write_map_json(dataroot, loc, [T["_map"] for T in per_scene if T["log"][0]["location"] == loc])
+    for loc in LOCATIONS:  # every location the devkit knows, so tools that load them all work
+        if loc not in by_loc:
+            write_map_json(dataroot, loc, [])  # a valid map without polygons
     vdir = os.path.join(dataroot, version)
     os.makedirs(vdir, exist_ok=True)
     for name, recs in tables.items():
