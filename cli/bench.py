@@ -63,28 +63,47 @@ def evaluation(windows: bool, evaluate_1000: bool, cv_warp: bool, as_json: bool)
 
 
 @bench.command("ground")
+@click.option("--dataset", type=click.Choice(["nuscenes", "kitti"]), default="nuscenes", show_default=True,
+              help="nuscenes: lidarseg labels; kitti: SemanticKITTI labels (needs --dataroot).")
 @click.option("--dataroot", "dataroots", type=click.Path(file_okay=False), multiple=True,
-              help="nuScenes dataroot with lidarseg; repeat for several (default: simulate now, "
-                   "see --terrain).")
-@click.option("--version", default="v1.0-mini", show_default=True)
+              help="nuScenes dataroot with lidarseg, or KITTI folder holding sequences/ (kitti); repeat "
+                   "for several (nuscenes default: simulate now, see --terrain).")
+@click.option("--version", default="v1.0-mini", show_default=True, help="nuscenes only.")
+@click.option("--sequences", default=None,
+              help="kitti: comma-separated sequences, e.g. 00,08 (default: all with labels).")
+@click.option("--sensor-height", default=None, type=float,
+              help="kitti: the velodyne's height above the ground (m; default 1.73).")
 @click.option("--max-sweeps", default=400, show_default=True, type=click.IntRange(min=1),
               help="Labelled sweeps read from each dataroot.")
 @click.option("--terrain", type=click.Choice(["flat", "varied", "both"]), default="both", show_default=True,
               help="Without --dataroot: simulate 3 seeds x 1 scene of 2 s on this terrain (both: one "
                    "report each).")
 @click.option("--compare", type=click.Choice(["patchworkpp"]), multiple=True,
-              help="Also run this method on the same sweeps (patchworkpp: pip install -e '.[patchworkpp]').")
+              help="Also run this method on the same sweeps (patchworkpp: pip install -e '.[patchworkpp]'; "
+                   "kitti: run whenever it is installed).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of text.")
-def ground(dataroots: tuple[str, ...], version: str, max_sweeps: int, terrain: str, compare: tuple[str, ...],
+def ground(dataset: str, dataroots: tuple[str, ...], version: str, sequences: str | None,
+           sensor_height: float | None, max_sweeps: int, terrain: str, compare: tuple[str, ...],
            as_json: bool) -> None:
     """Ground segmentation precision/recall per class and range band against lidarseg labels,
-    with the time per sweep (and Patchwork++ on the same sweeps with --compare patchworkpp)."""
+    with the time per sweep (and Patchwork++ on the same sweeps with --compare patchworkpp).
+
+    With --dataset kitti: precision, recall and F1 of the ground class per range band against
+    SemanticKITTI labels (ground: 40 road, 44 parking, 48 sidewalk, 49 other-ground, 60
+    lane-marking, 72 terrain; 0 unlabeled and 1 outlier not scored), and Patchwork++ on the same
+    scans when pypatchworkpp is installed."""
     import tempfile
 
     from cli._user_errors import user_errors
     from ogmbench.bench import machine_summary
     from ogmbench.bench.ground import bench_ground, format_ground_report
 
+    if dataset == "kitti":
+        _ground_kitti(dataroots, sequences, sensor_height, max_sweeps, compare, as_json)
+        return
+    for value, hint in ((sequences, "--sequences"), (sensor_height, "--sensor-height")):
+        if value is not None:
+            raise click.BadParameter("only with --dataset kitti", param_hint=hint)
     with tempfile.TemporaryDirectory() as tmp, user_errors():
         sets = {"given": list(dataroots)} if dataroots else {}
         if not dataroots:
@@ -110,3 +129,25 @@ def ground(dataroots: tuple[str, ...], version: str, max_sweeps: int, terrain: s
         click.echo(f"machine: {results['machine']}")
         for k, r in results["ground"].items():
             click.echo(f"\n[{k}] " + format_ground_report(r))
+
+
+def _ground_kitti(dataroots, sequences, sensor_height, max_sweeps, compare, as_json) -> None:
+    from cli._user_errors import first_line, user_errors
+    from ogmbench.bench import machine_summary
+    from ogmbench.bench.ground import bench_ground_kitti, format_ground_report_kitti
+
+    if not dataroots:
+        raise click.UsageError("--dataset kitti needs --dataroot (the folder holding sequences/)")
+    with user_errors():
+        try:
+            result = bench_ground_kitti(list(dataroots), sequences=sequences, max_sweeps=max_sweeps,
+                                        compare=compare or None, sensor_height=sensor_height)
+        except ValueError as exc:
+            raise click.ClickException(first_line(exc)) from None
+    results = {"machine": machine_summary(), "ground": {"kitti": result}}
+    if as_json:
+        click.echo(json.dumps(results, indent=2))
+    else:
+        click.echo("ogmbench bench ground --dataset kitti (measured in this run)")
+        click.echo(f"machine: {results['machine']}")
+        click.echo("\n[kitti] " + format_ground_report_kitti(result))

@@ -16,9 +16,11 @@ def _names(value: str) -> tuple[str, ...]:
 
 
 @click.command("build-grids")
-@click.option("--dataset", type=click.Choice(["nuscenes", "waymo", "pointclouds"]), required=True)
+@click.option("--dataset", type=click.Choice(["nuscenes", "waymo", "pointclouds", "kitti"]),
+              required=True)
 @click.option("--dataroot", type=click.Path(file_okay=False), required=True,
-              help="nuScenes dataroot, folder of Waymo .tfrecord segments, or folder of scans.")
+              help="nuScenes dataroot, folder of Waymo .tfrecord segments, folder of scans, or "
+                   "KITTI folder holding sequences/.")
 @click.option("--version", default="v1.0-trainval", show_default=True,
               help="nuScenes version folder (nuscenes only).")
 @click.option("--poses", "poses_csv", type=click.Path(dir_okay=False), default=None,
@@ -27,7 +29,13 @@ def _names(value: str) -> tuple[str, ...]:
               help="pointclouds: ego_from_sensor as 'x,y,z,qw,qx,qy,qz' (default: scans are in "
                    "the ego frame).")
 @click.option("--sensor-height", default=None, type=float,
-              help="pointclouds without --sensor-extrinsic: sensor height above the ego origin (m).")
+              help="pointclouds without --sensor-extrinsic, and kitti (default 1.73): sensor "
+                   "height above the ego origin on the ground (m).")
+@click.option("--sequences", default=None,
+              help="kitti: comma-separated sequences to read, e.g. 00,08 (default: all).")
+@click.option("--split", "split", type=click.Choice(["train", "val", "test", "semantickitti"]),
+              default=None, help="kitti: the split of every sequence, or semantickitti (train "
+              "00-07, 09, 10; val 08; test 11-21); default sha256 of the scene name.")
 @click.option("--lasers", default="TOP", show_default=True,
               help="waymo: comma-separated lasers of a sweep (TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, "
                    "REAR) or 'all'.")
@@ -61,9 +69,10 @@ def _names(value: str) -> tuple[str, ...]:
               help="x_min,x_max,y_min,y_max of the ego vehicle in its frame (returns inside "
                    "are dropped), or 'none'.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_height, lasers,
-                returns, out, workers, executor, address, overwrite, strict, scenes, cameras, map_layers,
-                grid_size, resolution, fusion, decay, conflict_reset, ego_body, progress):
+def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_height, sequences,
+                split, lasers, returns, out, workers, executor, address, overwrite, strict, scenes,
+                cameras, map_layers, grid_size, resolution, fusion, decay, conflict_reset, ego_body,
+                progress):
     """Turn raw driving logs into a Zarr store of L-OGMs, camera frames and map rasters.
 
     Exit status: 0 built (per-frame faults are skipped and counted), 1 a fatal error (bad
@@ -101,10 +110,22 @@ def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_
             options["sensor_extrinsic"] = sensor_extrinsic
         if sensor_height is not None:
             options["sensor_height"] = sensor_height
+    elif dataset == "kitti":
+        if sequences is not None:
+            options["sequences"] = sequences
+        if sensor_height is not None:
+            options["sensor_height"] = sensor_height
+        if split is not None:
+            options["split"] = split
+    if dataset != "kitti":
+        for value, hint in ((sequences, "--sequences"), (split, "--split")):
+            if value is not None:
+                raise click.BadParameter("only with --dataset kitti", param_hint=hint)
     with user_errors():
         source = open_source(dataset, dataroot, **options)
+        occupancy = OccupancyParams(ego_body=body)
         config = BuildConfig(grid=GridSpec(grid_size, grid_size, resolution),
-                             occupancy=OccupancyParams(ego_body=body),
+                             occupancy=occupancy,
                              fusion=FusionParams(mode=fusion, decay=decay,
                                                  conflict_reset=conflict_reset),
                              cameras=_names(cameras), map_layers=_names(map_layers), strict=strict)

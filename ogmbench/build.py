@@ -52,9 +52,14 @@ class BuildConfig:
     strict: bool = False
 
     def to_attrs(self) -> dict:
-        """JSON-ready dict of the options (tuples become lists)."""
+        """JSON-ready dict of the options (tuples become lists), as they run: without
+        ``occupancy.ground_origin_height`` the segmenter takes the sensor's height from each
+        sweep's ``ego_from_sensor``, so ``ground.origin_height`` says so (each scene records the
+        heights used, ``ground_origin_height_m``) instead of showing a default that never ran."""
         d = asdict(self)
         d.pop("strict")
+        if self.occupancy.ground_origin_height is None:
+            d["occupancy"]["ground"]["origin_height"] = "ego_from_sensor"
         return _jsonable(d)
 
 
@@ -116,10 +121,13 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
     filt = OccupancyFilter(grid, config.fusion)
     ogm, stamps, poses, frame_sweeps, frame_boxes = [], [], [], [], []
     with_boxes = any(s.boxes is not None for s in sweeps)
+    heights = set()  # the ground segmenter's origin heights, as they ran
     for i, sweep in enumerate(sweeps):
         try:
             points = sweep.load_points()
             state, stats = sweep_measurement(points, sweep.ego_from_sensor, grid, config.occupancy)
+            heights.add(round(float(sweep.ego_from_sensor[2, 3]) if config.occupancy.ground_origin_height is None
+                              else float(config.occupancy.ground_origin_height), 4))
         except FrameError as exc:  # bad data only: a bug elsewhere keeps its traceback
             message = str(exc) if sweep.path in str(exc) else f"{sweep.path}: {exc}"
             if config.strict:
@@ -181,7 +189,7 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
             ego_pose=np.stack(poses) if t else np.zeros((0, 4, 4)),
             split=info.split, location=info.location, camera=camera, map=maps,
             boxes=scene_boxes(frame_boxes) if with_boxes else None,
-            sweeps=len(sweeps), skipped=dict(report.skipped))
+            sweeps=len(sweeps), skipped=dict(report.skipped), ground_origin_height_m=sorted(heights))
     except OSError as exc:  # a full disk, a read-only file system: fatal for the whole run
         raise StoreError(f"{store_path}: cannot write scene {info.name}: "
                          f"{exc.strerror or exc} (the scene stays incomplete; complete scenes "

@@ -248,3 +248,29 @@ def test_without_open3d_pcd_is_a_one_line_error_and_bin_still_works(tmp_path, mo
     write_csv(tmp_path / "b" / "poses.csv", [(0, [0, 0, 0], [1, 0, 0, 0])])
     src = PointCloudSource(str(tmp_path / "b"))
     assert src.open_scene(src.scenes()[0]).sweeps()[0].load_points().shape == (4, 50)
+
+
+def test_the_store_records_the_sensor_height_that_ran(tmp_path):
+    """With an extrinsic the sensor height is its z (1.73), never the 1.8 default; the build
+    record says the segmenter took its height from ego_from_sensor, each scene which one."""
+    from ogmbench.build import BuildConfig, build_store
+    from ogmbench.store import OgmStore
+
+    ys, zs = np.meshgrid(np.linspace(-3, 3, 61), np.linspace(-1.4, 0.3, 10))
+    wall = np.stack([np.full(ys.size, 6.0), ys.ravel(), zs.ravel(), np.ones(ys.size)], axis=1)
+    d = tmp_path / "drive"
+    d.mkdir()
+    for k in range(3):
+        write_bin(d / f"{k:06d}.bin", wall)
+    write_csv(d / "poses.csv", [(k * 100_000, [0, 0, 0], [1, 0, 0, 0]) for k in range(3)])
+    src = PointCloudSource(str(d), sensor_extrinsic="0, 0, 1.73, 1, 0, 0, 0")
+    assert src.sensor_height == 1.73
+    assert PointCloudSource(str(d)).sensor_height == 1.8
+    with pytest.raises(SourceError, match="contradicts the sensor_extrinsic"):
+        PointCloudSource(str(d), sensor_extrinsic="0, 0, 1.73, 1, 0, 0, 0", sensor_height=1.8)
+    out = tmp_path / "s.zarr"
+    build_store(src, out, BuildConfig(cameras=(), map_layers=()), workers=1, progress=False)
+    store = OgmStore.open(out)
+    assert store.attrs["source_config"]["sensor_height"] == 1.73
+    assert store.attrs["build"]["occupancy"]["ground"]["origin_height"] == "ego_from_sensor"
+    assert store.scene("drive").group.attrs["ground_origin_height_m"] == [1.73]

@@ -1,4 +1,5 @@
-"""Ground segmentation quality against nuScenes-lidarseg labels (``ogmbench bench ground``).
+"""Ground segmentation quality against nuScenes-lidarseg labels (``ogmbench bench ground``), and
+against SemanticKITTI labels (``--dataset kitti``, :func:`bench_ground_kitti`).
 
 Works on any dataroot with lidarseg (the simulator writes labels for every lidar file; real
 nuScenes-lidarseg labels key frames). Points go through the same selection as the build
@@ -9,6 +10,14 @@ non-ground), the share of every lidarseg class labelled right, and the time per 
 process CPU time). With
 ``compare=("patchworkpp",)`` Patchwork++ (``pypatchworkpp``, the ``patchworkpp`` extra) runs on
 the very same selected points, its time measured the same way.
+
+SemanticKITTI (:func:`bench_ground_kitti`): ground is :data:`SEMANTICKITTI_GROUND` (40 road, 44
+parking, 48 sidewalk, 49 other-ground, 60 lane-marking, 72 terrain) and 0 unlabeled, 1 outlier
+and 70 vegetation are not scored, the protocol of Patchwork++'s paper and of its
+``python/examples/evaluate_semantickitti.py`` (``--eval_protocol patchworkpp``); reported per method and range band:
+precision, recall and F1 of the ground class (counts pooled over the scans), the share of every
+class labelled right and the time per scan. Patchwork++ runs on the same points whenever
+``pypatchworkpp`` is importable.
 """
 from __future__ import annotations
 
@@ -22,7 +31,6 @@ import numpy as np
 from ogmbench.grid import transform_matrix
 from ogmbench.ground import segment_ground
 from ogmbench.occupancy import OccupancyParams, select_returns
-from ogmbench.sources.nuscenes import load_nuscenes, read_lidar_points
 
 GROUND_PREFIX = "flat."
 IGNORED = ("noise", "vehicle.ego")
@@ -78,12 +86,9 @@ def _scores(c: dict) -> dict:
             "nonground_precision": tp / max(tp + fp, 1), "nonground_recall": tp / max(tp + fn, 1)}
 
 
-def bench_ground(dataroots, version: str, max_sweeps: int = 400,
-                 params: OccupancyParams = OccupancyParams(), compare=()) -> dict:
-    """Confusion of :func:`segment_ground` (and of each method in ``compare``) against lidarseg
-    labels over up to ``max_sweeps`` sweeps of each dataroot in ``dataroots``."""
-    if isinstance(dataroots, str):
-        dataroots = [dataroots]
+def _make_methods(params: OccupancyParams, compare) -> dict:
+    """name -> segmenter ``(sensor points <3, n>, sensor height) -> ground mask``: ours, and
+    each method of ``compare``."""
     unknown = [m for m in compare if m not in METHODS[1:]]
     if unknown:
         raise ValueError(f"--compare: unknown method {unknown[0]!r}; choose from {', '.join(METHODS[1:])}")
@@ -98,11 +103,74 @@ def bench_ground(dataroots, version: str, max_sweeps: int = 400,
     methods = {"ogmbench": ours}
     if "patchworkpp" in compare:
         methods["patchworkpp"] = _Patchwork()
-    conf = {m: defaultdict(_empty) for m in methods}
-    by_class = {m: defaultdict(lambda: [0, 0]) for m in methods}
-    seconds = dict.fromkeys(methods, 0.0)
-    cpu_seconds = dict.fromkeys(methods, 0.0)
-    sweeps = 0
+    return methods
+
+
+class _Tally:
+    """Confusion per method and range band, share right per class, and time per sweep."""
+
+    def __init__(self, methods: dict):
+        self.methods = methods
+        self.conf = {m: defaultdict(_empty) for m in methods}
+        self.by_class = {m: defaultdict(lambda: [0, 0]) for m in methods}
+        self.seconds = dict.fromkeys(methods, 0.0)
+        self.cpu_seconds = dict.fromkeys(methods, 0.0)
+        self.sweeps = 0
+
+    def add(self, sensor: np.ndarray, height: float, valid: np.ndarray, truth: np.ndarray,
+            band: np.ndarray, classes: np.ndarray, names: dict) -> None:
+        """One sweep: ``sensor`` <3, n> selected points; ``valid`` <n> those scored; ``truth``,
+        ``band`` and ``classes`` per scored point (ground or not, band index, label value)."""
+        for m, fn in self.methods.items():
+            if self.sweeps == 0:
+                fn(sensor, height)  # compile / initialise outside the timing
+            start, cpu = time.perf_counter(), time.process_time()
+            found = fn(sensor, height)
+            self.seconds[m] += time.perf_counter() - start
+            self.cpu_seconds[m] += time.process_time() - cpu
+            found = found[valid]
+            _add(self.conf[m]["all"], truth, found)
+            for k, (lo, hi) in enumerate(BANDS):
+                sel = band == k
+                _add(self.conf[m][band_name(lo, hi)], truth[sel], found[sel])
+            right = found == truth
+            for v in np.unique(classes):
+                sel = classes == v
+                cnt = self.by_class[m][names.get(int(v), "?")]
+                cnt[0] += int(np.count_nonzero(right[sel]))
+                cnt[1] += int(np.count_nonzero(sel))
+        self.sweeps += 1
+
+    def results(self, scores=None, **head) -> dict:
+        scores = scores or _scores
+        out = {"sweeps": self.sweeps, **head, "methods": {}}
+        for m in self.methods:
+            bands = {band_name(lo, hi): scores(self.conf[m][band_name(lo, hi)]) for lo, hi in BANDS}
+            out["methods"][m] = {
+                "ms_per_sweep": 1e3 * self.seconds[m] / max(self.sweeps, 1),
+                "cpu_ms_per_sweep": 1e3 * self.cpu_seconds[m] / max(self.sweeps, 1),
+                "all": scores(self.conf[m]["all"]),
+                "bands": bands,
+                "class_correct": {k: round(v[0] / max(v[1], 1), 4)
+                                  for k, v in sorted(self.by_class[m].items())},
+                "class_points": {k: v[1] for k, v in sorted(self.by_class[m].items())},
+            }
+        return out
+
+
+def _band_index(sensor: np.ndarray) -> np.ndarray:
+    return np.searchsorted([b[1] for b in BANDS[:-1]], np.hypot(sensor[0], sensor[1]), side="right")
+
+
+def bench_ground(dataroots, version: str, max_sweeps: int = 400,
+                 params: OccupancyParams = OccupancyParams(), compare=()) -> dict:
+    """Confusion of :func:`segment_ground` (and of each method in ``compare``) against lidarseg
+    labels over up to ``max_sweeps`` sweeps of each dataroot in ``dataroots``."""
+    from ogmbench.sources.nuscenes import load_nuscenes, read_lidar_points
+
+    if isinstance(dataroots, str):
+        dataroots = [dataroots]
+    tally = _Tally(_make_methods(params, compare))
     for dataroot in dataroots:
         nusc = load_nuscenes(dataroot, version)
         if not getattr(nusc, "lidarseg", None):
@@ -127,41 +195,150 @@ def bench_ground(dataroots, version: str, max_sweeps: int = 400,
             lab = labels[keep]
             valid = lut_valid[lab]
             truth = lut_ground[lab][valid]
-            rng = np.hypot(sensor[0], sensor[1])[valid]
-            band = np.searchsorted([b[1] for b in BANDS[:-1]], rng, side="right")
-            height = float(ego_from_sensor[2, 3])
-            for m, fn in methods.items():
-                if sweeps == 0:
-                    fn(sensor, height)  # compile / initialise outside the timing
-                start, cpu = time.perf_counter(), time.process_time()
-                found = fn(sensor, height)
-                seconds[m] += time.perf_counter() - start
-                cpu_seconds[m] += time.process_time() - cpu
-                found = found[valid]
-                _add(conf[m]["all"], truth, found)
-                for k, (lo, hi) in enumerate(BANDS):
-                    sel = band == k
-                    _add(conf[m][band_name(lo, hi)], truth[sel], found[sel])
-                right = found == truth
-                for v in np.unique(lab[valid]):
-                    sel = lab[valid] == v
-                    cnt = by_class[m][names.get(int(v), "?")]
-                    cnt[0] += int(np.count_nonzero(right[sel]))
-                    cnt[1] += int(np.count_nonzero(sel))
-            sweeps += 1
-    out = {"sweeps": sweeps, "dataroots": list(dataroots), "load_avg_1min": os.getloadavg()[0],
-           "methods": {}}
-    for m in methods:
-        bands = {band_name(lo, hi): _scores(conf[m][band_name(lo, hi)]) for lo, hi in BANDS}
-        out["methods"][m] = {
-            "ms_per_sweep": 1e3 * seconds[m] / max(sweeps, 1),
-            "cpu_ms_per_sweep": 1e3 * cpu_seconds[m] / max(sweeps, 1),
-            "all": _scores(conf[m]["all"]),
-            "bands": bands,
-            "class_correct": {k: round(v[0] / max(v[1], 1), 4) for k, v in sorted(by_class[m].items())},
-            "class_points": {k: v[1] for k, v in sorted(by_class[m].items())},
-        }
-    return out
+            band = _band_index(sensor)[valid]
+            tally.add(sensor, float(ego_from_sensor[2, 3]), valid, truth, band, lab[valid], names)
+    return tally.results(dataroots=list(dataroots), load_avg_1min=os.getloadavg()[0])
+
+
+# ----- SemanticKITTI -------------------------------------------------------------------------
+#: SemanticKITTI's raw label values (semantic-kitti.yaml), for the per-class report.
+SEMANTICKITTI_NAMES = {
+    0: "unlabeled", 1: "outlier", 10: "car", 11: "bicycle", 13: "bus", 15: "motorcycle",
+    16: "on-rails", 18: "truck", 20: "other-vehicle", 30: "person", 31: "bicyclist",
+    32: "motorcyclist", 40: "road", 44: "parking", 48: "sidewalk", 49: "other-ground",
+    50: "building", 51: "fence", 52: "other-structure", 60: "lane-marking", 70: "vegetation",
+    71: "trunk", 72: "terrain", 80: "pole", 81: "traffic-sign", 99: "other-object",
+    252: "moving-car", 253: "moving-bicyclist", 254: "moving-person",
+    255: "moving-motorcyclist", 256: "moving-on-rails", 257: "moving-bus", 258: "moving-truck",
+    259: "moving-other-vehicle"}
+#: Ground as Patchwork++'s SemanticKITTI evaluation counts it: road, parking, sidewalk,
+#: other-ground, lane-marking and terrain.
+SEMANTICKITTI_GROUND = (40, 44, 48, 49, 60, 72)
+#: Not scored: unlabeled, outlier and vegetation (ground or not by height: Patchwork++ leaves it out).
+SEMANTICKITTI_EXCLUDED = (0, 1, 70)
+#: The KITTI bench's point selection: as the build's, but no ego-body box (the default box is
+#: the nuScenes car around a rear-axle origin; KITTI's ego origin is under the velodyne).
+KITTI_PARAMS = OccupancyParams(ego_body=None)
+
+
+def _kitti_scores(c: dict) -> dict:
+    s = _scores(c)
+    p, r = s["ground_precision"], s["ground_recall"]
+    s["ground_f1"] = 2 * p * r / (p + r) if p + r > 0 else 0.0
+    return s
+
+
+def patchworkpp_available() -> bool:
+    try:
+        import pypatchworkpp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def bench_ground_kitti(dataroots, sequences=None, max_sweeps: int = 400,
+                       params: OccupancyParams = KITTI_PARAMS, compare=None,
+                       sensor_height: float | None = None,
+                       ground_classes=SEMANTICKITTI_GROUND,
+                       excluded_classes=SEMANTICKITTI_EXCLUDED) -> dict:
+    """Precision, recall and F1 of the ground class of :func:`segment_ground` (and of each
+    method in ``compare``) against SemanticKITTI labels, per range band and over all, on up to
+    ``max_sweeps`` labelled scans of each dataroot (in sequence order).
+
+    :param dataroots: KITTI folder(s) holding ``sequences/`` (see :mod:`ogmbench.sources.kitti`).
+    :param sequences: sequences to read (None: all).
+    :param compare: methods also run on the same points; None: Patchwork++ when
+        ``pypatchworkpp`` is importable (``not_scored`` says so when it is not).
+    :param sensor_height: the velodyne's height above the ground (None: the source's 1.73 m).
+    :param ground_classes: label values that are ground; ``excluded_classes``: not scored
+        (default: unlabeled, outlier and vegetation, as the Patchwork++ paper; ``(0, 1)`` scores
+        vegetation as non-ground).
+
+    Scans whose points or labels cannot be read are skipped and counted (``skipped``).
+    """
+    from ogmbench.errors import FrameError, SourceError
+    from ogmbench.sources.kitti import KittiSource, read_labels
+
+    if isinstance(dataroots, (str, os.PathLike)):
+        dataroots = [dataroots]
+    not_scored = {}
+    if compare is None:
+        if patchworkpp_available():
+            compare = ("patchworkpp",)
+        else:
+            compare = ()
+            not_scored["patchworkpp"] = "not installed (pip install -e '.[patchworkpp]')"
+    tally = _Tally(_make_methods(params, tuple(compare)))
+    lut_valid = np.ones(1 << 16, bool)
+    lut_valid[list(excluded_classes)] = False
+    lut_ground = np.zeros(1 << 16, bool)
+    lut_ground[list(ground_classes)] = True
+    body = np.asarray(params.ego_body or (0, 0, 0, 0), dtype=np.float64)
+    skipped, read_sequences = [], []
+    options = {} if sensor_height is None else {"sensor_height": sensor_height}
+    for dataroot in dataroots:
+        source = KittiSource(os.fspath(dataroot), sequences=sequences, **options)
+        done, labelled = 0, 0
+        for info in source.scenes():
+            if done >= max_sweeps:
+                break
+            reader = source.open_scene(info)
+            read_sequences.append(info.name)
+            for sweep, label_path in zip(reader.sweeps(), reader.label_paths):
+                if label_path is None:
+                    continue
+                labelled += 1
+                if done >= max_sweeps:
+                    break
+                try:
+                    points = sweep.load_points()
+                    labels = read_labels(label_path, points.shape[1])
+                except FrameError as exc:
+                    skipped.append(str(exc).splitlines()[0])
+                    continue
+                sensor, _, keep, _, _, _ = select_returns(points, sweep.ego_from_sensor,
+                                                          params.min_range, body,
+                                                          params.ego_body is not None)
+                lab = labels[keep]
+                valid = lut_valid[lab]
+                truth = lut_ground[lab][valid]
+                band = _band_index(sensor)[valid]
+                tally.add(sensor, float(sweep.ego_from_sensor[2, 3]), valid, truth, band,
+                          lab[valid], SEMANTICKITTI_NAMES)
+                done += 1
+        if not labelled:
+            raise SourceError(f"kitti: no SemanticKITTI labels (sequences/NN/labels/NNNNNN.label) "
+                              f"in {os.fspath(dataroot)} for the chosen sequences")
+    return tally.results(
+        scores=_kitti_scores, dataroots=[os.fspath(d) for d in dataroots],
+        scenes=read_sequences, load_avg_1min=os.getloadavg()[0],
+        ground_classes={int(v): SEMANTICKITTI_NAMES.get(int(v), str(v)) for v in ground_classes},
+        excluded_classes={int(v): SEMANTICKITTI_NAMES.get(int(v), str(v)) for v in excluded_classes},
+        skipped=len(skipped), skipped_examples=skipped[:10], not_scored=not_scored)
+
+
+def format_ground_report_kitti(res: dict) -> str:
+    """The table ``ogmbench bench ground --dataset kitti`` prints."""
+    lines = [f"{res['sweeps']} labelled scans of {', '.join(res['scenes']) or 'no sequence'} from "
+             f"{len(res['dataroots'])} dataroot(s); load average {res['load_avg_1min']:.2f} at the "
+             "end (times are shared-machine times)",
+             "ground = " + ", ".join(f"{k} {v}" for k, v in res["ground_classes"].items())
+             + "; not scored: " + ", ".join(f"{k} {v}" for k, v in res["excluded_classes"].items())]
+    lines.append(f"{'method':12s} {'band m':>7s} {'precision':>9s} {'recall':>7s} {'F1':>7s} "
+                 f"{'ground':>8s} {'nonground':>9s}")
+    for m, r in res["methods"].items():
+        for name, s in list(r["bands"].items()) + [("all", r["all"])]:
+            lines.append(f"{m:12s} {name:>7s} {s['ground_precision']:9.4f} {s['ground_recall']:7.4f} "
+                         f"{s['ground_f1']:7.4f} {s['ground_points']:8d} {s['nonground_points']:9d}")
+    for m, r in res["methods"].items():
+        lines.append(f"{m}: {r['ms_per_sweep']:.2f} ms per scan ({r['cpu_ms_per_sweep']:.2f} ms "
+                     "CPU); share right per class: "
+                     + ", ".join(f"{k} {v:.3f}" for k, v in r["class_correct"].items()))
+    for m, why in res["not_scored"].items():
+        lines.append(f"{m}: {why}, not scored")
+    if res["skipped"]:
+        lines.append(f"skipped: {res['skipped']} unreadable scan(s), e.g. {res['skipped_examples'][0]}")
+    return "\n".join(lines)
 
 
 def format_ground_report(res: dict) -> str:

@@ -5,7 +5,7 @@ from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInf
 __all__ = ["CameraImage", "FrameError", "LidarSweep", "SceneInfo", "SceneReader", "Source",
            "SourceError", "hash_split"]
 
-DATASETS = ("nuscenes", "waymo", "pointclouds")
+DATASETS = ("nuscenes", "waymo", "pointclouds", "kitti")
 
 
 def open_source(dataset: str, dataroot: str, **options) -> Source:
@@ -22,4 +22,8 @@ def open_source(dataset: str, dataroot: str, **options) -> Source:
         from ogmbench.sources.pointclouds import PointCloudSource
 
         return PointCloudSource(dataroot, **options)
+    if dataset == "kitti":
+        from ogmbench.sources.kitti import KittiSource
+
+        return KittiSource(dataroot, **options)
     raise SourceError(f"unknown dataset {dataset!r}; known: {', '.join(DATASETS)}")

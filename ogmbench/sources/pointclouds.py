@@ -59,6 +59,8 @@ from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInf
                                    SweepLimits, check_sweep, hash_split)
 from ogmbench.store import safe_scene_name
 
+DEFAULT_SENSOR_HEIGHT = 1.8  # m, a roof-mounted sensor, when neither height nor extrinsic is given
+
 __all__ = ["PointCloudSource", "PointCloudSceneReader", "parse_extrinsic", "read_poses_csv",
            "read_scan", "SCAN_SUFFIXES"]
 
@@ -280,7 +282,9 @@ class PointCloudSource:
     :param match_tolerance_us: largest |scan time - row time| in timestamp matching.
     :param sensor_extrinsic: ``(x, y, z, qw, qx, qy, qz)`` of ``ego_from_sensor`` (or the same as
         a string): scans are in the sensor frame. None: scans are in the ego frame.
-    :param sensor_height: with ``sensor_extrinsic=None``, the sensor's height above the ego origin.
+    :param sensor_height: the sensor's height above the ego origin: with ``sensor_extrinsic``
+        its z (None takes it from there; another value is refused), else default 1.8 m. The
+        store records the value that ran.
     :param bin_fields: float32 values per point in ``.bin`` scans (4 or 5).
     :param split: split of every scene; None for :func:`hash_split` of the scene name.
     """
@@ -291,7 +295,7 @@ class PointCloudSource:
     timestamp_unit: str = "us"
     match_tolerance_us: int = 500
     sensor_extrinsic: tuple[float, ...] | str | None = None
-    sensor_height: float = 1.8
+    sensor_height: float | None = None
     bin_fields: int = 4
     split: str | None = None
     name: ClassVar[str] = "pointclouds"
@@ -311,11 +315,19 @@ class PointCloudSource:
                 and self.match_tolerance_us >= 0):
             raise SourceError(f"pointclouds: match_tolerance_us must be an integer >= 0, "
                               f"got {self.match_tolerance_us!r}")
-        if not (isinstance(self.sensor_height, (int, float)) and math.isfinite(self.sensor_height)):
+        if self.sensor_height is not None and not (isinstance(self.sensor_height, (int, float))
+                                                   and math.isfinite(self.sensor_height)):
             raise SourceError(f"pointclouds: sensor_height must be a number, "
                               f"got {self.sensor_height!r}")
         if self.sensor_extrinsic is not None:
             object.__setattr__(self, "sensor_extrinsic", parse_extrinsic(self.sensor_extrinsic))
+            z = float(self.sensor_extrinsic[2])
+            if self.sensor_height is not None and float(self.sensor_height) != z:
+                raise SourceError(f"pointclouds: sensor_height {self.sensor_height} contradicts the "
+                                  f"sensor_extrinsic's z {z}; give one of them")
+            object.__setattr__(self, "sensor_height", z)  # what the build uses, recorded as such
+        elif self.sensor_height is None:
+            object.__setattr__(self, "sensor_height", DEFAULT_SENSOR_HEIGHT)
         if self.split is not None and self.split not in ("train", "val", "test"):
             raise SourceError(f"pointclouds: split must be train, val or test, got {self.split!r}")
 
