@@ -352,6 +352,12 @@ def option_differences(store_attrs: dict, wanted: dict) -> list[str]:
     """``key: stored -> wanted`` for every recorded option that differs."""
     have = _flatten({k: store_attrs.get(k) for k in wanted})
     want = _flatten(wanted)
+    # Stores built before the record said "ego_from_sensor" show GroundParams' default there; it
+    # never ran (the height came from ego_from_sensor then too), so it is no difference.
+    key = "build.occupancy.ground.origin_height"
+    if want.get(key) == "ego_from_sensor" and isinstance(have.get(key), (int, float)) \
+            and have.get("build.occupancy.ground_origin_height") is None:
+        have[key] = want[key]
     return [f"{k}: {have.get(k)!r} -> {want.get(k)!r}"
             for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)]
 

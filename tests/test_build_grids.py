@@ -266,3 +266,20 @@ def test_map_raster_matches_a_direct_devkit_call_per_frame(sim_nuscenes_root):
             ours = raster(pose)
             assert direct[0].mean() > 0.1  # the ego drives on the drivable area
             assert (ours == direct).mean() >= 0.98
+
+
+def test_a_store_recorded_with_the_old_origin_height_default_still_resumes():
+    """Before, the record showed GroundParams' 1.84 where the height came from ego_from_sensor:
+    that is not another option. A real other height (ground_origin_height) still is."""
+    import copy
+
+    from ogmbench.build import BuildConfig, option_differences
+    from ogmbench.occupancy import OccupancyParams
+
+    wanted = {"build": BuildConfig().to_attrs()}
+    assert wanted["build"]["occupancy"]["ground"]["origin_height"] == "ego_from_sensor"
+    old = copy.deepcopy(wanted)
+    old["build"]["occupancy"]["ground"]["origin_height"] = 1.84
+    assert option_differences(old, wanted) == []
+    fixed = {"build": BuildConfig(occupancy=OccupancyParams(ground_origin_height=1.5)).to_attrs()}
+    assert option_differences(old, fixed) != []
