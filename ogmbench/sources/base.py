@@ -125,6 +125,36 @@ class SceneReader(Protocol):
         """A function global_from_ego -> <np.uint8: n_layers, H, W> (0/1), or None without maps."""
 
 
+def read_frame_bytes(path: str) -> bytes:
+    """A per-frame file's bytes; FrameError (the build skips and counts it) naming the file if it
+    cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise FrameError(f"{path}: cannot read: {e.strerror or e}") from None
+
+
+class SweepsOnlyReader:
+    """A :class:`SceneReader` of LiDAR sweeps alone: no cameras, no map (scans plus poses,
+    KITTI sequences)."""
+
+    def __init__(self, info: SceneInfo, sweeps: list[LidarSweep]):
+        self.info = info
+        self._sweeps = sweeps
+
+    def sweeps(self) -> list[LidarSweep]:
+        return list(self._sweeps)
+
+    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
+                      ) -> list[CameraImage]:
+        return []
+
+    def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]
+                       ) -> Callable[[np.ndarray], np.ndarray] | None:
+        return None
+
+
 class Source(Protocol):
     """A dataset on disk. Implementations are frozen dataclasses (picklable configs)."""
 

@@ -44,13 +44,14 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
-from ogmbench.grid import GridSpec, invert_transform, transform_matrix
-from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   SweepLimits, check_sweep, hash_split)
+from ogmbench.grid import invert_transform, transform_matrix
+from ogmbench.sources.base import (FrameError, LidarSweep, SceneInfo, SourceError,
+                                   SweepLimits, SweepsOnlyReader, check_sweep, hash_split,
+                                   read_frame_bytes)
 from ogmbench.store import safe_scene_name
 
 __all__ = ["KittiSource", "KittiSceneReader", "HDL64_LIMITS", "DEFAULT_SENSOR_HEIGHT",
@@ -86,6 +87,15 @@ def _parse_sequences(value) -> tuple[str, ...] | None:
     return tuple(sorted(set(_normalise_sequence(v) for v in items)))
 
 
+def _read_lines(path: str, what: str) -> list[str]:
+    """The lines of a text file; SourceError naming ``what`` and the file if it cannot be read."""
+    try:
+        with open(path) as f:
+            return f.read().splitlines()
+    except OSError as e:
+        raise SourceError(f"kitti: cannot read {what} {path}: {e.strerror or e}") from None
+
+
 def read_calib_tr(path: str | os.PathLike) -> np.ndarray:
     """``cam_from_velodyne`` (4x4) of a KITTI ``calib.txt`` (its ``Tr:`` line; ``P0``..``P3``
     are ignored).
@@ -94,11 +104,7 @@ def read_calib_tr(path: str | os.PathLike) -> np.ndarray:
         a rigid transform; the message names the file.
     """
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            lines = f.read().splitlines()
-    except OSError as e:
-        raise SourceError(f"kitti: cannot read calibration {path}: {e.strerror or e}") from None
+    lines = _read_lines(path, "calibration")
     for k, line in enumerate(lines, 1):
         key, sep, rest = line.partition(":")
         if not sep or key.strip() not in ("Tr", "Tr_velo_to_cam"):
@@ -125,11 +131,7 @@ def read_poses(path: str | os.PathLike) -> np.ndarray:
     :raises SourceError: missing file, or a line that is not 12 finite numbers (names the line).
     """
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            lines = f.read().splitlines()
-    except OSError as e:
-        raise SourceError(f"kitti: cannot read poses {path}: {e.strerror or e}") from None
+    lines = _read_lines(path, "poses")
     out = []
     for k, line in enumerate(lines, 1):
         if not line.strip():
@@ -153,11 +155,7 @@ def read_times(path: str | os.PathLike) -> np.ndarray:
     :raises SourceError: missing file, a line that is not a number, times that do not increase.
     """
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            lines = f.read().splitlines()
-    except OSError as e:
-        raise SourceError(f"kitti: cannot read times {path}: {e.strerror or e}") from None
+    lines = _read_lines(path, "times")
     out, where = [], []
     for k, line in enumerate(lines, 1):
         if not line.strip():
@@ -185,11 +183,7 @@ def read_scan(path: str | os.PathLike) -> np.ndarray:
         for an HDL-64E (:data:`HDL64_LIMITS`); the message names the file.
     """
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise FrameError(f"{path}: cannot read: {e.strerror or e}") from None
+    data = read_frame_bytes(path)
     if not data:
         raise FrameError(f"{path}: empty scan (0 bytes)")
     if len(data) % _POINT_BYTES:
@@ -207,11 +201,7 @@ def read_labels(path: str | os.PathLike, n_points: int | None = None) -> np.ndar
     :raises FrameError: unreadable, not whole uint32 values, or not ``n_points`` labels.
     """
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise FrameError(f"{path}: cannot read: {e.strerror or e}") from None
+    data = read_frame_bytes(path)
     if len(data) % 4:
         raise FrameError(f"{path}: {len(data)} bytes is not a whole number of uint32 labels")
     raw = np.frombuffer(data, dtype="<u4")
@@ -382,22 +372,10 @@ class KittiSource:
         return KittiSceneReader(info, sweeps, labels)
 
 
-class KittiSceneReader:
+class KittiSceneReader(SweepsOnlyReader):
     """The sweeps of one sequence (no cameras, no map, no boxes); ``label_paths[i]`` is the
     SemanticKITTI label file of sweep ``i`` or None."""
 
     def __init__(self, info: SceneInfo, sweeps: list[LidarSweep], label_paths: list[str | None]):
-        self.info = info
-        self._sweeps = sweeps
+        super().__init__(info, sweeps)
         self.label_paths = label_paths
-
-    def sweeps(self) -> list[LidarSweep]:
-        return list(self._sweeps)
-
-    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
-                      ) -> list[CameraImage]:
-        return []
-
-    def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]
-                       ) -> Callable[[np.ndarray], np.ndarray] | None:
-        return None

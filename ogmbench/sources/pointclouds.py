@@ -50,13 +50,14 @@ import re
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
-from ogmbench.grid import GridSpec, transform_matrix
-from ogmbench.sources.base import (CameraImage, FrameError, LidarSweep, SceneInfo, SourceError,
-                                   SweepLimits, check_sweep, hash_split)
+from ogmbench.grid import transform_matrix
+from ogmbench.sources.base import (FrameError, LidarSweep, SceneInfo, SourceError,
+                                   SweepLimits, SweepsOnlyReader, check_sweep, hash_split,
+                                   read_frame_bytes)
 from ogmbench.store import safe_scene_name
 
 DEFAULT_SENSOR_HEIGHT = 1.8  # m, a roof-mounted sensor, when neither height nor extrinsic is given
@@ -218,11 +219,7 @@ def read_scan(path: str | os.PathLike, bin_fields: int = 4) -> np.ndarray:
     path = os.fspath(path)
     low = path.lower()
     if low.endswith(".bin"):
-        try:
-            with open(path, "rb") as f:
-                data = f.read()
-        except OSError as e:
-            raise FrameError(f"{path}: cannot read: {e.strerror or e}") from None
+        data = read_frame_bytes(path)
         if not data:
             raise FrameError(f"{path}: empty scan (0 bytes)")
         if len(data) % (4 * bin_fields):
@@ -451,20 +448,5 @@ class PointCloudSource:
         return out
 
 
-class PointCloudSceneReader:
+class PointCloudSceneReader(SweepsOnlyReader):
     """The sweeps of one scene directory (no cameras, no map, no ground-truth boxes)."""
-
-    def __init__(self, info: SceneInfo, sweeps: list[LidarSweep]):
-        self.info = info
-        self._sweeps = sweeps
-
-    def sweeps(self) -> list[LidarSweep]:
-        return list(self._sweeps)
-
-    def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
-                      ) -> list[CameraImage]:
-        return []
-
-    def map_rasterizer(self, grid: GridSpec, layers: tuple[str, ...]
-                       ) -> Callable[[np.ndarray], np.ndarray] | None:
-        return None
