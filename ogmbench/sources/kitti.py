@@ -48,6 +48,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.grid import invert_transform, transform_matrix
 from ogmbench.sources.base import (FrameError, LidarSweep, SceneInfo, SourceError,
                                    SweepLimits, SweepsOnlyReader, check_sweep, hash_split,
@@ -366,7 +367,7 @@ class KittiSource:
         for scan, t, pose in zip(seq.scans, times, global_from_lidar):
             sweeps.append(LidarSweep(timestamp_us=int(t), points=_ScanLoader(str(scan)),
                                      ego_from_sensor=ego_from_sensor.copy(),
-                                     global_from_ego=pose @ sensor_from_ego, path=str(scan)))
+                                     global_from_ego=libm.matmul(pose, sensor_from_ego), path=str(scan)))
             label = d / "labels" / f"{scan.stem}.label"
             labels.append(str(label) if label.is_file() else None)
         return KittiSceneReader(info, sweeps, labels)

@@ -25,6 +25,7 @@ from typing import Sequence
 import numba as nb
 import numpy as np
 
+from ogmbench import libm
 from ogmbench.grid import invert_transform
 from ogmbench.sources.base import FrameError, SweepLimits
 from ogmbench.sources.waymo.protos import LASER_NAMES, dataset_pb2
@@ -198,7 +199,7 @@ def range_image_to_points(image: np.ndarray, inclination: np.ndarray,
         if world_from_vehicle is None:
             raise ValueError("world_from_vehicle (the frame pose) is needed with pixel poses")
         f = np.ascontiguousarray(world_from_vehicle, dtype=np.float64)
-    out_from_laser = o @ e
+    out_from_laser = libm.matmul(o, e)  # not @: BLAS rounds by CPU
     if out_from_vehicle is None:
         out_from_laser = np.eye(4)  # inv(E) @ E, exactly
     return _range_image_kernel(image, inclination, column_azimuths(w, e), out_from_laser, e, o,
