@@ -16,8 +16,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ogmbench import libm
-
 
 @dataclass(frozen=True)
 class GridSpec:
@@ -107,6 +105,8 @@ def rotation_from_quaternion(q_wxyz) -> np.ndarray:
     q = np.asarray(q_wxyz, dtype=np.float64).reshape(-1)
     if q.shape != (4,) or not np.all(np.isfinite(q)):
         raise ValueError(f"quaternion must be 4 finite numbers [w, x, y, z], got {q_wxyz!r}")
+    from ogmbench import libm  # here, not at the top: `import ogmbench` stays free of numba
+
     n = libm.norm(q)
     if n < 1e-12:
         raise ValueError("quaternion has zero norm")
@@ -141,6 +141,8 @@ def invert_transform(a_from_b: np.ndarray) -> np.ndarray:
     r = a_from_b[:3, :3]
     b_from_a = np.eye(4)
     b_from_a[:3, :3] = r.T
+    from ogmbench import libm
+
     b_from_a[:3, 3] = -libm.matmul(r.T, a_from_b[:3, 3])
     return b_from_a
 
@@ -156,6 +158,8 @@ def apply_transform(a_from_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
         raise ValueError(f"points must have shape (3+, n), got {points_b.shape}")
     out = points_b.copy()
     m = np.asarray(a_from_b, dtype=np.float64)
+    from ogmbench import libm
+
     out[:3] = (libm.matmul(m[:3, :3], points_b[:3]) + m[:3, 3:4]).astype(points_b.dtype)
     return out
 
@@ -182,5 +186,7 @@ def relative_pose_se2(global_from_prev: np.ndarray, global_from_cur: np.ndarray)
 
     :return: <np.float64: 3, 3> SE(2).
     """
+    from ogmbench import libm
+
     prev_from_cur = libm.matmul(invert_transform(global_from_prev), global_from_cur)
     return se2_from_se3(prev_from_cur)
