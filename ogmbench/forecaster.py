@@ -302,8 +302,13 @@ def load_checkpoint(path: str | Path, *, model: str | None = None,
     except CheckpointError:
         raise
     except Exception as exc:  # corrupt file, pickled objects refused by weights_only, ...
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: cannot read checkpoint safely ({first_line})") from None
+        text = str(exc).strip()
+        if "weights_only" in text or "Weights only load failed" in text:
+            # torch's message advises weights_only=False, which would run the file's code
+            reason = "it holds pickled objects, which are never unpickled"
+        else:
+            reason = text.splitlines()[0] if text else type(exc).__name__
+        raise CheckpointError(f"{path}: cannot read checkpoint safely ({reason})") from None
     if header.get("ogmbench_checkpoint") != CHECKPOINT_FORMAT or "model" not in header:
         raise CheckpointError(f"{path}: not an ogmbench checkpoint of format {CHECKPOINT_FORMAT}")
     ckpt = Checkpoint(path=path, model=str(header["model"]),
@@ -384,11 +389,34 @@ def resolve_checkpoint(name: str, checkpoint: str | Path | None
         if not shipped.path.is_file():
             raise CheckpointError(f"{name}: shipped checkpoint {shipped.path} is missing from "
                                   "the installation")
+        have = file_sha256(shipped.path)
+        if have != shipped.sha256:  # replaced or damaged since it was shipped
+            raise CheckpointError(f"{shipped.path}: sha256 {have[:12]} is not the {shipped.sha256[:12]} "
+                                  f"its manifest lists; reinstall ogmbench, or pass the file as "
+                                  f"--checkpoint to use it anyway")
         return shipped.path, shipped
     if is_learned(create_forecaster(name)):
         raise CheckpointError(f"{name}: a learned model and no checkpoint is shipped for it; "
                               f"pass --checkpoint (train one: ogmbench train --model {name})")
     return None, None
+
+
+def state_dict_misfit(want: dict, have: dict) -> str:
+    """Why weights ``have`` do not load into a model whose ``state_dict()`` is ``want``: the first
+    missing, unexpected or misshapen key and how many there are; "" when they fit."""
+    missing = [k for k in want if k not in have]
+    unexpected = [k for k in have if k not in want]
+    shaped = [k for k in want if k in have and tuple(want[k].shape) != tuple(have[k].shape)]
+    parts = []
+    if missing:
+        parts.append(f"{len(missing)} missing, first {missing[0]!r}")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected, first {unexpected[0]!r}")
+    if shaped:
+        k = shaped[0]
+        parts.append(f"{len(shaped)} of another shape, first {k!r}: {tuple(have[k].shape)} in the "
+                     f"checkpoint, {tuple(want[k].shape)} in the model")
+    return "; ".join(parts)
 
 
 def _grid_text(grid: GridSpec) -> str:
@@ -415,12 +443,10 @@ def load_forecaster(name: str, *, grid: GridSpec | None = None,
         if ckpt.state_dict and not hasattr(model, "load_state_dict"):
             raise CheckpointError(f"{ckpt.path}: model {name!r} has no weights to load")
         if hasattr(model, "load_state_dict"):
-            try:
-                model.load_state_dict(ckpt.state_dict)
-            except RuntimeError as exc:  # missing/unexpected keys or shape mismatch
-                first = str(exc).strip().splitlines()[0]
-                raise CheckpointError(f"{ckpt.path}: weights do not fit model {name!r} ({first})") \
-                    from None
+            misfit = state_dict_misfit(model.state_dict(), ckpt.state_dict)
+            if misfit:
+                raise CheckpointError(f"{ckpt.path}: weights do not fit model {name!r} ({misfit})")
+            model.load_state_dict(ckpt.state_dict)
     if isinstance(model, torch.nn.Module):
         model.eval()
     return model, ckpt

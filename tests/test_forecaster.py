@@ -110,6 +110,16 @@ def test_weights_that_do_not_fit_are_refused(tmp_path):
         load_forecaster("last-frame", grid=GridSpec(32, 32, 1.0), checkpoint=path)
 
 
+def test_a_misfit_names_the_first_bad_key():
+    from ogmbench.forecaster import state_dict_misfit
+
+    want = {"a.weight": torch.zeros(3, 2), "b.bias": torch.zeros(4)}
+    assert state_dict_misfit(want, dict(want)) == ""
+    text = state_dict_misfit(want, {"a.weight": torch.zeros(2, 3), "c": torch.zeros(1)})
+    assert "1 missing, first 'b.bias'" in text and "1 unexpected, first 'c'" in text
+    assert "first 'a.weight': (2, 3) in the checkpoint, (3, 2) in the model" in text
+
+
 class _Evil:
     """Unpickling this would run code (touch a marker file)."""
 
@@ -126,9 +136,10 @@ def test_loading_never_unpickles_objects(tmp_path):
     torch.save({"ogmbench_checkpoint": 1, "model": "last-frame",
                 "grid": GridSpec(32, 32, 1.0).to_dict(), "state_dict": {},
                 "payload": _Evil(marker)}, path)
-    with pytest.raises(CheckpointError, match="cannot read checkpoint safely"):
+    with pytest.raises(CheckpointError, match="cannot read checkpoint safely") as err:
         load_checkpoint(path)
     assert not marker.exists()
+    assert "weights_only=False" not in str(err.value) and "pickled objects" in str(err.value)
 
 
 def test_foreign_files_are_not_checkpoints(tmp_path):

@@ -96,7 +96,7 @@ def test_evaluate_uses_the_shipped_checkpoint_and_says_which(plugin, store, tmp_
                                   "--max-windows", "2", "--out", str(tmp_path / "r.json"),
                                   "--no-progress"])
     assert r.exit_code == 0, r.output
-    assert f"shipped checkpoint blur-test.safetensors (sha256 {sha[:12]}, 7 training" in r.output
+    assert f"shipped checkpoint blur-test.safetensors (sha256 {sha[:12]} as loaded, 7 training" in r.output
     results = json.loads((tmp_path / "r.json").read_text())
     assert json.dumps(results).count(sha) >= 1          # the results record the weights used
     model, ckpt = load_forecaster("blur-test", grid=GRID, checkpoint=shipped.path)
@@ -198,3 +198,17 @@ def test_ship_checkpoint_of_two_stages_records_each_and_sums_their_wall(plugin, 
         == [("autoencoder", 40, 7.0, "the last attempt only"), ("predictor", 12, 3.0, "all attempts")]
     assert record["train_wall_s"] == 10.0
     assert shipped_checkpoint("blur-test").record == record
+
+
+def test_a_replaced_shipped_checkpoint_is_refused(plugin, store, tmp_path):
+    """The manifest's sha256 is checked before a shipped checkpoint is used."""
+    plugin(0.5)
+    shipped = shipped_checkpoint("blur-test")
+    other = registry.create_forecaster("blur-test")
+    save_checkpoint(shipped.path, other, GRID)  # same model, other bytes: not what was shipped
+    with pytest.raises(CheckpointError, match="is not the .* its manifest lists"):
+        resolve_checkpoint("blur-test", None)
+    r = CliRunner().invoke(main, ["evaluate", "--model", "blur-test", "--store", str(store.path),
+                                  "--out", str(tmp_path / "r.json"), "--no-progress"])
+    assert r.exit_code != 0 and not (tmp_path / "r.json").exists()
+    assert "its manifest lists; reinstall ogmbench" in r.output and "Traceback" not in r.output
