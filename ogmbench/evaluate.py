@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 import ogmbench
 from ogmbench import libm
+from ogmbench.outputs import check_output
 from ogmbench import agents as agent_metrics
 from ogmbench import metrics
 from ogmbench.forecaster import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
@@ -606,9 +607,9 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
     """
     config = config or EvalConfig()
     check_forecaster(model)
-    if out is not None and Path(out).is_dir():  # fail before the run, not after it
-        raise ResultsFormatError(f"{out}: is a folder; give a results file name")
     store = store if isinstance(store, OgmStore) else OgmStore.open(store)
+    if out is not None:  # fail before the run, not after it; never over an input or a stranger
+        check_output(out, "results", inputs=(store.path, checkpoint.path if checkpoint else None))
     dataset, loader = make_loader(model, store, config)
     if isinstance(model, torch.nn.Module):
         model.to(config.device).eval()

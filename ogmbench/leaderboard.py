@@ -23,6 +23,7 @@ share one protocol (split, windows, thresholds, rule, grid) before they share a 
 from __future__ import annotations
 
 import csv
+import io
 import re
 from pathlib import Path
 from typing import Callable, Iterable
@@ -143,17 +144,21 @@ def write_leaderboard(results_paths: Iterable[str | Path], out_csv: str | Path,
 
     :return: (csv path, markdown path).
     """
-    rows = leaderboard_rows(results_paths, allow_mixed=allow_mixed, sort_by=sort_by)
+    from ogmbench.outputs import check_output, write_atomic
+
+    results_paths = list(results_paths)
     out_csv = Path(out_csv)
     out_md = Path(out_markdown) if out_markdown is not None else out_csv.with_suffix(".md")
-    out_csv.parent.mkdir(parents=True, exist_ok=True)
-    with open(out_csv, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: "" if v is None else v for k, v in row.items()})
-    out_md.parent.mkdir(parents=True, exist_ok=True)
-    out_md.write_text(markdown_table(rows))
+    check_output(out_csv, "leaderboard-csv", inputs=tuple(results_paths))  # never an input
+    check_output(out_md, "leaderboard-md", inputs=tuple(results_paths))
+    rows = leaderboard_rows(results_paths, allow_mixed=allow_mixed, sort_by=sort_by)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: "" if v is None else v for k, v in row.items()})
+    write_atomic(out_csv, text.getvalue())
+    write_atomic(out_md, markdown_table(rows))
     return out_csv, out_md
 
 

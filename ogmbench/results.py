@@ -403,15 +403,12 @@ class Results:
 
     def to_json(self, path: str | Path) -> Path:
         """Write as JSON atomically (a crash never leaves half a file)."""
+        from ogmbench.outputs import write_atomic
+
         path = Path(path)
         if path.is_dir():
             raise ResultsFormatError(f"{path}: is a folder; give a results file name")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        text = json.dumps(self.to_dict(), indent=1, allow_nan=False)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(path)
-        return path
+        return write_atomic(path, json.dumps(self.to_dict(), indent=1, allow_nan=False))
 
     @classmethod
     def from_dict(cls, data: Any, source: str = "results") -> "Results":

@@ -12,11 +12,12 @@ with. A deliberate change of what the simulator writes (not of how fast) rewrite
 with ``python scripts/cpu_dispatch_probe.py --write-reference tests/data/sim_reference.json`` in
 the same commit, with the reason in its message.
 
-The dispatch test needs no reference: the same jobs run in subprocesses with the machine's full
-dispatch and with every CPU-dependent path restricted or perturbed (numpy's baseline loops,
+The dispatch test runs the same jobs in a subprocess with every CPU-dependent path restricted or
+perturbed (numpy's baseline loops,
 numba's generic CPU, OpenCV unoptimised, another OpenBLAS kernel family, and numpy's
 transcendental ufuncs nudged by one ulp, which is how an AVX-512 CPU's SVML loops differ from an
-AVX2 CPU's), and must give identical content.
+AVX2 CPU's), and must give the full dispatch's content (the reference's, or with other builds a
+full-dispatch subprocess's).
 """
 import importlib.util
 import json
@@ -76,14 +77,19 @@ def test_compare_names_the_array_and_frame(tmp_path):
 
 
 def test_same_content_under_restricted_dispatch(tmp_path):
+    """Restricted and perturbed dispatch in a subprocess gives the full dispatch's content: the
+    reference's (made with full dispatch, and matched in-process by the tests above) where the
+    builds are the reference's, else a full-dispatch subprocess's."""
     probe = _probe()
     cache = str(tmp_path / "numba-generic")  # one generic-CPU compile for both jobs
+    same_builds = {"numpy": np.__version__, "cv2": cv2.__version__} == REFERENCE["made_with"]
     for job in ("traffic", "sim-nuscenes"):
         got = {}
-        for variant in ("host", probe.RESTRICTED):
+        for variant in ((probe.RESTRICTED,) if same_builds else ("host", probe.RESTRICTED)):
             res = tmp_path / f"{job}-{len(got)}.json"
             proc = probe.run_variant(job, variant, str(res), numba_cache=cache)
             assert proc.returncode == 0, proc.stderr[-2000:]
             got[variant] = content_from_json(json.loads(res.read_text()))
-        diff = compare_content(got["host"], got[probe.RESTRICTED])
+        full = content_from_json(REFERENCE[job]) if same_builds else got["host"]
+        diff = compare_content(full, got[probe.RESTRICTED])
         assert not diff, f"{job} under {probe.RESTRICTED}:\n" + "\n".join(diff)

@@ -1,0 +1,101 @@
+"""Writing a command's ``--out`` without destroying what it should not.
+
+- :func:`check_output`, before the run: the target is absent, or a file this kind of command
+  writes (an ogmbench results JSON, a leaderboard CSV / Markdown table), never one of the run's
+  own inputs, a folder or another file (unless ``overwrite``); its folder is writable.
+- :func:`write_atomic`: a temp file of a unique name (``O_EXCL``, so never one a symlink points
+  elsewhere) in the target's folder, written, flushed to disk and renamed over the target. A
+  failure (full disk, read-only folder) names the file and removes the temp file; the old target
+  stays whole.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from ogmbench.errors import OgmbenchError
+
+KINDS = ("results", "leaderboard-csv", "leaderboard-md")
+
+
+class OutputError(OgmbenchError, ValueError):
+    """An ``--out`` that would destroy something, or cannot be written; one line for the user."""
+
+
+def _is_kind(path: Path, kind: str) -> bool:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    if kind == "results":
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError, UnicodeDecodeError):
+            return False
+        return isinstance(data, dict) and data.get("format") == "ogmbench-results"
+    if kind == "leaderboard-csv":
+        return head.startswith(b"model,inputs,")
+    return head.startswith(b"| model | inputs |")
+
+
+def check_output(path: str | Path, kind: str, *, inputs: tuple = (), overwrite: bool = False) -> Path:
+    """Refuse an ``--out`` that must not be written (see module docstring) before any work.
+
+    :param kind: one of ``KINDS``. :param inputs: paths the run reads (store, checkpoint, results).
+    :return: the path.
+    """
+    path = Path(path)
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}")
+    target = path.resolve()
+    for given in inputs:
+        if given is None:
+            continue
+        src = Path(given).resolve()
+        if target == src or src in target.parents:
+            raise OutputError(f"{path}: is {'one of the run' if target == src else 'inside one of the run'}'s "
+                              f"inputs ({given}); give another --out")
+    if path.is_symlink():
+        raise OutputError(f"{path}: is a symbolic link; give the file itself as --out")
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder; give a file name as --out")
+    if path.exists() and not overwrite and not _is_kind(path, kind):
+        what = {"results": "an ogmbench results file", "leaderboard-csv": "an ogmbench leaderboard CSV",
+                "leaderboard-md": "an ogmbench leaderboard table"}[kind]
+        raise OutputError(f"{path}: exists and is not {what}; it is left alone (remove it, or give "
+                          f"another --out)")
+    folder = path.parent if str(path.parent) else Path(".")
+    existing = folder
+    while not existing.exists():
+        existing = existing.parent
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot write into {existing} (permission denied)")
+    return path
+
+
+def write_atomic(path: str | Path, data: str | bytes) -> Path:
+    """Write ``data`` to ``path`` through a uniquely named temp file in its folder (see module
+    docstring). :raises OutputError: naming the file, with the temp file removed."""
+    path = Path(path)
+    raw = data.encode() if isinstance(data, str) else data
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise OutputError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    return path
