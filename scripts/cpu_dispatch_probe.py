@@ -92,13 +92,15 @@ class _Nudged:
         return r
 
 
-def _nudge_ufuncs(names) -> None:
+def _nudge_ufuncs(names, jobs=()) -> None:
     """Replace numpy's ufuncs ``names`` by ``_Nudged`` wrappers, after the libraries that index
     ufuncs at import time are loaded. Only code that calls them through ``np.<name>`` from Python
     sees it; numba kernels call libm."""
     import numpy as np
 
-    import ogmbench.build, ogmbench.sim.run, ogmbench.sim.scene  # noqa: F401,E401 (import first)
+    import ogmbench.sim.run, ogmbench.sim.scene  # noqa: F401,E401 (import first)
+    if any(j in ("build", "evaluate") for j in jobs):
+        import ogmbench.build  # noqa: F401
     for name in names:
         setattr(np, name, _Nudged(getattr(np, name)))
 
@@ -169,31 +171,40 @@ def _numeric_leaves(obj, prefix: str, out: dict) -> None:
 
 
 def child(args) -> int:
+    jobs = args.job.split(",")
     for part in args.child.split("+"):
         if part.startswith("ulp-"):
-            _nudge_ufuncs(ULP_UFUNCS if part == "ulp-all" else [part[4:]])
+            _nudge_ufuncs(ULP_UFUNCS if part == "ulp-all" else [part[4:]], jobs)
         elif part == "cv2-unoptimised":
             import cv2
 
             cv2.setUseOptimized(False)
-    with tempfile.TemporaryDirectory() as tmp:
-        content = run_job(args.job, tmp)
+    with tempfile.TemporaryDirectory() as tmp:  # several jobs (a,b): {job: content}
+        content = {job: run_job(job, tmp) for job in jobs} if len(jobs) > 1 else run_job(jobs[0], tmp)
     with open(args.result, "w") as f:
         json.dump(content, f)
     return 0
 
 
+def start_variant(job: str, variant: str, result: str, numba_cache: str | None = None) -> subprocess.Popen:
+    """Start ``job`` under ``variant`` in a fresh interpreter; its content JSON goes to
+    ``result``. :return: the running process (stdout and stderr piped, text)."""
+    return subprocess.Popen([sys.executable, os.path.abspath(__file__), "--job", job, "--child", variant,
+                             "--result", result], env=variant_env(variant, numba_cache),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
 def run_variant(job: str, variant: str, result: str, numba_cache: str | None = None):
-    """Run ``job`` under ``variant`` in a fresh interpreter; its content JSON goes to ``result``.
-    :return: the CompletedProcess."""
-    return subprocess.run([sys.executable, os.path.abspath(__file__), "--job", job, "--child", variant,
-                           "--result", result], env=variant_env(variant, numba_cache),
-                          capture_output=True, text=True)
+    """:func:`start_variant` and wait. :return: (returncode, stderr)."""
+    proc = start_variant(job, variant, result, numba_cache)
+    _, err = proc.communicate()
+    return proc.returncode, err
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--job", choices=JOBS, default="sim-nuscenes")
+    p.add_argument("--job", default="sim-nuscenes",
+                   help=f"one of {', '.join(JOBS)} (the child also takes several, comma-separated)")
     p.add_argument("--variants", default=None,
                    help="comma-separated (default: host, npy-baseline, numba-generic, "
                         "cv2-unoptimised, openblas-*, ulp-* for every transcendental ufunc)")
@@ -203,6 +214,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.child:
         return child(args)
+    if args.job not in JOBS:
+        p.error(f"--job must be one of {', '.join(JOBS)}")
     if args.write_reference:
         import cv2
         import numpy as np
@@ -227,9 +240,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for v in variants:
             res = os.path.join(tmp, f"{v}.json")
-            proc = run_variant(args.job, v, res)
-            if proc.returncode:
-                print(f"{v}: failed ({proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode})")
+            code, err = run_variant(args.job, v, res)
+            if code:
+                print(f"{v}: failed ({err.strip().splitlines()[-1] if err.strip() else code})")
                 status = 1
                 continue
             with open(res) as f:

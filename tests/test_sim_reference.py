@@ -12,7 +12,7 @@ with. A deliberate change of what the simulator writes (not of how fast) rewrite
 with ``python scripts/cpu_dispatch_probe.py --write-reference tests/data/sim_reference.json`` in
 the same commit, with the reason in its message.
 
-The dispatch test runs the same jobs in a subprocess with every CPU-dependent path restricted or
+The dispatch test runs the same jobs in subprocesses with the CPU-dependent paths restricted or
 perturbed (numpy's baseline loops,
 numba's generic CPU, OpenCV unoptimised, another OpenBLAS kernel family, and numpy's
 transcendental ufuncs nudged by one ulp, which is how an AVX-512 CPU's SVML loops differ from an
@@ -77,19 +77,30 @@ def test_compare_names_the_array_and_frame(tmp_path):
 
 
 def test_same_content_under_restricted_dispatch(tmp_path):
-    """Restricted and perturbed dispatch in a subprocess gives the full dispatch's content: the
+    """Restricted and perturbed dispatch in subprocesses gives the full dispatch's content: the
     reference's (made with full dispatch, and matched in-process by the tests above) where the
-    builds are the reference's, else a full-dispatch subprocess's."""
+    builds are the reference's, else a full-dispatch subprocess's.
+
+    The traffic runs under every restriction; the nuScenes scene under all but numba's generic
+    CPU, whose compile of the sensor kernels alone would take half a minute of the suite (the
+    probe, ``scripts/cpu_dispatch_probe.py --job sim-nuscenes``, checks it: identical). The two
+    jobs run side by side."""
     probe = _probe()
-    cache = str(tmp_path / "numba-generic")  # one generic-CPU compile for both jobs
+    without_generic = "+".join(p for p in probe.RESTRICTED.split("+") if p != "numba-generic")
+    runs = {"traffic": probe.RESTRICTED, "sim-nuscenes": without_generic}
     same_builds = {"numpy": np.__version__, "cv2": cv2.__version__} == REFERENCE["made_with"]
-    for job in ("traffic", "sim-nuscenes"):
-        got = {}
-        for variant in ((probe.RESTRICTED,) if same_builds else ("host", probe.RESTRICTED)):
-            res = tmp_path / f"{job}-{len(got)}.json"
-            proc = probe.run_variant(job, variant, str(res), numba_cache=cache)
-            assert proc.returncode == 0, proc.stderr[-2000:]
-            got[variant] = content_from_json(json.loads(res.read_text()))
-        full = content_from_json(REFERENCE[job]) if same_builds else got["host"]
-        diff = compare_content(full, got[probe.RESTRICTED])
-        assert not diff, f"{job} under {probe.RESTRICTED}:\n" + "\n".join(diff)
+    started = []
+    for job, restricted in runs.items():
+        for variant in ((restricted,) if same_builds else ("host", restricted)):
+            res = tmp_path / f"{job}-{len(started)}.json"
+            started.append((job, variant, res, probe.start_variant(job, variant, str(res),
+                                                                  numba_cache=str(tmp_path / f"numba-{job}"))))
+    got = {}
+    for job, variant, res, proc in started:
+        _, err = proc.communicate()
+        assert proc.returncode == 0, err[-2000:]
+        got[job, variant] = content_from_json(json.loads(res.read_text()))
+    for job, restricted in runs.items():
+        full = content_from_json(REFERENCE[job]) if same_builds else got[job, "host"]
+        diff = compare_content(full, got[job, restricted])
+        assert not diff, f"{job} under {restricted}:\n" + "\n".join(diff)
