@@ -41,7 +41,7 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
              seed, device, label, model_options, out, no_progress, no_agent_metrics):
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
     from ogmbench.evaluate import EvalConfig, evaluate_model, load_results
-    from ogmbench.forecaster import file_sha256, resolve_checkpoint
+    from ogmbench.forecaster import resolve_checkpoint
 
     import torch
     try:
@@ -57,10 +57,10 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
                         label=label, agent_metrics=not no_agent_metrics)
     with user_errors():
         if checkpoint is None:
-            path, shipped = resolve_checkpoint(model_name, None)  # verified against its manifest
+            _, shipped = resolve_checkpoint(model_name, None)  # its file's sha256 checked = manifest's
             if shipped is not None:
                 click.echo(f"{model_name}: shipped checkpoint {shipped.path.name} "
-                           f"(sha256 {file_sha256(path)[:12]} as loaded, {shipped.record.get('steps', '?')} "
+                           f"(sha256 {shipped.sha256[:12]} as loaded, {shipped.record.get('steps', '?')} "
                            f"training steps; pass --checkpoint to use other weights)")
         path = evaluate_model(model_name, store, config, checkpoint=checkpoint, out=out,
                               model_config=model_config, progress=not no_progress,

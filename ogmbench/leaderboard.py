@@ -30,6 +30,7 @@ from typing import Callable, Iterable
 
 from ogmbench.errors import OgmbenchError
 from ogmbench.evaluate import load_results
+from ogmbench.outputs import check_output, write_atomic
 from ogmbench.results import IS_CLASSES, Results
 
 # Protocol fields that must agree for two rows to be comparable.
@@ -144,8 +145,6 @@ def write_leaderboard(results_paths: Iterable[str | Path], out_csv: str | Path,
 
     :return: (csv path, markdown path).
     """
-    from ogmbench.outputs import check_output, write_atomic
-
     results_paths = list(results_paths)
     out_csv = Path(out_csv)
     out_md = Path(out_markdown) if out_markdown is not None else out_csv.with_suffix(".md")

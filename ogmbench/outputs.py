@@ -2,7 +2,7 @@
 
 - :func:`check_output`, before the run: the target is absent, or a file this kind of command
   writes (an ogmbench results JSON, a leaderboard CSV / Markdown table), never one of the run's
-  own inputs, a folder or another file (unless ``overwrite``); its folder is writable.
+  own inputs, a symbolic link, a folder or another file; its folder is writable.
 - :func:`write_atomic`: a temp file of a unique name (``O_EXCL``, so never one a symlink points
   elsewhere) in the target's folder, written, flushed to disk and renamed over the target. A
   failure (full disk, read-only folder) names the file and removes the temp file; the old target
@@ -17,7 +17,11 @@ from pathlib import Path
 
 from ogmbench.errors import OgmbenchError
 
-KINDS = ("results", "leaderboard-csv", "leaderboard-md")
+#: kind -> (what it is, the first bytes such a file starts with; None: a JSON whose "format" is
+#: ``ogmbench.results.RESULTS_FORMAT``, not imported here since results imports this module).
+KINDS = {"results": ("an ogmbench results file", None),
+         "leaderboard-csv": ("an ogmbench leaderboard CSV", b"model,inputs,"),
+         "leaderboard-md": ("an ogmbench leaderboard table", b"| model | inputs |")}
 
 
 class OutputError(OgmbenchError, ValueError):
@@ -25,31 +29,26 @@ class OutputError(OgmbenchError, ValueError):
 
 
 def _is_kind(path: Path, kind: str) -> bool:
+    prefix = KINDS[kind][1]
     try:
-        with open(path, "rb") as f:
-            head = f.read(4096)
-    except OSError:
+        if prefix is not None:
+            with open(path, "rb") as f:
+                return f.read(len(prefix)) == prefix
+        data = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
         return False
-    if kind == "results":
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError, UnicodeDecodeError):
-            return False
-        return isinstance(data, dict) and data.get("format") == "ogmbench-results"
-    if kind == "leaderboard-csv":
-        return head.startswith(b"model,inputs,")
-    return head.startswith(b"| model | inputs |")
+    return isinstance(data, dict) and data.get("format") == "ogmbench-results"
 
 
-def check_output(path: str | Path, kind: str, *, inputs: tuple = (), overwrite: bool = False) -> Path:
+def check_output(path: str | Path, kind: str, *, inputs: tuple = ()) -> Path:
     """Refuse an ``--out`` that must not be written (see module docstring) before any work.
 
-    :param kind: one of ``KINDS``. :param inputs: paths the run reads (store, checkpoint, results).
+    :param kind: a key of ``KINDS``. :param inputs: paths the run reads (store, checkpoint, results).
     :return: the path.
     """
     path = Path(path)
     if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}")
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}")
     target = path.resolve()
     for given in inputs:
         if given is None:
@@ -62,11 +61,9 @@ def check_output(path: str | Path, kind: str, *, inputs: tuple = (), overwrite: 
         raise OutputError(f"{path}: is a symbolic link; give the file itself as --out")
     if path.is_dir():
         raise OutputError(f"{path}: is a folder; give a file name as --out")
-    if path.exists() and not overwrite and not _is_kind(path, kind):
-        what = {"results": "an ogmbench results file", "leaderboard-csv": "an ogmbench leaderboard CSV",
-                "leaderboard-md": "an ogmbench leaderboard table"}[kind]
-        raise OutputError(f"{path}: exists and is not {what}; it is left alone (remove it, or give "
-                          f"another --out)")
+    if path.exists() and not _is_kind(path, kind):
+        raise OutputError(f"{path}: exists and is not {KINDS[kind][0]}; it is left alone (remove it, "
+                          f"or give another --out)")
     folder = path.parent if str(path.parent) else Path(".")
     existing = folder
     while not existing.exists():

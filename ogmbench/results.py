@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ogmbench.errors import OgmbenchError
+from ogmbench.outputs import write_atomic
 
 RESULTS_FORMAT = "ogmbench-results"
 RESULTS_FORMAT_VERSION = 3
@@ -403,8 +404,6 @@ class Results:
 
     def to_json(self, path: str | Path) -> Path:
         """Write as JSON atomically (a crash never leaves half a file)."""
-        from ogmbench.outputs import write_atomic
-
         path = Path(path)
         if path.is_dir():
             raise ResultsFormatError(f"{path}: is a folder; give a results file name")

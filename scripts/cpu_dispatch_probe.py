@@ -126,14 +126,14 @@ def run_job(job: str, out: str) -> dict:
     import numpy as np
 
     from ogmbench.build import BuildConfig, build_store
-    from ogmbench.sim.content import _Collector
+    from ogmbench.sim.content import Collector
     from ogmbench.sources.nuscenes import NuScenesSource
     from ogmbench.store import OgmStore
 
     path = os.path.join(out, f"{job}.zarr")
     build_store(NuScenesSource(root, "v1.0-mini"), path, BuildConfig(), workers=1, progress=False)
     store = OgmStore.open(path)
-    col = _Collector()
+    col = Collector()
     if job == "evaluate":
         from ogmbench.evaluate import EvalConfig, evaluate_model
 

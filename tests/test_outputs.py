@@ -39,7 +39,9 @@ def test_results_overwrite_only_results(store, tmp_path):
     assert evaluate(store, out).exit_code == 0
     first = json.loads(out.read_text())
     assert evaluate(store, out).exit_code == 0          # a results file is replaced
-    assert json.loads(out.read_text())["format"] == first["format"]
+    from ogmbench.results import RESULTS_FORMAT
+
+    assert json.loads(out.read_text())["format"] == first["format"] == RESULTS_FORMAT
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 

@@ -68,7 +68,10 @@ def frame_digest(a) -> FrameDigest:
 Content = dict  # {stream: {array: [FrameDigest per frame]}}, plus {stream: {"_frames": [names]}}
 
 
-class _Collector:
+class Collector:
+    """Builds a :data:`Content`: ``add(stream, frame name, {array: value})`` frame by frame, then
+    ``result()`` (an array missing from some frames is None there)."""
+
     def __init__(self):
         self.arrays: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
         self.frames: dict[str, list[str]] = defaultdict(list)
@@ -98,7 +101,7 @@ def _decode_image(data: bytes) -> np.ndarray:
     return img
 
 
-def _json_records(stream: str, obj, col: _Collector) -> None:
+def _json_records(stream: str, obj, col: Collector) -> None:
     if isinstance(obj, list) and all(isinstance(r, dict) for r in obj):
         for i, rec in enumerate(obj):
             arrays = {"record": json.dumps(rec, sort_keys=True)}
@@ -112,7 +115,7 @@ def _json_records(stream: str, obj, col: _Collector) -> None:
         col.add(stream, "json", {"json": json.dumps(obj, sort_keys=True)})
 
 
-def _nuscenes_file(root: str, rel: str, col: _Collector) -> None:
+def _nuscenes_file(root: str, rel: str, col: Collector) -> None:
     path = os.path.join(root, rel)
     parts = rel.split(os.sep)
     name = parts[-1]
@@ -141,7 +144,7 @@ def _matrix(compressed: bytes, cls):
     return np.asarray(values, dtype).reshape(tuple(m.shape.dims))
 
 
-def _waymo_file(path: str, stream: str, col: _Collector) -> None:
+def _waymo_file(path: str, stream: str, col: Collector) -> None:
     from waymo_open_dataset import dataset_pb2
 
     from ogmbench.formats.tfrecord import iter_records
@@ -185,7 +188,7 @@ def _waymo_file(path: str, stream: str, col: _Collector) -> None:
 def dataset_content(root: str) -> Content:
     """Decoded content of a simulated nuScenes dataroot or folder of Waymo segments (see module
     docstring): ``{stream: {"_frames": [frame names], array: [FrameDigest per frame]}}``."""
-    col = _Collector()
+    col = Collector()
     files = sorted(os.path.relpath(os.path.join(d, f), root)
                    for d, _, fs in os.walk(root) for f in fs)
     for rel in files:
@@ -198,7 +201,7 @@ def dataset_content(root: str) -> Content:
 
 def traffic_content(traj) -> Content:
     """Per-time-step content of a ``Trajectories`` (the traffic model's output)."""
-    col = _Collector()
+    col = Collector()
     for k in range(traj.pose.shape[0]):
         col.add("traffic", str(k), {"pose": traj.pose[k], "speed": traj.speed[k],
                                     "present": traj.present[k], "blocker": traj.extra["blocker"][k]})

@@ -289,23 +289,26 @@ class NuScenesSceneReader:
         ego_from_global = invert_transform(global_from_ego)
         rot = ego_from_global[:3, :3]
         n = len(boxes)
-        center, size, yaw = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(n)
-        velocity = np.full((n, 2), np.nan)
+        centre_global, x_axis, v_global = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+        size = np.zeros((n, 3))
         category, instance = [], []
-        for i, (ann, centre_global, q_wxyz) in enumerate(boxes):
-            center[i] = libm.matmul(rot, centre_global) + ego_from_global[:3, 3]
+        for i, (ann, centre, q_wxyz) in enumerate(boxes):
+            centre_global[i] = centre
+            x_axis[i] = rotation_from_quaternion(q_wxyz)[:, 0]  # the box's heading, global frame
             w, length, h = ann["size"]
             size[i] = (length, w, h)
-            r = libm.matmul(rot, rotation_from_quaternion(q_wxyz))
-            yaw[i] = libm.arctan2(r[1, 0], r[0, 0])
             before = prev_by_instance.get(ann["instance_token"])
             if before is not None and dt > 0:
-                v_global = (np.asarray(ann["translation"]) - np.asarray(before["translation"])) / dt
+                v_global[i] = (np.asarray(ann["translation"]) - np.asarray(before["translation"])) / dt
             else:
-                v_global = nusc.box_velocity(ann["token"])
-            velocity[i] = libm.matmul(rot, v_global)[:2]
+                v_global[i] = nusc.box_velocity(ann["token"])
             category.append(ann["category_name"])
             instance.append(ann["instance_token"])
+        # into the ego frame, all boxes at once (rows times rot.T: the bits of rot @ each row)
+        center = libm.matmul(centre_global, rot.T) + ego_from_global[:3, 3]
+        heading = libm.matmul(x_axis, rot.T)
+        yaw = libm.arctan2(heading[:, 1], heading[:, 0])
+        velocity = libm.matmul(v_global, rot.T)[:, :2]
         return AgentBoxes(center, size, yaw, velocity, tuple(category), tuple(instance))
 
     def camera_images(self, channel: str, min_size: tuple[int, int] | None = None
