@@ -42,7 +42,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from ogmbench.config import from_dict, to_dict
+from ogmbench.config_loader import from_dict, to_dict
 
 
 # ---------------------------------------------------------------------------------------------
@@ -347,7 +347,7 @@ PRESETS: dict[str, dict[str, Preset]] = {
 def model_config(name: str, overrides: dict[str, Any]):
     """The ``paper`` architecture config of ``name`` with ``overrides`` (constructor keywords).
 
-    :func:`ogmbench.config.from_dict`: lists become tuples; unknown keys raise ``ConfigError``,
+    :func:`ogmbench.config_loader.from_dict`: lists become tuples; unknown keys raise ``ConfigError``,
     a ``TypeError`` (what ``create_forecaster`` reports as a bad config).
     """
     base = PRESETS[name]["paper"].arch
@@ -361,7 +361,7 @@ def preset_from_fields(name: str, data: dict[str, Any], source: str) -> Preset:
     field of exactly one of the three configs.
 
     :raises ValueError: unknown preset or field, or a value a config rejects (``ConfigError``
-        from :func:`ogmbench.config.from_dict` for the latter two).
+        from :func:`ogmbench.config_loader.from_dict` for the latter two).
     """
     data = dict(data)
     base_name = data.pop("preset", "paper")

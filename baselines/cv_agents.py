@@ -23,7 +23,7 @@ In the last past ego frame (a fixed world frame for the window):
 
 The defaults were chosen on the val split of the benchmark store by the highest MAR 5->30, ties
 within 0.01 broken by the lower IS_5->30 (``scripts/sweep_on_val.py``; every candidate's figures
-in docs/runs/choose-cv-agents.json): the ego's motion at constant acceleration over the last two
+in docs/records/choose-cv-agents.json): the ego's motion at constant acceleration over the last two
 steps (cv-warp's damped model under-runs an ego that keeps driving, and moving agents are
 scored where they are relative to the ego), the box drawn, agents turning at their yaw rate.
 """
@@ -34,9 +34,9 @@ import math
 import numpy as np
 import torch
 
-from ogmbench.ego_motion import FILLS, MOTION_MODELS, into_future_frames
-from ogmbench.forecaster import ForecasterError
 from ogmbench.grid import GridSpec
+from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, into_future_frames
+from ogmbench.models.registry import ForecasterError
 
 VACATED = ("free", "unknown")
 DRAW = ("cells", "box")
@@ -49,7 +49,7 @@ class CvAgents(torch.nn.Module):
 
     :param grid: Grid of the store (its resolution converts metres to cells).
     :param motion, history, damping_s, fill: the ego's motion model and the fill of the cells
-        that come into view, as cv-warp's (``ogmbench.ego_motion``).
+        that come into view, as cv-warp's (``ogmbench.models.ego_motion``).
     :param margin_m: Metres added on every side of a box when its cells are moved.
     :param vacated: What the cells a moving agent leaves hold, one of ``VACATED``.
     :param yaw_rate: Whether agents also turn at their past yaw rate.
@@ -89,7 +89,7 @@ class CvAgents(torch.nn.Module):
                 num_samples: int = 1) -> torch.Tensor:
         """:param batch: ``ogm`` <torch.float32: B, P, H, W>, ``ego_pose`` <torch.float32: B, P, 3>,
             ``timestamp_us`` <torch.int64: B, P>, ``past_boxes`` <torch.float32: B, P, N, 5> and
-            ``past_box_instance`` <torch.int64: B, P, N> (``ogmbench.windows``).
+            ``past_box_instance`` <torch.int64: B, P, N> (``ogmbench.models.windows``).
         :return: <torch.float32: B, 1, horizon, H, W>."""
         last = batch["ogm"][:, -1].detach().cpu().numpy().astype(np.float32)
         poses = batch["ego_pose"].detach().cpu().numpy().astype(np.float64)

@@ -9,7 +9,7 @@ default. ``fill="edge"`` gives them the value of the nearest edge cell of the la
 (OpenCV's replicated border): a guess that the world at the edge goes on, which IS rewards at
 3 s (docs/results.md, "What the bar of issue 10 asks for").
 
-Motion models (``motion``) and fills (``fill``) are those of ``ogmbench.ego_motion``.
+Motion models (``motion``) and fills (``fill``) are those of ``ogmbench.models.ego_motion``.
 
 The default (``damped``, ``history=1``, ``damping_s=1.0``) was chosen on the val split by
 measurement: the lowest IS_5->30 among the candidates whose IS_5->15 is below last-frame's (see
@@ -20,10 +20,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ogmbench.ego_motion import (FILLS, MOTION_MODELS, estimate_motion, future_poses,
-                                 into_future_frames, warp_into_frames)
-from ogmbench.forecaster import ForecasterError
 from ogmbench.grid import GridSpec
+from ogmbench.models.ego_motion import (FILLS, MOTION_MODELS, estimate_motion, future_poses,
+                                        into_future_frames, warp_into_frames)
+from ogmbench.models.registry import ForecasterError
 
 __all__ = ["CvWarp", "FILLS", "MOTION_MODELS", "estimate_motion", "future_poses",
            "warp_into_frames"]

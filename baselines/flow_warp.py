@@ -14,7 +14,7 @@ motion; training-free, from the past grids and ego poses only.
 
 The options were chosen on the val split of the benchmark store by the rule cv-agents' were
 (the highest MAR 5->30, ties within 0.01 broken by the lower IS_5->30; ``scripts/sweep_on_val.py``,
-every candidate in docs/runs/choose-flow-warp.json): the ego at constant acceleration, the flow
+every candidate in docs/records/choose-flow-warp.json): the ego at constant acceleration, the flow
 over the last 4 steps on 4x enlarged grids, blobs from 0.5 m/s.
 """
 from __future__ import annotations
@@ -22,10 +22,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from baselines.cv_agents import VACATED, vacated_value
-from ogmbench.ego_motion import FILLS, MOTION_MODELS, into_future_frames, into_last_past_frame
-from ogmbench.forecaster import ForecasterError
 from ogmbench.grid import GridSpec
+from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, into_future_frames, into_last_past_frame
+from ogmbench.models.registry import ForecasterError
+from baselines.cv_agents import VACATED, vacated_value
 
 
 class FlowWarp(torch.nn.Module):

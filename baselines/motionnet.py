@@ -5,10 +5,10 @@ CVPR 2020).
 From the P past grids resampled into the last past ego frame, a spatio-temporal pyramid network
 (STPN) predicts for every cell of the last past grid its displacement at K future horizons
 (``horizon_step_s`` apart) and whether it is moving. The forecast pushes the last past grid's
-occupied mass along the predicted displacements (forward splatting, ``ogmbench.motion``): the
+occupied mass along the predicted displacements (forward splatting, ``ogmbench.models.motion``): the
 cells a moving blob leaves take the free estimate of the grid (as cv-agents'), the frames
 between two horizons interpolate the displacement linearly, and each frame is then resampled
-into the future ego frame extrapolated as cv-warp does (``ogmbench.ego_motion``). Warping keeps
+into the future ego frame extrapolated as cv-warp does (``ogmbench.models.ego_motion``). Warping keeps
 the forecast as sharp as its input.
 
 The network (shapes for P = 5, H = W = 128, ``channels`` (c0, c1, c2, c3, ...)), as the
@@ -27,7 +27,7 @@ paper's STPN with one input channel (occupancy probability) instead of 13 height
 The post-processing (``moving_threshold``, ``min_displacement_m``, ``occupied``) was chosen on
 the val split of the benchmark store with the shipped weights, by the rule cv-agents' options
 were (the highest MAR 5->30, ties within 0.01 broken by the lower IS_5->30;
-``scripts/sweep_on_val.py``, every candidate in docs/runs/choose-motionnet.json).
+``scripts/sweep_on_val.py``, every candidate in docs/records/choose-motionnet.json).
 
 Training (labels from the boxes, losses, what differs from the paper): ``baselines/
 motionnet_train.py`` and docs/motionnet.md.
@@ -39,11 +39,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from baselines.cv_agents import VACATED, vacated_value
-from ogmbench.ego_motion import FILLS, MOTION_MODELS, into_future_frames, into_last_past_frame
-from ogmbench.forecaster import ForecasterError
 from ogmbench.grid import GridSpec
-from ogmbench.motion import metres_to_cells, splat_forward
+from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, into_future_frames, into_last_past_frame
+from ogmbench.models.motion import metres_to_cells, splat_forward
+from ogmbench.models.registry import ForecasterError
+from baselines.cv_agents import VACATED, vacated_value
 
 
 def conv_bn(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -247,7 +247,7 @@ class MotionNet(nn.Module):
 
 def align_past(ogm: np.ndarray, poses: np.ndarray, grid: GridSpec, fill: str) -> np.ndarray:
     """<np.float32: B, P, H, W> past grids <B, P, H, W> resampled into each window's last past
-    ego frame by its past poses <B, P, 3> (``ogmbench.ego_motion.into_last_past_frame``)."""
+    ego frame by its past poses <B, P, 3> (``ogmbench.models.ego_motion.into_last_past_frame``)."""
     ogm = np.asarray(ogm, np.float32)
     poses = np.asarray(poses, np.float64)
     b, p, h, w = ogm.shape

@@ -1,6 +1,6 @@
 """Training of ``motionnet`` (``ogmbench train --model motionnet --config cpu|paper|file.json``).
 
-Labels (``ogmbench.motion.window_motion``, from the store's boxes and poses: training only, a
+Labels (``ogmbench.models.motion.window_motion``, from the store's boxes and poses: training only, a
 model never sees them): every cell of the last past grid inside an agent's box moves rigidly
 with the box to each horizon; background cells stay. A cell is *moving* when its displacement
 at +1 s is faster than 0.5 m/s (the evaluator's moving-agent speed).
@@ -40,16 +40,16 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
+from ogmbench.config_loader import ConfigError, from_dict, to_dict
+from ogmbench.data.agent_boxes import MOVING_SPEED
+from ogmbench.evaluation.evaluate import EvalConfig
+from ogmbench.models.motion import DisplacementErrors, window_motion
+from ogmbench.models.registry import save_checkpoint
+from ogmbench.models.train_report import write_train_report
+from ogmbench.models.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
+                                      read_config_file, resume_path)
+from ogmbench.models.windows import FRAME_PERIOD_US, WindowConfig, WindowDataset
 from baselines.motionnet import FILL, PAPER_CHANNELS, MotionNet, align_past
-from ogmbench.agents import MOVING_SPEED
-from ogmbench.config import ConfigError, from_dict, to_dict
-from ogmbench.evaluate import EvalConfig
-from ogmbench.forecaster import save_checkpoint
-from ogmbench.motion import DisplacementErrors, window_motion
-from ogmbench.train_report import write_train_report
-from ogmbench.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
-                               read_config_file, resume_path)
-from ogmbench.windows import FRAME_PERIOD_US, WindowConfig, WindowDataset
 
 RUN_CONFIG = "run_config.json"
 NONEMPTY = 0.6   # cells of the last aligned grid above this are "non-empty" for the losses

@@ -15,20 +15,20 @@ What all share: windows of P = 5 past and F = 15 future frames from the store's 
 (batches built whole by ``WindowDataset``, loaded with a ``BatchSampler`` as the evaluator does),
 AdamW with cosine decay, the loss on the F predicted frames' occupancy probabilities
 (binary cross-entropy, optionally class-weighted with ``occupied_weight`` on cells whose target is occupied; or
-MSE), gradient clipping, and the project's Lightning set-up (``ogmbench.training``): CSV +
+MSE), gradient clipping, and the project's Lightning set-up (``ogmbench.models.training``): CSV +
 TensorBoard logs, checkpoints, ``--resume``, DDP with ``--devices N``.
 
 Validation: every ``val_every`` steps and at the end, the model rolls out (no teacher forcing)
 on ``val_windows`` fixed, evenly spaced windows of the ``val`` split; the decoded occupancy
 probabilities of their first ``val_frames`` future frames are scored with
-``ogmbench.metrics.image_similarity`` (the evaluator's thresholds), averaged per window over the
+``ogmbench.evaluation.metrics.image_similarity`` (the evaluator's thresholds), averaged per window over the
 frames and then over windows (``val/IS_5->15``, lower is better), logged with the rollout loss.
 The forecaster checkpoint ``<out>/<model>.safetensors`` (what ``ogmbench evaluate
 --checkpoint`` loads, and what ``train`` returns) holds the weights of the best validation so
 far; without validation, the final weights. ``--resume`` continues from
 ``<out>/checkpoints/last.ckpt`` with the recorded config (``<out>/run_config.json``): the same
 schedule, step count, sampling draws, data order and best-so-far. At the end,
-``ogmbench.train_report.write_train_report`` writes loss curves and ``train_summary.json``.
+``ogmbench.models.train_report.write_train_report`` writes loss curves and ``train_summary.json``.
 """
 from __future__ import annotations
 
@@ -43,14 +43,14 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
+from ogmbench.evaluation import metrics
+from ogmbench.evaluation.evaluate import EvalConfig
+from ogmbench.models.registry import ForecasterError, create_forecaster, save_checkpoint
+from ogmbench.models.train_report import write_train_report
+from ogmbench.models.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
+                                      read_config_file, resume_path)
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from baselines.configs import PRESETS, Preset, preset_from_fields
-from ogmbench import metrics
-from ogmbench.evaluate import EvalConfig
-from ogmbench.forecaster import ForecasterError, create_forecaster, save_checkpoint
-from ogmbench.train_report import write_train_report
-from ogmbench.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
-                               read_config_file, resume_path)
-from ogmbench.windows import WindowConfig, WindowDataset
 
 RUN_CONFIG = "run_config.json"
 OCCUPIED_THRESHOLD = EvalConfig().occupied_threshold

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lopr.forecaster import sharpen, sharpness_schedule
+from ogmbench.data.store import OgmStore
 from ogmbench.errors import OgmbenchError
-from ogmbench.evaluate import EvalConfig, best_of_k, frame_scores, make_loader
-from ogmbench.forecaster import load_forecaster, save_checkpoint
-from ogmbench.store import OgmStore
+from ogmbench.evaluation.evaluate import EvalConfig, best_of_k, frame_scores, make_loader
+from ogmbench.models.registry import load_forecaster, save_checkpoint
+from lopr.forecaster import sharpen, sharpness_schedule
 
 CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 
@@ -37,7 +37,7 @@ def sweep_sharpness(model, store: OgmStore, config: EvalConfig,
     """Best-of-K scores of ``model``'s predictions on ``config.split`` under each sharpness.
 
     The model predicts once (at sharpness 1; its own values are restored after), seeded as
-    ``ogmbench.evaluate.evaluate`` seeds it, so each row equals an evaluator run of the model at
+    ``ogmbench.evaluation.evaluate.evaluate`` seeds it, so each row equals an evaluator run of the model at
     that sharpness. Per window the sample with the lowest mean IS over frames 1..F is kept.
 
     :param candidates: floats (one sharpness for every frame), or (start, end) pairs: frame 1
@@ -53,7 +53,7 @@ def sweep_sharpness(model, store: OgmStore, config: EvalConfig,
     model.sharpness, model.sharpness_end = 1.0, None
     k = config.samples if model.stochastic else 1
     _, loader = make_loader(model, store, config)
-    model.to(config.device).eval()      # then seeded as ogmbench.evaluate.evaluate seeds it
+    model.to(config.device).eval()      # then seeded as ogmbench.evaluation.evaluate.evaluate seeds it
     torch.manual_seed(config.seed)
     np.random.seed(config.seed % 2**32)
     rows = {c: {"is_short": [], "is_long": [], "acc": []} for c in pairs}

@@ -1,18 +1,18 @@
 """LOPR's files: the autoencoders of the first stage (one safetensors file, configs as
 metadata) and the forecaster checkpoints the predictor stage writes (through
-``ogmbench.forecaster.save_checkpoint``). No pickles."""
+``ogmbench.models.registry.save_checkpoint``). No pickles."""
 from __future__ import annotations
 
 import dataclasses
 import json
 from pathlib import Path
 
+from ogmbench.config_loader import from_dict
+from ogmbench.models.registry import file_sha256, save_checkpoint
+from ogmbench.models.training import TrainingError
 from lopr.autoencoder import VAE
 from lopr.config import AutoencoderConfig, LoprConfig
 from lopr.predictor import LoprPredictor
-from ogmbench.config import from_dict
-from ogmbench.forecaster import file_sha256, save_checkpoint
-from ogmbench.training import TrainingError
 
 AE_FILE = "autoencoder.safetensors"
 

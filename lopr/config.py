@@ -19,8 +19,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ogmbench.config import ConfigError, from_dict
-from ogmbench.ego_motion import FILLS, MOTION_MODELS
+from ogmbench.config_loader import ConfigError, from_dict
+from ogmbench.models.ego_motion import FILLS, MOTION_MODELS
 
 
 @dataclass(frozen=True)
@@ -256,8 +256,8 @@ class LoprConfig:
     # window resampled into its last past ego frame, the forecast moved into each future ego
     # frame by the ego's extrapolated motion; the forecasters then read ``ego_pose`` too)
     frame: str = "ego"
-    fill: str = "edge"                 # ogmbench.ego_motion.FILLS, for frame="last_past"
-    ego_motion: str = "cv"             # ogmbench.ego_motion.MOTION_MODELS, for "last_past"
+    fill: str = "edge"                 # ogmbench.models.ego_motion.FILLS, for frame="last_past"
+    ego_motion: str = "cv"             # ogmbench.models.ego_motion.MOTION_MODELS, for "last_past"
     # the stochastic forecasters' sample k moves the ego speed_scales[k % n] times as far
     speed_scales: tuple[float, ...] = (1.0,)
 
@@ -286,7 +286,7 @@ class LoprConfig:
     def from_dict(cls, data: dict, where: str = "LoprConfig",
                   base: "LoprConfig | None" = None) -> "LoprConfig":
         """Nested dicts (a JSON config file) -> LoprConfig, merged over ``base`` (default: the
-        paper's); :func:`ogmbench.config.from_dict` (unknown fields: ConfigError naming them
+        paper's); :func:`ogmbench.config_loader.from_dict` (unknown fields: ConfigError naming them
         and ``where``)."""
         return from_dict(cls, data, where, base=base)
 
@@ -301,7 +301,7 @@ def latent_shapes(autoencoders: dict[str, AutoencoderConfig]) -> dict[str, tuple
 
 def replace(config, **changes):
     """dataclasses.replace that also takes nested dicts for sub-configs (merged over the
-    config's own; :func:`ogmbench.config.from_dict`)."""
+    config's own; :func:`ogmbench.config_loader.from_dict`)."""
     return from_dict(type(config), changes, "replace", base=config)
 
 

@@ -2,22 +2,22 @@
 and a few decoded val windows to score IS on during predictor training.
 
 Every dataset builds whole batches itself (``ds[[i, j, ...]]``, see
-``ogmbench.training.window_batch_loader``); inputs are made by ``lopr.preprocess``.
+``ogmbench.models.training.window_batch_loader``); inputs are made by ``lopr.preprocess``.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
+from ogmbench.data.store import OgmStore
+from ogmbench.models.ego_motion import invert_poses, warp_frames
+from ogmbench.models.training import TrainingError, window_batch_loader
+from ogmbench.models.windows import WindowConfig, poses_in_last_frame, window_starts
 from lopr.preprocess import as_images, encode_means
-from ogmbench.ego_motion import invert_poses, warp_frames
-from ogmbench.store import OgmStore
-from ogmbench.training import TrainingError, window_batch_loader
-from ogmbench.windows import WindowConfig, poses_in_last_frame, window_starts
 
 
 def loader(dataset, batch_size: int, shuffle: bool, seed: int = 0, num_samples: int = 10**8):
-    """Whole batches built by the dataset (see ogmbench.training.window_batch_loader)."""
+    """Whole batches built by the dataset (see ogmbench.models.training.window_batch_loader)."""
     return window_batch_loader(dataset, batch_size, shuffle=shuffle, seed=seed,
                                num_samples=num_samples)
 
@@ -62,7 +62,7 @@ class FrameData(torch.utils.data.Dataset):
 
 
 class LatentWindows(torch.utils.data.Dataset):
-    """P + F windows of latents (gap-free, like ogmbench.windows), normalised by ``stats``.
+    """P + F windows of latents (gap-free, like ogmbench.models.windows), normalised by ``stats``.
 
     ``ds[[i, ...]]`` -> {"past": {"ogm": (B, P, c, 4, 4), camera/map: (B, P, items, c, 4, 4)},
     "future": (B, F, c, 4, 4)}; camera and map are past frames only.
@@ -109,7 +109,7 @@ class LastPastFrameWindows(LatentWindows):
     :param store: the store of ``latents``' scenes (frames and ego poses).
     :param vae: the OGM autoencoder.
     :param latents: ``lopr.latents.load_latents`` of the scenes (timestamps, conditioning).
-    :param fill: ``ogmbench.ego_motion.FILLS``: the cells a frame did not see.
+    :param fill: ``ogmbench.models.ego_motion.FILLS``: the cells a frame did not see.
     :param stride: keep every ``stride``-th window (each window costs P + F encodes).
     """
 

@@ -9,7 +9,7 @@ sharpened by a logit temperature chosen on val (:func:`sharpen`, ``lopr.calibrat
 With ``frame="last_past"`` (the ``cpu-mc`` recipe, ours) the past OGMs are first resampled
 into the last past ego frame (``ego_pose``: the past poses), the predictor forecasts in that
 frame, and each decoded future frame t is resampled into the ego frame extrapolated to t
-(``ogmbench.ego_motion``, ``ego_motion`` model; sample k of a stochastic model moves the ego
+(``ogmbench.models.ego_motion``, ``ego_motion`` model; sample k of a stochastic model moves the ego
 ``speed_scales[k % n]`` times as far).
 
 A forecaster checkpoint holds every weight it needs (autoencoders + predictor + latent
@@ -24,12 +24,12 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ogmbench.config_loader import from_dict
+from ogmbench.grid import GridSpec
+from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, future_poses, invert_poses, warp_frames
+from ogmbench.models.registry import ForecasterError
 from lopr.autoencoder import VAE
 from lopr.config import FRAMES, PAPER, AutoencoderConfig, PredictorConfig, latent_shapes
-from ogmbench.config import from_dict
-from ogmbench.ego_motion import FILLS, MOTION_MODELS, future_poses, invert_poses, warp_frames
-from ogmbench.forecaster import ForecasterError
-from ogmbench.grid import GridSpec
 from lopr.predictor import LoprPredictor
 from lopr.preprocess import encode_means
 

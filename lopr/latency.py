@@ -1,6 +1,6 @@
 """Latency of LOPR predictions, measured by the common evaluator on CPU.
 
-``python -m lopr.latency --store S --checkpoint C --out DIR`` runs ``ogmbench.evaluate`` twice
+``python -m lopr.latency --store S --checkpoint C --out DIR`` runs ``ogmbench.evaluation.evaluate`` twice
 with batch size 1: (a) one 15-frame prediction, one sample (``lopr`` or ``lopr-det``); (b) one
 best-of-10 30-frame prediction (the K = 10 samples batched in one pass). The evaluator times
 ``predict`` per batch and leaves the first batch (one-off allocation) out.
@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ogmbench.evaluate import EvalConfig, evaluate_model, read_results
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate_model, read_results
 
 
 def main(argv=None) -> None:

@@ -14,8 +14,8 @@ import numpy as np
 import torch
 import zarr
 
+from ogmbench.data.store import OgmStore
 from lopr.preprocess import encode_means
-from ogmbench.store import OgmStore
 
 
 def latents_path(store_path: str | Path, ae_sha256: str) -> Path:

@@ -20,12 +20,12 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
+from ogmbench.evaluation import metrics
+from ogmbench.evaluation.evaluate import EvalConfig
 from lopr import losses
 from lopr.autoencoder import VAE, MultiScaleDiscriminator
 from lopr.config import LoprConfig, PredictorTraining
 from lopr.predictor import LoprPredictor
-from ogmbench import metrics
-from ogmbench.evaluate import EvalConfig
 
 
 # ============================================================================================

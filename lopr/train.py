@@ -10,9 +10,9 @@ camera and map, ``<out>/lopr-all.safetensors`` (a second predictor conditioned o
 predictor stage finds the autoencoder at ``LoprConfig.autoencoder_checkpoint`` or, by default,
 ``<out>/../lopr-autoencoder/``.
 
-Both stages run through ``ogmbench.training.lightning_trainer`` (CSV + TensorBoard logs,
+Both stages run through ``ogmbench.models.training.lightning_trainer`` (CSV + TensorBoard logs,
 checkpoints, ``last.ckpt`` for ``--resume``, seeds, DDP with ``--devices N``), and end with
-``ogmbench.train_report.write_train_report`` (loss curves and ``train_summary.json``). The
+``ogmbench.models.train_report.write_train_report`` (loss curves and ``train_summary.json``). The
 data live in ``lopr.data``, the Lightning modules and schedules in ``lopr.modules``.
 """
 from __future__ import annotations
@@ -26,6 +26,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ogmbench.data.store import OgmStore
+from ogmbench.models.train_report import write_train_report
+from ogmbench.models.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
+                                      read_config_file, resume_path)
 from lopr.checkpoints import AE_FILE, load_autoencoders, save_autoencoders, write_forecaster
 from lopr.config import PRESETS, LoprConfig, latent_shapes
 from lopr.data import (FrameData, LastPastFrameWindows, LatentWindows, latent_stats, loader,
@@ -36,10 +40,6 @@ from lopr.modules import (AutoencoderModule, BestWeights, PredictorModule, beta_
                           reconstruction_scores)
 from lopr.predictor import LoprPredictor
 from lopr.preprocess import MODALITIES
-from ogmbench.store import OgmStore
-from ogmbench.train_report import write_train_report
-from ogmbench.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
-                               read_config_file, resume_path)
 
 
 def load_config(choice: str) -> LoprConfig:
@@ -200,7 +200,7 @@ def _initial_weights(init_dir: Path, name: str, ae_sha: str) -> dict:
     must have been trained on the latents of the same autoencoder (sha256 ``ae_sha``).
 
     :return: {"state_dict": predictor tensors, "path": ..., "sha256": ...}."""
-    from ogmbench.forecaster import CheckpointError, load_checkpoint
+    from ogmbench.models.registry import CheckpointError, load_checkpoint
     path = init_dir / f"{name}.safetensors"
     try:
         ckpt = load_checkpoint(path, model=name)

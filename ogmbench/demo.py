@@ -11,15 +11,17 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ogmbench.build import BuildConfig, build_store
-from ogmbench.evaluate import EvalConfig, evaluate_model, load_results
-from ogmbench.forecaster import (available_forecasters, create_forecaster, is_learned,
-                                 shipped_checkpoint)
-from ogmbench.figures import (plot_is_vs_horizon, plot_motion_fields, visualize_results,
-                              visualize_scene)
-from ogmbench.leaderboard import write_leaderboard
-from ogmbench.sources.nuscenes import NuScenesSource
-from ogmbench.store import OgmStore
+from ogmbench.data.build import BuildConfig
+
+from ogmbench.data.build_store import build_store
+from ogmbench.data.sources.nuscenes import NuScenesSource
+from ogmbench.data.store import OgmStore
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate_model, load_results
+from ogmbench.evaluation.figures import (plot_is_vs_horizon, plot_motion_fields, visualize_results,
+                                         visualize_scene)
+from ogmbench.evaluation.leaderboard import write_leaderboard
+from ogmbench.models.registry import (available_forecasters, create_forecaster, is_learned,
+                                      shipped_checkpoint)
 
 DEMO_VERSION = "v1.0-mini"
 
@@ -99,7 +101,7 @@ def demo_models(config: DemoConfig, result: "DemoResult") -> list[tuple[str, Pat
 
 
 def run_demo(config: DemoConfig = DemoConfig()) -> DemoResult:
-    from ogmbench.sim.run import SimConfig, simulate
+    from ogmbench.data.sim.run import SimConfig, simulate
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@ The CLI catches ``OgmbenchError`` (and the operating system's ``OSError``: a ful
 read-only file system) and prints its first line as ``Error: ...`` with exit status 1; anything
 else is a bug and keeps its traceback. The classes of the core modules live here; the others
 subclass ``OgmbenchError`` where they are defined (``ForecasterError`` in
-``ogmbench.forecaster``, ``WindowError`` in ``ogmbench.windows``, ...).
+``ogmbench.models.registry``, ``WindowError`` in ``ogmbench.models.windows``, ...).
 
 The classes that were ``ValueError`` subclasses before this hierarchy existed stay ``ValueError``
 subclasses too, because callers catch ``ValueError`` around e.g. scene-name validation; code in

@@ -11,11 +11,11 @@ N-th time instead (N >= 1; earlier hits return at once), e.g. at the second chec
 Points in the code:
 
 - ``checkpoint-before-rename``: a training checkpoint is written, flushed and fsynced into a
-  temp file beside its target, not yet renamed over it (``ogmbench.training``).
+  temp file beside its target, not yet renamed over it (``ogmbench.models.training``).
 - ``build-scene-written``: build-grids has written a scene, complete, and holds the store's
-  lock (``ogmbench.build``; in the worker process that built it).
+  lock (``ogmbench.data.build``; in the worker process that built it).
 - ``scene-before-complete``: every array of a scene is written, its ``complete`` attribute not
-  yet (``ogmbench.store.OgmStore.write_scene``).
+  yet (``ogmbench.data.store.OgmStore.write_scene``).
 """
 from __future__ import annotations
 

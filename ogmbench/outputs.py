@@ -20,7 +20,7 @@ from typing import BinaryIO, Iterator
 from ogmbench.errors import OgmbenchError
 
 #: kind -> (what it is, the first bytes such a file starts with; None: a JSON whose "format" is
-#: ``ogmbench.results.RESULTS_FORMAT``, not imported here since results imports this module).
+#: ``ogmbench.evaluation.results.RESULTS_FORMAT``, not imported here since results imports this module).
 KINDS = {"results": ("an ogmbench results file", None),
          "leaderboard-csv": ("an ogmbench leaderboard CSV", b"model,inputs,"),
          "leaderboard-md": ("an ogmbench leaderboard table", b"| model | inputs |")}

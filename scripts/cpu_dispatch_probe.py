@@ -2,7 +2,7 @@
 
 Runs one small job (a simulated nuScenes or Waymo scene, the traffic model, or build-grids on a
 simulated scene) in a fresh subprocess per *variant* and compares its decoded content
-(``ogmbench.sim.content``) with the host run's:
+(``ogmbench.data.sim.content``) with the host run's:
 
 - ``host``: the machine as it is;
 - ``npy-baseline``: ``NPY_DISABLE_CPU_FEATURES`` = every dispatched feature this CPU has, so numpy
@@ -98,22 +98,22 @@ def _nudge_ufuncs(names, jobs=()) -> None:
     sees it; numba kernels call libm."""
     import numpy as np
 
-    import ogmbench.sim.run, ogmbench.sim.scene  # noqa: F401,E401 (import first)
+    import ogmbench.data.sim.run, ogmbench.data.sim.scene  # noqa: F401,E401 (import first)
     if any(j in ("build", "evaluate") for j in jobs):
-        import ogmbench.build  # noqa: F401
+        import ogmbench.data.build  # noqa: F401
     for name in names:
         setattr(np, name, _Nudged(getattr(np, name)))
 
 
 def run_job(job: str, out: str) -> dict:
     """The job itself (in the child): returns its content as JSON."""
-    from ogmbench.sim.content import content_to_json, dataset_content, traffic_content
+    from ogmbench.data.sim.content import content_to_json, dataset_content, traffic_content
 
     if job == "traffic":
-        from ogmbench.sim.scene import make_scene
+        from ogmbench.data.sim.scene import make_scene
 
         return content_to_json(traffic_content(make_scene(12, 0, 20.0).traj))
-    from ogmbench.sim.run import SimConfig, simulate
+    from ogmbench.data.sim.run import SimConfig, simulate
 
     fmt = "waymo" if job == "sim-waymo" else "nuscenes"
     root = os.path.join(out, f"sim-{job}")
@@ -125,17 +125,19 @@ def run_job(job: str, out: str) -> dict:
         return content_to_json(dataset_content(root))
     import numpy as np
 
-    from ogmbench.build import BuildConfig, build_store
-    from ogmbench.sim.content import Collector
-    from ogmbench.sources.nuscenes import NuScenesSource
-    from ogmbench.store import OgmStore
+    from ogmbench.data.build import BuildConfig
+
+    from ogmbench.data.build_store import build_store
+    from ogmbench.data.sim.content import Collector
+    from ogmbench.data.sources.nuscenes import NuScenesSource
+    from ogmbench.data.store import OgmStore
 
     path = os.path.join(out, f"{job}.zarr")
     build_store(NuScenesSource(root, "v1.0-mini"), path, BuildConfig(), workers=1, progress=False)
     store = OgmStore.open(path)
     col = Collector()
     if job == "evaluate":
-        from ogmbench.evaluate import EvalConfig, evaluate_model
+        from ogmbench.evaluation.evaluate import EvalConfig, evaluate_model
 
         split = store.scene(store.scene_names()[0]).split
         for model in EVALUATED:
@@ -228,7 +230,7 @@ def main(argv=None) -> int:
             json.dump(out, f, separators=(",", ":"))
         print(f"wrote {args.write_reference}")
         return 0
-    from ogmbench.sim.content import compare_content, content_from_json
+    from ogmbench.data.sim.content import compare_content, content_from_json
 
     variants = (args.variants.split(",") if args.variants else
                 ["host", "npy-baseline", "numba-generic", "cv2-unoptimised"]

@@ -31,7 +31,7 @@ TINY_PREDNET = {"stack_sizes": [1, 4, 8], "r_stack_sizes": [1, 4, 8], "a_filt_si
 
 
 def ogmbench(*args, env: dict | None = None, background: bool = False):
-    cmd = [sys.executable, "-m", "cli.main", *map(str, args)]
+    cmd = [sys.executable, "-m", "ogmbench.cli.main", *map(str, args)]
     environ = {**os.environ, **(env or {})}
     if background:
         return subprocess.Popen(cmd, cwd=REPO, env=environ, stdout=subprocess.PIPE,
@@ -89,7 +89,7 @@ def main() -> None:
 
     # a small simulated dataset with train, val and test scenes, and its store
     data = work / "data"
-    subprocess.run([sys.executable, "-m", "cli.main", "simulate", "--out", str(data),
+    subprocess.run([sys.executable, "-m", "ogmbench.cli.main", "simulate", "--out", str(data),
                     "--scenes", "6", "--seconds", "4", "--seed", "5", "--camera-size", "64x36",
                     "--no-progress"], cwd=REPO, check=True, capture_output=True)
     fast = ("--cameras", "none", "--map-layers", "none", "--no-progress", "--workers", "1")

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ogmbench.evaluate import load_results
+from ogmbench.evaluation.evaluate import load_results
 
 
 def main() -> None:

@@ -6,10 +6,12 @@
 Copies the checkpoint to ``<package>/weights/<model>.safetensors`` (the package of the model's
 entry point: ``lopr``, ``baselines``), checks it loads as that model and fits the 15 MB limit,
 and records it in ``<package>/weights/manifest.json`` (read by
-``ogmbench.forecaster.shipped_checkpoint``): sha256, the training command, the benchmark store
+``ogmbench.models.registry.shipped_checkpoint``): sha256, the training command, the benchmark store
 recipe it was trained on (from ``docs/benchmark_store.json``), steps, wall seconds of all the
-run's attempts, the machine and its load, all read from ``DIR/train_summary.json``, the
-val score the checkpoint was selected on, and any calibration made on val afterwards.
+run's attempts (and each stage's), the machine, all read from ``DIR/train_summary.json``, the
+step and val score the checkpoint was selected on, and the setting a calibration on val chose
+afterwards. Only what identifies and reproduces the checkpoint: no load averages, no
+calibration sweep (that stays in the checkpoint's own metadata), no histories or notes.
 """
 from __future__ import annotations
 
@@ -19,8 +21,8 @@ import shutil
 from importlib.resources import files
 from pathlib import Path
 
-from ogmbench.forecaster import (MANIFEST, SHIPPED_DIR, _entry_points, file_sha256,
-                                 load_forecaster)
+from ogmbench.models.registry import (MANIFEST, SHIPPED_DIR, _entry_points, file_sha256,
+                                      load_forecaster)
 
 MAX_BYTES = 15 * 2 ** 20
 
@@ -51,8 +53,7 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
               "store_recipe": store_recipe,
               "steps": stages[-1]["steps"],
               "train_wall_s": sum(st["wall_s"] for st in stages),
-              "machine": summary.get("machine"),
-              "load_1min_mean": summary.get("load_1min_mean"),
+              "machine": _machine(summary.get("machine")),
               "selected": (loaded.extra or {}).get("selected_by")
               or (loaded.extra or {}).get("selected_on_val"),
               "bytes": target.stat().st_size}
@@ -61,7 +62,7 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
     calibration = (loaded.extra or {}).get("calibration")
     if calibration:  # a post-training choice made on val (e.g. lopr.calibrate's sharpness)
         record["calibration"] = {k: calibration.get(k) for k in
-                                 ("split", "stride", "samples", "criterion", "chosen", "sweep")}
+                                 ("split", "stride", "samples", "criterion", "chosen")}
     manifest_path = weights / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     manifest.setdefault("checkpoints", {})[model] = record
@@ -77,8 +78,14 @@ def _stage(run_dir: Path, summary: dict) -> dict:
             "steps": summary.get("steps", summary.get("iterations")),
             "wall_s": summary.get("wall_s") if wall_all is None else wall_all,
             "wall_covers": "all attempts" if wall_all is not None or not summary.get("resumed")
-            else "the last attempt only",
-            "load_average_1_5_15": (summary.get("machine") or {}).get("load_average_1_5_15")}
+            else "the last attempt only"}
+
+
+def _machine(machine: dict | None) -> dict | None:
+    """The machine a summary names (CPU, platform, torch, threads), without its load."""
+    if machine is None:
+        return None
+    return {k: v for k, v in machine.items() if k != "load_average_1_5_15"}
 
 
 def main(argv=None) -> None:
@@ -94,7 +101,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     recipes = json.loads(Path(args.fingerprints).read_text())
     recipe = {"name": args.store_recipe, **recipes[args.store_recipe]["recipe"],
-              "rebuild": "python -m ogmbench.bench.benchmark_store --out DIR --check"}
+              "rebuild": "ogmbench bench store --out DIR --check"}
     print(json.dumps(ship(args.model, args.checkpoint, args.run_dir, args.command, recipe),
                      indent=1))
 

@@ -22,10 +22,10 @@ import time
 
 import torch
 
+from ogmbench.models.training import TrainRequest
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from baselines.configs import PRESETS
 from baselines.train import BaselineModule, manual_step, resolve_preset, train_loader
-from ogmbench.windows import WindowConfig, WindowDataset
-from ogmbench.training import TrainRequest
 
 
 def step_seconds(model: str, store: str, config: str = "cpu", steps: int = 6,

@@ -7,7 +7,7 @@ best are ranked by the lower IS_5->30. Only val windows are read.
 
     python scripts/sweep_on_val.py --model cv-agents --store /work/bench/bench.zarr \\
         --option fill=edge,unknown --option vacated=free,unknown --option yaw_rate=false,true \\
-        --out docs/runs/choose-cv-agents.json
+        --out docs/records/choose-cv-agents.json
     python scripts/sweep_on_val.py --model motionnet --checkpoint runs/motionnet/motionnet.safetensors \
         --store /work/bench/bench.zarr --option moving_threshold=0.3,0.5 --out choose-motionnet.json
 """
@@ -19,9 +19,9 @@ import json
 import time
 from pathlib import Path
 
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.forecaster import create_forecaster, load_forecaster
-from ogmbench.store import open_for_reading
+from ogmbench.data.store import open_for_reading
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.models.registry import create_forecaster, load_forecaster
 
 
 def parse_option(text: str) -> tuple[str, list]:

@@ -14,8 +14,8 @@ for _folder in (_SCRIPTS, _SCRIPTS / "experiments"):
     if str(_folder) not in sys.path:
         sys.path.insert(0, str(_folder))
 
+from ogmbench.data.store import OgmStore, probability_to_uint8
 from ogmbench.grid import GridSpec
-from ogmbench.store import OgmStore, probability_to_uint8
 
 
 @dataclass
@@ -117,7 +117,7 @@ SIM_SECONDS = 4.0
 
 
 def _simulate(tmp_path_factory, fmt: str, folder: str) -> Path:
-    from ogmbench.sim.run import SimConfig, simulate
+    from ogmbench.data.sim.run import SimConfig, simulate
 
     out = tmp_path_factory.mktemp(f"sim_{fmt}") / folder
     simulate(SimConfig(out=str(out), format=fmt, scenes=SIM_SCENES, seconds=SIM_SECONDS,
@@ -140,8 +140,9 @@ def sim_waymo_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def sim_nuscenes_store(sim_nuscenes_root, tmp_path_factory) -> Path:
     """``sim_nuscenes_root`` built into a store with the default options."""
-    from ogmbench.build import BuildConfig, build_store
-    from ogmbench.sources.nuscenes import NuScenesSource
+    from ogmbench.data.build import BuildConfig
+    from ogmbench.data.build_store import build_store
+    from ogmbench.data.sources.nuscenes import NuScenesSource
 
     out = tmp_path_factory.mktemp("stores") / "nuscenes.zarr"
     summary = build_store(NuScenesSource(str(sim_nuscenes_root), "v1.0-mini"), out,

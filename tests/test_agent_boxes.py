@@ -8,11 +8,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pyquaternion import Quaternion
 
-from ogmbench.agents import box_cells, points_in_boxes
+from ogmbench.data.agent_boxes import box_cells, points_in_boxes
+from ogmbench.data.sources.base import AgentBoxes
+from ogmbench.data.sources.nuscenes import load_nuscenes
+from ogmbench.data.store import OgmStore
 from ogmbench.grid import GridSpec
-from ogmbench.sources.base import AgentBoxes
-from ogmbench.sources.nuscenes import load_nuscenes
-from ogmbench.store import OgmStore
 
 GRID = GridSpec()
 
@@ -93,8 +93,9 @@ def test_nuscenes_speed_is_the_interpolations_velocity(sim_nuscenes_root, sim_nu
 
 @pytest.fixture(scope="module")
 def waymo_store(sim_waymo_root, tmp_path_factory):
-    from ogmbench.build import BuildConfig, build_store
-    from ogmbench.sources.waymo import WaymoSource
+    from ogmbench.data.build import BuildConfig
+    from ogmbench.data.build_store import build_store
+    from ogmbench.data.sources.waymo import WaymoSource
 
     out = tmp_path_factory.mktemp("waymo_boxes") / "waymo.zarr"
     build_store(WaymoSource(str(sim_waymo_root)), out, BuildConfig(cameras=(), map_layers=()),
@@ -105,7 +106,7 @@ def waymo_store(sim_waymo_root, tmp_path_factory):
 def test_waymo_boxes_are_the_segments_laser_labels(sim_waymo_root, waymo_store):
     from waymo_open_dataset import dataset_pb2
 
-    from ogmbench.formats.tfrecord import iter_records
+    from ogmbench.data.formats.tfrecord import iter_records
 
     checked = 0
     for path in sorted(sim_waymo_root.rglob("*.tfrecord")):
@@ -201,7 +202,7 @@ def test_pointcloud_stores_have_no_boxes_and_format_1_stores_still_open(tmp_path
     and is refused for writing with one line."""
     import json
 
-    from ogmbench.store import StoreError
+    from ogmbench.data.store import StoreError
     from conftest import SceneSpec, write_synthetic_store
 
     store = write_synthetic_store(tmp_path / "s.zarr", {"a": SceneSpec(frames=8)})
@@ -216,7 +217,7 @@ def test_pointcloud_stores_have_no_boxes_and_format_1_stores_still_open(tmp_path
 
 
 def test_the_compiled_frame_pass_gives_box_cells_of_every_box():
-    from ogmbench.agents import frame_box_cells
+    from ogmbench.data.agent_boxes import frame_box_cells
 
     rng = np.random.default_rng(5)
     n = 40

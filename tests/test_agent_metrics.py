@@ -9,14 +9,14 @@ import pytest
 from hypothesis import given, settings, strategies as st
 import torch
 
-from baselines.last_frame import LastFrame
-from ogmbench.agents import scene_boxes
-from ogmbench.evaluate import EvalConfig, evaluate
+from ogmbench.data.agent_boxes import scene_boxes
+from ogmbench.data.sources.base import AgentBoxes
+from ogmbench.data.store import OgmStore, probability_to_uint8, uint8_to_probability
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.evaluation.results import Results
 from ogmbench.grid import GridSpec
-from ogmbench.results import Results
-from ogmbench.sources.base import AgentBoxes
-from ogmbench.store import OgmStore, probability_to_uint8, uint8_to_probability
-from ogmbench.windows import WindowConfig, WindowDataset
+from ogmbench.models.windows import WindowConfig, WindowDataset
+from baselines.last_frame import LastFrame
 
 GRID = GridSpec(64, 64, 0.5)
 CAR_LENGTH, CAR_WIDTH = 4.5, 2.0
@@ -266,9 +266,9 @@ def test_leaderboard_agent_columns_and_the_recall_figure(tmp_path, make_store):
     from click.testing import CliRunner
     from conftest import SceneSpec
 
-    from cli.main import main
-    from ogmbench.figures import plot_agent_recall_vs_horizon
-    from ogmbench.leaderboard import write_leaderboard
+    from ogmbench.cli.main import main
+    from ogmbench.evaluation.figures import plot_agent_recall_vs_horizon
+    from ogmbench.evaluation.leaderboard import write_leaderboard
 
     store = crossing_car_store(tmp_path / "s.zarr")
     a = evaluate(LastFrame(), store, EvalConfig(bootstrap_resamples=10), progress=False)
@@ -292,7 +292,7 @@ def test_leaderboard_agent_columns_and_the_recall_figure(tmp_path, make_store):
 
 
 def test_strip_outlines_the_true_moving_boxes():
-    from ogmbench.figures import _outline_rgb, box_outline_pixels, ogm_to_rgb
+    from ogmbench.evaluation.figures import _outline_rgb, box_outline_pixels, ogm_to_rgb
 
     grid = GridSpec(64, 64, 0.5)
     moving = np.array([[2.0, 3.0, 0, 4.0, 2.0, 1.5, 0.0, 3.0, 0.0]], np.float32)
@@ -312,7 +312,7 @@ def test_strip_outlines_the_true_moving_boxes():
 def test_scene_slices_count_what_each_frame_counts_alone(sim_nuscenes_store):
     """SceneAgents.window_counts (one slice per window) equals FrameAgents.counts frame by
     frame, for random predictions over every window start."""
-    from ogmbench.agents import FrameAgents, SceneAgents
+    from ogmbench.evaluation.agent_metrics import FrameAgents, SceneAgents
 
     store = OgmStore.open(sim_nuscenes_store)
     rng = np.random.default_rng(0)
@@ -339,7 +339,7 @@ def test_scene_slices_count_what_each_frame_counts_alone(sim_nuscenes_store):
 def test_count_at_least_equals_numpy_gather_and_segment_sums(k, n, m, cuts, seed):
     """The numba segmented count equals the NumPy gather + cumulative-sum oracle, including
     empty segments, repeated indices and values exactly at the threshold."""
-    from ogmbench.agents import count_at_least
+    from ogmbench.evaluation.agent_metrics import count_at_least
 
     def segment_sums(hit, bounds):  # the NumPy oracle: cumulative sums at the bounds
         cs = np.zeros((hit.shape[0], hit.shape[1] + 1), dtype=np.int64)

@@ -11,13 +11,13 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from ogmbench.grid import GridSpec
+from ogmbench.models.registry import count_parameters, create_forecaster
+from ogmbench.models.training import TrainingError, TrainRequest
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from baselines.configs import PRESETS, E3DLSTMConfig, Preset, TrainConfig
 from baselines.layers import ConvLSTMCell
 from baselines.train import BaselineModule, train
-from ogmbench.forecaster import count_parameters, create_forecaster
-from ogmbench.grid import GridSpec
-from ogmbench.training import TrainingError, TrainRequest
-from ogmbench.windows import WindowConfig, WindowDataset
 
 from conftest import SceneSpec
 
@@ -304,7 +304,7 @@ def test_few_steps_lower_the_loss(name, tiny_store):
 @pytest.mark.parametrize("name", [train_param(n) for n in NAMES])
 def test_train_checkpoint_evaluates(name, tiny_store, tmp_path):
     """``ogmbench train`` entry -> checkpoint -> ``ogmbench evaluate`` -> results JSON."""
-    from cli.main import main
+    from ogmbench.cli.main import main
 
     cfg = {**TINY[name], "max_steps": 2, "batch_size": 2, "val_windows": 2, "val_every": 2,
            "checkpoint_every": 2, "num_threads": 1}

@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import torch
 
+from ogmbench.evaluation import metrics
+from ogmbench.models.registry import available_forecasters, create_forecaster, load_forecaster
+from ogmbench.models.training import TrainRequest
 from baselines.configs import CPU_OCCUPIED_WEIGHT, PRESETS, TrainConfig, preset_from_fields
 from baselines.layers import ConvLSTMCell, hard_sigmoid
 from baselines.train import (BaselineModule, occupancy_loss, train, val_windows,
                              validation_image_similarity)
-from ogmbench import metrics
-from ogmbench.forecaster import available_forecasters, create_forecaster, load_forecaster
-from ogmbench.training import TrainRequest
 
 from conftest import SceneSpec
 from test_baselines import GRID, TINY, sequence, tiny
@@ -314,7 +314,7 @@ def test_e3d_memory_script_runs_a_point():
 def test_cli_train_bad_config_is_one_line(make_store, tmp_path, fields_, message):
     from click.testing import CliRunner
 
-    from cli.main import main
+    from ogmbench.cli.main import main
 
     store = make_store({"tr": SceneSpec(frames=30, split="train")}, grid=GRID)
     cfg = tmp_path / "bad.json"

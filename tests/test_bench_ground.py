@@ -4,9 +4,9 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
-from ogmbench.bench.ground import BANDS, band_name, bench_ground
-from ogmbench.sim.run import SimConfig, simulate
+from ogmbench.bench.ground_bench import BANDS, band_name, bench_ground
+from ogmbench.cli.main import main
+from ogmbench.data.sim.run import SimConfig, simulate
 
 
 @pytest.fixture(scope="module")

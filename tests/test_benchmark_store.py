@@ -3,8 +3,8 @@ import numpy as np
 
 from ogmbench.bench.benchmark_store import (BENCH, DRIFT_TOLERANCE, TILE, UNSEEN, check_against,
                                             store_fingerprint)
+from ogmbench.data.sources.base import hash_split
 from ogmbench.grid import GridSpec
-from ogmbench.sources.base import hash_split
 from tests.conftest import SceneSpec, write_synthetic_store
 
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ogmbench.data.sources.nuscenes import NuScenesSource, load_nuscenes
+from ogmbench.data.store import OgmStore, uint8_to_probability
 from ogmbench.grid import GridSpec, invert_transform, transform_matrix
-from ogmbench.sources.nuscenes import NuScenesSource, load_nuscenes
-from ogmbench.store import OgmStore, uint8_to_probability
 
 GRID = GridSpec()
 
@@ -196,7 +196,7 @@ def test_map_drivable_area_lies_under_free_road_cells(built, sim_nuscenes_root):
 
 
 def test_splits_follow_the_documented_rule(built):
-    from ogmbench.sources.base import hash_split
+    from ogmbench.data.sources.base import hash_split
 
     _, store = built
     for name in store.scene_names():
@@ -206,7 +206,7 @@ def test_splits_follow_the_documented_rule(built):
 def test_bench_ground_against_lidarseg(sim_nuscenes_root):
     from click.testing import CliRunner
 
-    from cli.main import main
+    from ogmbench.cli.main import main
 
     out = CliRunner().invoke(main, ["bench", "ground", "--dataroot", str(sim_nuscenes_root),
                                     "--json"])
@@ -222,9 +222,10 @@ def test_bench_ground_against_lidarseg(sim_nuscenes_root):
 
 def test_nuscenes_and_waymo_builds_of_one_world_agree(sim_nuscenes_store, sim_waymo_root, tmp_path):
     """The same simulated world written in both formats gives the same grids: one geometry."""
-    from ogmbench.build import BuildConfig, build_store
-    from ogmbench.metrics import image_similarity
-    from ogmbench.sources.waymo import WaymoSource
+    from ogmbench.data.build import BuildConfig
+    from ogmbench.data.build_store import build_store
+    from ogmbench.evaluation.metrics import image_similarity
+    from ogmbench.data.sources.waymo import WaymoSource
 
     waymo_store = tmp_path / "waymo.zarr"
     build_store(WaymoSource(str(sim_waymo_root)), waymo_store, BuildConfig(cameras=("FRONT",)),
@@ -248,7 +249,7 @@ def test_nuscenes_and_waymo_builds_of_one_world_agree(sim_nuscenes_store, sim_wa
 def test_map_raster_matches_a_direct_devkit_call_per_frame(sim_nuscenes_root):
     """One get_map_mask per scene, sampled per frame == get_map_mask(patch_angle=yaw) per frame."""
     from ogmbench.grid import yaw_of
-    from ogmbench.sources.nuscenes import load_map
+    from ogmbench.data.sources.nuscenes import load_map
 
     source = NuScenesSource(str(sim_nuscenes_root), "v1.0-mini")
     layers = ("drivable_area", "ped_crossing", "stop_line")
@@ -273,8 +274,10 @@ def test_a_store_recorded_with_the_old_origin_height_default_still_resumes():
     that is not another option. A real other height (ground_origin_height) still is."""
     import copy
 
-    from ogmbench.build import BuildConfig, option_differences
-    from ogmbench.occupancy import OccupancyParams
+    from ogmbench.data.build import BuildConfig
+
+    from ogmbench.data.build_store import option_differences
+    from ogmbench.data.occupancy import OccupancyParams
 
     wanted = {"build": BuildConfig().to_attrs()}
     assert wanted["build"]["occupancy"]["ground"]["origin_height"] == "ego_from_sensor"

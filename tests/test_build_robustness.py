@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
-from ogmbench.store import OgmStore
+from ogmbench.cli.main import main
+from ogmbench.data.store import OgmStore
 from tests.conftest import lidar_files, store_arrays
 
 
@@ -99,7 +99,7 @@ def test_kill_9_mid_build_then_rerun_equals_an_uninterrupted_build(sim_nuscenes_
     reference = tmp_path / "reference.zarr"
     assert build_cli(sim_nuscenes_root, reference).exit_code == 0
     killed = tmp_path / "killed.zarr"
-    cmd = [sys.executable, "-m", "cli.main", "build-grids", "--dataset", "nuscenes", "--dataroot",
+    cmd = [sys.executable, "-m", "ogmbench.cli.main", "build-grids", "--dataset", "nuscenes", "--dataroot",
            str(sim_nuscenes_root), "--version", "v1.0-mini", "--out", str(killed), "--workers", "1",
            "--no-progress"]
     # The build stops itself once the first scene's arrays are all written, before the scene is
@@ -179,7 +179,7 @@ def test_pointclouds_dataset_through_the_cli(tmp_path):
 
 
 def test_corrupt_tfrecord_record_is_skipped_counted_and_named(sim_waymo_root, tmp_path):
-    from ogmbench.formats.tfrecord import iter_records
+    from ogmbench.data.formats.tfrecord import iter_records
 
     root = tmp_path / "segments"
     shutil.copytree(sim_waymo_root, root)
@@ -204,7 +204,7 @@ def test_corrupt_tfrecord_record_is_skipped_counted_and_named(sim_waymo_root, tm
 
 @pytest.mark.parametrize("bad", ["../etc", "a/b", "", ".hidden", "x..y", "a\\b", "a" * 200])
 def test_scene_names_are_validated_before_they_become_paths(bad, sim_nuscenes_store):
-    from ogmbench.store import StoreError, validate_scene_name
+    from ogmbench.data.store import StoreError, validate_scene_name
 
     with pytest.raises(StoreError):
         validate_scene_name(bad)
@@ -214,7 +214,7 @@ def test_scene_names_are_validated_before_they_become_paths(bad, sim_nuscenes_st
 
 
 def test_valid_scene_names_pass():
-    from ogmbench.store import safe_scene_name, validate_scene_name
+    from ogmbench.data.store import safe_scene_name, validate_scene_name
 
     assert validate_scene_name("scene-0103") == "scene-0103"
     assert safe_scene_name("segment 12/../x") == "segment_12___x"

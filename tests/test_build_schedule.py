@@ -2,7 +2,7 @@
 import numpy as np
 from hypothesis import given, strategies as st
 
-from ogmbench.build import frame_schedule
+from ogmbench.data.build import frame_schedule
 
 
 def test_20hz_sweeps_emit_every_other_sweep():

@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 import ogmbench
-from cli.main import main
+from ogmbench.cli.main import main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,12 +27,12 @@ def test_version_and_help():
 
 
 def test_console_script_is_installed():
-    """The ``ogmbench`` script pip installs (not ``python -m cli.main``) starts the CLI."""
+    """The ``ogmbench`` script pip installs (not ``python -m ogmbench.cli.main``) starts the CLI."""
     exe = shutil.which("ogmbench")
     if exe is None:
         pytest.skip("no `ogmbench` on PATH: the package is not installed (pip install -e .)")
     scripts = [ep for ep in entry_points(group="console_scripts") if ep.name == "ogmbench"]
-    assert [ep.value for ep in scripts] == ["cli.main:main"]
+    assert [ep.value for ep in scripts] == ["ogmbench.cli.main:main"]
     result = subprocess.run([exe, "--version"], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"ogmbench, version {ogmbench.__version__}"

@@ -1,16 +1,16 @@
-"""The one config loader (ogmbench.config.from_dict), through every config class that uses it."""
+"""The one config loader (ogmbench.config_loader.from_dict), through every config class that uses it."""
 import dataclasses
 import json
 from dataclasses import dataclass
 
 import pytest
 
+from ogmbench.config_loader import ConfigError, from_dict, to_dict
+from ogmbench.models.training import TrainingError, resolve_config
 from baselines.configs import PRESETS as BASELINE_PRESETS
 from baselines.configs import model_config, preset_from_fields
 from lopr.config import CPU, PAPER, LoprConfig
 from lopr.train import load_config
-from ogmbench.config import ConfigError, from_dict, to_dict
-from ogmbench.training import TrainingError, resolve_config
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,10 @@ import pytest
 import torch
 from test_agent_metrics import CAR_LENGTH, CAR_WIDTH, GRID, crossing_car_store, footprint
 
+from ogmbench.data.sources.base import AgentBoxes
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from baselines.cv_agents import CvAgents, agent_tracks, box_cells, displacement
-from ogmbench.agents import AgentBoxes
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.windows import WindowConfig, WindowDataset
 
 
 def batch_of(ds: WindowDataset, index: int) -> dict:

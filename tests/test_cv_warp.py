@@ -10,13 +10,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from baselines.cv_warp import CvWarp, estimate_motion, future_poses, warp_into_frames
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.forecaster import ForecasterError, create_forecaster
-from ogmbench.fusion import grid_affine, warp_bilinear
+from ogmbench.data.fusion import grid_affine, warp_bilinear
+from ogmbench.data.store import OgmStore, probability_to_uint8
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
 from ogmbench.grid import GridSpec
-from ogmbench.store import OgmStore, probability_to_uint8
-from ogmbench.windows import WindowConfig, WindowDataset
+from ogmbench.models.registry import ForecasterError, create_forecaster
+from ogmbench.models.windows import WindowConfig, WindowDataset
+from baselines.cv_warp import CvWarp, estimate_motion, future_poses, warp_into_frames
 
 DT = 0.1
 
@@ -250,8 +250,8 @@ def test_cv_warp_is_registered_and_evaluates_with_ego_pose(tmp_path):
 def test_model_options_reach_the_constructor_through_the_cli(tmp_path):
     from click.testing import CliRunner
 
-    from cli.main import main
-    from ogmbench.evaluate import load_results
+    from ogmbench.cli.main import main
+    from ogmbench.evaluation.evaluate import load_results
 
     grid = GridSpec(32, 32, 0.5)
     store = _store(tmp_path / "s.zarr", [(0.3 * i, 0.0, 0.0) for i in range(40)],

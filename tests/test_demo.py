@@ -6,9 +6,9 @@ import csv
 import numpy as np
 from click.testing import CliRunner
 
-from cli.main import main
-from ogmbench import metrics
-from ogmbench.store import OgmStore, uint8_to_probability
+from ogmbench.cli.main import main
+from ogmbench.data.store import OgmStore, uint8_to_probability
+from ogmbench.evaluation import metrics
 
 
 def test_built_store_evaluates_to_a_leaderboard_row_equal_to_a_direct_computation(
@@ -50,7 +50,7 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     assert r.exit_code == 0, r.output
     with open(out / "leaderboard.csv") as f:
         rows = list(csv.DictReader(f))
-    from ogmbench.forecaster import available_forecasters, shipped_checkpoint
+    from ogmbench.models.registry import available_forecasters, shipped_checkpoint
     shipped = sorted(n for n in available_forecasters() if shipped_checkpoint(n) is not None)
     training_free = ["cv-agents", "cv-warp", "flow-warp"]
     assert [row["model"] for row in rows] == ["last-frame", *sorted([*training_free, *shipped])]

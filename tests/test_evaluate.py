@@ -12,14 +12,15 @@ import torch
 from click.testing import CliRunner
 from conftest import SceneSpec
 
-from baselines.last_frame import LastFrame
-from ogmbench import metrics
-from ogmbench.evaluate import (EvalConfig, ResultsFormatError, evaluate, evaluate_model,
-                               load_results, missing_classes, read_results, scene_bootstrap_se)
-from ogmbench.forecaster import ForecasterError, save_checkpoint
+from ogmbench.data.store import uint8_to_probability
+from ogmbench.evaluation import metrics
+from ogmbench.evaluation.evaluate import (EvalConfig, ResultsFormatError, evaluate, evaluate_model,
+                                          load_results, missing_classes, read_results,
+                                          scene_bootstrap_se)
 from ogmbench.grid import GridSpec
-from ogmbench.store import uint8_to_probability
-from ogmbench.windows import WindowDataset
+from ogmbench.models.registry import ForecasterError, save_checkpoint
+from ogmbench.models.windows import WindowDataset
+from baselines.last_frame import LastFrame
 
 LEADERBOARD_COLUMNS = [
     "model", "inputs", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se",
@@ -37,7 +38,7 @@ LEADERBOARD_COLUMNS = [
 
 
 def _cli():
-    from cli.main import main
+    from ogmbench.cli.main import main
     return main
 
 

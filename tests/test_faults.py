@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
-from ogmbench.store import OgmStore
+from ogmbench.cli.main import main
+from ogmbench.data.store import OgmStore
 from tests.conftest import lidar_files, store_arrays
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,7 +59,7 @@ def build(dataroot, out, *extra):
 
 
 def build_cmd(dataroot, out, *extra) -> list[str]:
-    return [sys.executable, "-m", "cli.main", "build-grids", "--dataset", "nuscenes",
+    return [sys.executable, "-m", "ogmbench.cli.main", "build-grids", "--dataset", "nuscenes",
             "--dataroot", str(dataroot), "--version", "v1.0-mini", "--out", str(out),
             "--workers", "1", "--no-progress", *extra]
 
@@ -236,10 +236,11 @@ def _tiny_scans(root: Path) -> Path:
 def _prepare(args):
     """One process of the race: prepare_store with its own fusion mode, at the barrier."""
     scans, out, mode, barrier = args
-    from ogmbench.build import BuildConfig, prepare_store
-    from ogmbench.store import StoreError
-    from ogmbench.fusion import FusionParams
-    from ogmbench.sources.pointclouds import PointCloudSource
+    from ogmbench.data.build import BuildConfig
+    from ogmbench.data.build_store import prepare_store
+    from ogmbench.data.store import StoreError
+    from ogmbench.data.fusion import FusionParams
+    from ogmbench.data.sources.pointclouds import PointCloudSource
 
     config = BuildConfig(fusion=FusionParams(mode=mode), cameras=(), map_layers=())
     barrier.wait(timeout=60)  # both processes call prepare_store at the same moment
@@ -334,7 +335,7 @@ def test_a_crafted_pickle_last_ckpt_does_not_execute_on_resume(make_store, tmp_p
 def test_lightning_resumes_with_weights_only_whatever_the_caller_passes(monkeypatch, tmp_path):
     import pytorch_lightning as pl
 
-    from ogmbench.training import TrainRequest, lightning_trainer
+    from ogmbench.models.training import TrainRequest, lightning_trainer
 
     seen = {}
     monkeypatch.setattr(pl.Trainer, "fit", lambda self, *a, **kw: seen.update(kw))
@@ -386,8 +387,8 @@ def test_a_random_bytes_sweep_is_skipped_counted_and_named(dataroot, tmp_path):
     (lambda p: p[5].__setitem__(4, 3.5), "ring indices"),
 ])
 def test_each_plausibility_check_names_the_file(dataroot, damage, reason):
-    from ogmbench.sources.base import FrameError
-    from ogmbench.sources.nuscenes import read_lidar_points
+    from ogmbench.data.sources.base import FrameError
+    from ogmbench.data.sources.nuscenes import read_lidar_points
 
     victim = lidar_files(dataroot)[3]
     good = read_lidar_points(str(victim))  # the undamaged sweep passes
@@ -403,7 +404,7 @@ def test_each_plausibility_check_names_the_file(dataroot, damage, reason):
 def test_valid_sweeps_read_exactly_as_the_devkit_reads_them(sim_nuscenes_root):
     from nuscenes.utils.data_classes import LidarPointCloud
 
-    from ogmbench.sources.nuscenes import read_lidar_points
+    from ogmbench.data.sources.nuscenes import read_lidar_points
 
     for path in lidar_files(sim_nuscenes_root)[:5]:
         ours, devkit = read_lidar_points(str(path)), LidarPointCloud.from_file(str(path)).points
@@ -431,7 +432,7 @@ def test_a_read_only_file_system_is_one_line(sim_nuscenes_root, tmp_path, monkey
             raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(store))
         return real(store, *args, mode=mode, **kwargs)
 
-    monkeypatch.setattr("ogmbench.store.zarr.open_group", read_only)
+    monkeypatch.setattr("ogmbench.data.store.zarr.open_group", read_only)
     out = tmp_path / "s.zarr"
     assert_one_line_error(build(sim_nuscenes_root, out, *FAST), str(out),
                           "Read-only file system")
@@ -535,9 +536,14 @@ def test_a_bad_scene_name_is_skipped_and_reported(sim_nuscenes_root, tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 def test_every_user_facing_error_is_an_ogmbench_error():
-    from ogmbench import errors, evaluate, figures, forecaster, leaderboard, windows
-    from ogmbench.formats import tfrecord
-    from ogmbench.sim import run
+    from ogmbench import errors
+    from ogmbench.evaluation import evaluate
+    from ogmbench.evaluation import figures
+    from ogmbench.models import registry as forecaster
+    from ogmbench.evaluation import leaderboard
+    from ogmbench.models import windows
+    from ogmbench.data.formats import tfrecord
+    from ogmbench.data.sim import run
 
     for cls in (errors.StoreError, errors.SourceError, errors.FrameError, errors.BuildError,
                 errors.TrainingError, forecaster.ForecasterError, forecaster.CheckpointError,
@@ -549,7 +555,7 @@ def test_every_user_facing_error_is_an_ogmbench_error():
 def test_the_cli_shows_a_bug_with_its_traceback():
     import click
 
-    from cli._user_errors import user_errors
+    from ogmbench.cli._user_errors import user_errors
     from ogmbench.errors import StoreError
 
     with pytest.raises(click.ClickException, match="^first line$"):
@@ -565,7 +571,7 @@ def test_a_bug_while_processing_a_sweep_is_not_counted_as_an_unreadable_sweep(
     def broken(*args, **kwargs):
         raise ValueError("an internal bug")
 
-    monkeypatch.setattr("ogmbench.build.sweep_measurement", broken)
+    monkeypatch.setattr("ogmbench.data.build.sweep_measurement", broken)
     result = build(sim_nuscenes_root, tmp_path / "s.zarr", *FAST)
     assert isinstance(result.exception, ValueError) and "an internal bug" in str(result.exception)
     assert "unreadable sweep" not in result.output

@@ -21,11 +21,11 @@ import pytest
 from click.testing import CliRunner
 from conftest import SceneSpec
 
-import ogmbench.store as store_module
+import ogmbench.data.store as store_module
+from ogmbench.cli.main import main
+from ogmbench.data.store import OgmStore, StoreError, StoreLock, lock_path, verify_store
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
 from baselines.last_frame import LastFrame
-from cli.main import main
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.store import OgmStore, StoreError, StoreLock, lock_path, verify_store
 
 SCENES = {"a": SceneSpec(frames=40, split="test"), "b": SceneSpec(frames=40, split="test")}
 

@@ -22,7 +22,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from cli.main import main
+from ogmbench.cli.main import main
 from ogmbench.grid import GridSpec
 from tests.conftest import SceneSpec
 from tests.test_faults import assert_one_line_error, tree_digest
@@ -114,7 +114,7 @@ def test_kill_9_during_a_checkpoint_write_resumes_from_the_one_before(make_store
     pause_file = tmp_path / "paused.pid"
     env = {**os.environ, "OGMBENCH_PAUSE_AT": "checkpoint-before-rename:4",
            "OGMBENCH_PAUSE_FILE": str(pause_file), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", *_args(store, config, run,
+    proc = subprocess.Popen([sys.executable, "-m", "ogmbench.cli.main", *_args(store, config, run,
                                                                       "--max-steps", "4")],
                             cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
@@ -181,7 +181,7 @@ def test_a_moved_run_folder_resumes_from_its_own_newest_checkpoint(make_store, t
 
 
 def test_checkpoint_interval_is_cut_to_a_quarter_in_whole_units():
-    from ogmbench.training import checkpoint_interval
+    from ogmbench.models.training import checkpoint_interval
 
     assert checkpoint_interval(44, 30) == 7          # killed at step 9: step 7 is kept
     assert checkpoint_interval(500, 100_000) == 500   # long runs keep their interval

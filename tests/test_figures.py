@@ -7,11 +7,11 @@ from click.testing import CliRunner
 from conftest import SceneSpec
 from PIL import Image
 
-from baselines.last_frame import LastFrame
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.figures import (FigureError, plot_is_vs_horizon, predict_windows, visualize_scene)
+from ogmbench.data.store import OgmStore, probability_to_uint8
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.evaluation.figures import (FigureError, plot_is_vs_horizon, predict_windows, visualize_scene)
 from ogmbench.grid import GridSpec
-from ogmbench.store import OgmStore, probability_to_uint8
+from baselines.last_frame import LastFrame
 
 
 @pytest.fixture
@@ -31,7 +31,7 @@ def test_is_vs_horizon_png(run, tmp_path):
 
 
 def test_prediction_strip_png_and_gif_through_the_cli(run, tmp_path):
-    from cli.main import main
+    from ogmbench.cli.main import main
     png, gif = tmp_path / "strip.png", tmp_path / "strip.gif"
     for out in (png, gif):
         r = CliRunner().invoke(main, ["visualize", "--results", str(run), "--windows", "0,5",
@@ -85,7 +85,7 @@ def test_store_viewer_keeps_the_grid_rule(tmp_path):
 
 
 def test_visualize_cli_scene_and_usage_errors(make_store, tmp_path):
-    from cli.main import main
+    from ogmbench.cli.main import main
     store = make_store({"a": SceneSpec(frames=12)}, camera=True, map=True)
     r = CliRunner().invoke(main, ["visualize", str(store.path), "--scene", "a", "--out",
                                   str(tmp_path / "a.gif")])
@@ -105,7 +105,7 @@ def test_stochastic_strip_shows_truth_best_and_random(tmp_path):
     p = {"scene": "s", "start": 0, "index": 0, "past": rng.random((5, 16, 16), np.float32),
          "truth": rng.random((30, 16, 16), np.float32),
          "samples": rng.random((4, 30, 16, 16), np.float32), "best": 2, "random": 1}
-    from ogmbench.figures import draw_prediction_strip
+    from ogmbench.evaluation.figures import draw_prediction_strip
     gif = draw_prediction_strip([p, p], tmp_path / "s.gif")
     with Image.open(gif) as im:
         assert im.n_frames == 30
@@ -117,8 +117,8 @@ def test_stochastic_strip_shows_truth_best_and_random(tmp_path):
 
 def test_cv_warp_runs_are_marked_by_their_inputs_and_redrawn_from_ego_poses(make_store, tmp_path):
     from baselines.cv_warp import CvWarp
-    from ogmbench.evaluate import load_results
-    from ogmbench.figures import run_label
+    from ogmbench.evaluation.evaluate import load_results
+    from ogmbench.evaluation.figures import run_label
 
     store = make_store({"a": SceneSpec(frames=45)})
     path = tmp_path / "cv.json"
@@ -127,7 +127,7 @@ def test_cv_warp_runs_are_marked_by_their_inputs_and_redrawn_from_ego_poses(make
     # the strip re-runs the model on the run's windows, ego poses included: same scores
     redrawn = predict_windows(path, [0, 3])
     assert [p["model"] for p in redrawn] == ["cv-warp [+ego_pose]"] * 2
-    from ogmbench import metrics
+    from ogmbench.evaluation import metrics
     for p, w in zip(redrawn, (0, 3)):
         is_ = metrics.image_similarity(p["samples"][0], p["truth"])
         assert is_.mean() == pytest.approx(res.per_window["IS_5->30_best"][w], rel=1e-9)

@@ -6,8 +6,8 @@ import pytest
 import torch
 from test_agent_metrics import CAR_LENGTH, CAR_WIDTH, GRID, crossing_car_store, footprint
 
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from baselines.flow_warp import FlowWarp, cell_flow
-from ogmbench.windows import WindowConfig, WindowDataset
 
 
 @pytest.mark.parametrize("speed", [2.5, 5.0])

@@ -7,12 +7,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from baselines.last_frame import LastFrame
-from ogmbench.forecaster import (CheckpointError, Forecaster, UnknownForecasterError,
-                                 available_forecasters, count_parameters, create_forecaster,
-                                 describe_forecasters, file_sha256, load_checkpoint,
-                                 load_forecaster, save_checkpoint)
 from ogmbench.grid import GridSpec
+from ogmbench.models.registry import (CheckpointError, Forecaster, UnknownForecasterError,
+                                      available_forecasters, count_parameters, create_forecaster,
+                                      describe_forecasters, file_sha256, load_checkpoint,
+                                      load_forecaster, save_checkpoint)
+from baselines.last_frame import LastFrame
 
 
 class TinyConv(torch.nn.Module):
@@ -59,7 +59,7 @@ def test_describe_lists_last_frame_with_its_facts():
 
 
 def test_models_command_prints_one_line_per_forecaster():
-    from cli.main import main
+    from ogmbench.cli.main import main
     result = CliRunner().invoke(main, ["models"])
     assert result.exit_code == 0, result.output
     lines = [ln for ln in result.output.splitlines() if ln.strip()]
@@ -111,7 +111,7 @@ def test_weights_that_do_not_fit_are_refused(tmp_path):
 
 
 def test_a_misfit_names_the_first_bad_key():
-    from ogmbench.forecaster import state_dict_misfit
+    from ogmbench.models.registry import state_dict_misfit
 
     want = {"a.weight": torch.zeros(3, 2), "b.bias": torch.zeros(4)}
     assert state_dict_misfit(want, dict(want)) == ""

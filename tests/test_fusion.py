@@ -4,10 +4,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.ndimage import map_coordinates
 
-from ogmbench.fusion import (FusionParams, OccupancyFilter, dempster_shafer_update, grid_affine,
-                             warp_bilinear)
+from ogmbench.data.fusion import (FusionParams, OccupancyFilter, dempster_shafer_update,
+                                  grid_affine, warp_bilinear)
+from ogmbench.data.raycast import FREE, OCCUPIED, UNKNOWN
 from ogmbench.grid import GridSpec, transform_matrix
-from ogmbench.raycast import FREE, OCCUPIED, UNKNOWN
 
 GRID = GridSpec()
 states = st.integers(0, 2 ** 32 - 1).map(

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 
 from ogmbench.bench.synthetic import synthetic_sweep
-from ogmbench.ground import GroundParams, segment_ground
-from ogmbench.occupancy import OccupancyParams, sweep_measurement
-from ogmbench.raycast import OCCUPIED, UNKNOWN
+from ogmbench.data.ground import GroundParams, segment_ground
+from ogmbench.data.occupancy import OccupancyParams, sweep_measurement
+from ogmbench.data.raycast import OCCUPIED, UNKNOWN
 
 
 def ring_cloud(height_fn, n_az=720, ranges=np.arange(3.0, 40.0, 0.5), origin_height=1.84):

@@ -9,10 +9,10 @@ import torch
 from click.testing import CliRunner
 from conftest import SceneSpec
 
+from ogmbench.evaluation.evaluate import EvalConfig, ResultsFormatError, evaluate
+from ogmbench.evaluation.leaderboard import (LeaderboardError, leaderboard_rows, markdown_table,
+                                             write_leaderboard)
 from baselines.last_frame import LastFrame
-from ogmbench.evaluate import EvalConfig, ResultsFormatError, evaluate
-from ogmbench.leaderboard import (LeaderboardError, leaderboard_rows, markdown_table,
-                                  write_leaderboard)
 
 
 class AllUnknown:
@@ -122,7 +122,7 @@ def test_write_leaderboard_files(runs, tmp_path):
 
 
 def test_leaderboard_cli(runs, tmp_path):
-    from cli.main import main
+    from ogmbench.cli.main import main
     out = tmp_path / "board.csv"
     r = CliRunner().invoke(main, ["leaderboard", str(runs["last-frame"]), str(runs["jitter"]),
                                   "--out", str(out), "--sort-by", "IS_5->30"])
@@ -140,7 +140,7 @@ def variant(path, out, edit):
     through ``load_results`` so it stays a valid results file."""
     import json
 
-    from ogmbench.evaluate import load_results
+    from ogmbench.evaluation.evaluate import load_results
 
     data = json.loads(path.read_text())
     edit(data)
@@ -161,7 +161,7 @@ def with_build(path, out, l_occ=0.85, origin_height="ego_from_sensor", source=No
 
 
 def test_the_same_file_twice_is_refused_through_the_cli(runs, tmp_path, monkeypatch):
-    from cli.main import main
+    from ogmbench.cli.main import main
     monkeypatch.chdir(tmp_path)
     given = runs["last-frame"]
     for twice, said in (([str(given), str(given)], f"{given} is given twice"),
@@ -214,7 +214,7 @@ def test_stores_built_with_other_options_are_refused(runs, tmp_path):
                        match=r"differ in store\.build \(recorded vs not recorded\)"):
         leaderboard_rows([a, runs["all-unknown"]])
     # a store recorded before "ego_from_sensor" was written (the default shown never ran) is
-    # built alike (ogmbench.build.option_differences): no difference, either way round
+    # built alike (ogmbench.data.build_store.option_differences): no difference, either way round
     old = with_build(runs["all-unknown"], tmp_path / "old.json", origin_height=1.84)
     assert len(leaderboard_rows([a, old])) == len(leaderboard_rows([old, a])) == 2
     # another scene list (here: a scene added to the record) is named too
@@ -228,7 +228,7 @@ def test_stores_built_with_other_options_are_refused(runs, tmp_path):
 
 
 def test_allow_mixed_writes_the_table_and_lists_every_difference(runs, tmp_path):
-    from cli.main import main
+    from ogmbench.cli.main import main
     a = with_build(runs["last-frame"], tmp_path / "a.json", l_occ=0.85)
     b = with_build(runs["all-unknown"], tmp_path / "b.json", l_occ=0.9, source="nuscenes")
     c = with_build(runs["last-frame (4 windows)"], tmp_path / "c.json", l_occ=0.85)
@@ -292,9 +292,9 @@ def test_leaderboard_run_scores_models_on_the_same_windows_and_skips_unweighted(
                                                                                  monkeypatch):
     import json
 
-    from ogmbench import forecaster
-    from ogmbench.bench.leaderboard_run import run_leaderboard
-    from ogmbench.evaluate import read_results
+    from ogmbench.models import registry as forecaster
+    from leaderboard_run import run_leaderboard
+    from ogmbench.evaluation.evaluate import read_results
 
     # as an installation that ships no weights (prednet's shipped ones are for 128x128 grids)
     monkeypatch.setattr(forecaster, "shipped_checkpoint", lambda name: None)

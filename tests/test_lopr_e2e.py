@@ -7,7 +7,7 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
+from ogmbench.cli.main import main
 from ogmbench.grid import GridSpec
 from tests.conftest import SceneSpec, write_synthetic_store
 
@@ -61,7 +61,7 @@ def test_train_evaluate_leaderboard(tiny_store):
     from lopr.checkpoints import load_autoencoders
     from lopr.data import FrameData
     from lopr.modules import reconstruction_scores
-    from ogmbench.store import OgmStore
+    from ogmbench.data.store import OgmStore
     vaes, _, _ = load_autoencoders(runs / "lopr-autoencoder" / "autoencoder.safetensors")
     frames = FrameData(OgmStore.open(store), "val", ("ogm",),
                        {"ogm": vaes["ogm"].cfg.input_size}, max_frames=8)
@@ -96,7 +96,7 @@ def test_train_evaluate_leaderboard(tiny_store):
 def test_predictor_init_continues_from_a_previous_run(tiny_store):
     """`predictor_init` (the horizon-curriculum stage): a second predictor run starts from the
     first run's checkpoints. At lr 0 its written predictors equal the ones it started from."""
-    from ogmbench.forecaster import load_checkpoint
+    from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -128,7 +128,7 @@ def test_calibrate_writes_the_val_best_sharpness_and_the_evaluator_agrees(tiny_s
     """`python -m lopr.calibrate` picks the sharpness with the lowest val IS_5->30; the
     evaluator, run on the written checkpoint, reproduces the sweep's row for it."""
     from lopr.calibrate import main as calibrate_main
-    from ogmbench.forecaster import load_checkpoint
+    from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -160,7 +160,7 @@ def test_calibrate_schedule_writes_a_rising_sharpness_and_the_evaluator_agrees(t
     """`lopr.calibrate --schedule`: (start, end) pairs beside the constants; the written
     checkpoint sharpens frame t on the chosen line, and the evaluator reproduces its row."""
     from lopr.calibrate import calibrate, schedule_candidates
-    from ogmbench.forecaster import load_checkpoint
+    from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -175,7 +175,7 @@ def test_calibrate_schedule_writes_a_rising_sharpness_and_the_evaluator_agrees(t
         (best["sharpness"], best["sharpness_end"])
     assert ckpt.config["sharpness_frames"] == 30
     forced = tiny_store / "lopr-rising.safetensors"   # the rising row, whichever won
-    from ogmbench.forecaster import load_forecaster, save_checkpoint
+    from ogmbench.models.registry import load_forecaster, save_checkpoint
     model, _ = load_forecaster("lopr", checkpoint=out, sharpness=1.0, sharpness_end=8.0)
     save_checkpoint(forced, model, ckpt.grid, config={**ckpt.config, "sharpness": 1.0,
                                                       "sharpness_end": 8.0})
@@ -191,7 +191,7 @@ def test_calibrate_schedule_writes_a_rising_sharpness_and_the_evaluator_agrees(t
 def test_calibrate_refuses_the_test_split(tiny_store):
     from lopr.calibrate import calibrate
     from ogmbench.errors import OgmbenchError
-    from ogmbench.evaluate import EvalConfig
+    from ogmbench.evaluation.evaluate import EvalConfig
     runs = tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -220,7 +220,7 @@ def test_posterior_z_experiment_scores_each_z_and_best_of_k_is_no_worse(tiny_sto
 
 
 def test_predictor_init_refuses_weights_normalised_for_other_latents(tiny_store):
-    from ogmbench.forecaster import load_forecaster, save_checkpoint
+    from ogmbench.models.registry import load_forecaster, save_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -242,9 +242,9 @@ def test_predictor_init_refuses_weights_normalised_for_other_latents(tiny_store)
 def test_calibrate_refuses_a_folder_out_and_a_model_without_sharpness(tiny_store, tmp_path):
     from lopr.calibrate import main as calibrate_main, sweep_sharpness
     from ogmbench.errors import OgmbenchError
-    from ogmbench.evaluate import EvalConfig
-    from ogmbench.forecaster import create_forecaster
-    from ogmbench.store import OgmStore
+    from ogmbench.evaluation.evaluate import EvalConfig
+    from ogmbench.models.registry import create_forecaster
+    from ogmbench.data.store import OgmStore
     runs = tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -262,7 +262,7 @@ def test_calibrate_refuses_a_folder_out_and_a_model_without_sharpness(tiny_store
 # --------------------------------------------------------------------------------------------
 
 def test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store):
-    from ogmbench.forecaster import load_checkpoint
+    from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-autoencoder" / "autoencoder.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -297,7 +297,7 @@ def test_copy_last_experiment_rolls_out_the_last_latent_and_scores_through_the_e
     import torch
 
     from copy_last import copy_last_forecaster, main as copy_last_main
-    from ogmbench.store import OgmStore
+    from ogmbench.data.store import OgmStore
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr-det.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
@@ -318,7 +318,7 @@ def test_best_of_many_fine_tune_trains_lopr_all_only_and_its_start_competes(tiny
     the best-of-many loss; the starting weights are scored first (step 0) and stay a candidate,
     so at lr 0 the written predictor is the one it started from and says so. ``decoded``: with
     cpu-mc-dec's decoded-frame L1 and seen-only probe."""
-    from ogmbench.forecaster import load_checkpoint
+    from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor-mc" / "lopr-all.safetensors").is_file():
         test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store)
@@ -363,7 +363,7 @@ def test_z_noise_control_is_the_checkpoint_plus_the_seeded_z_projection(tiny_sto
 
     from z_noise import main as z_noise_main
     from lopr.predictor import LoprPredictor
-    from ogmbench.forecaster import load_checkpoint, load_forecaster
+    from ogmbench.models.registry import load_checkpoint, load_forecaster
     runs = tiny_store / "runs"
     if not (runs / "lopr-predictor-mc" / "lopr-all.safetensors").is_file():
         test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_pose(tiny_store)

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
+from ogmbench.data.store import OgmStore, probability_to_uint8
+from ogmbench.grid import GridSpec
 from lopr.autoencoder import VAE
 from lopr.config import AutoencoderConfig
 from lopr.data import LastPastFrameWindows, latent_stats
 from lopr.forecaster import LoprDeterministic
 from lopr.latents import encode_store, load_latents
-from ogmbench.grid import GridSpec
-from ogmbench.store import OgmStore, probability_to_uint8
 
 TINY_AE = dict(base_channels=4, latent_size=4, patch=1, channel_mults=(1, 2, 4, 4), blocks=1,
                full_res_blocks=False, attn_resolutions=(8,), mid_attention=True,

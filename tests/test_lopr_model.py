@@ -8,6 +8,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 import torch
 
+from ogmbench.grid import GridSpec
+from ogmbench.models.registry import create_forecaster, load_forecaster, save_checkpoint
 from lopr.autoencoder import VAE, MultiScaleDiscriminator
 from lopr.config import CPU, PAPER, PRESETS, AutoencoderConfig, LoprConfig, PredictorConfig
 from lopr.forecaster import Lopr, LoprDeterministic
@@ -15,8 +17,6 @@ from lopr.losses import kl_normal, posterior_kl, vae_kl
 from lopr.modules import beta_schedule
 from lopr.predictor import LoprPredictor, frame_causal_mask, merge_tokens, split_tokens
 from lopr.train import load_config
-from ogmbench.forecaster import create_forecaster, load_forecaster, save_checkpoint
-from ogmbench.grid import GridSpec
 
 SMALL = PredictorConfig(d_embed=32, d_ff=32, z_stoch=8, dropout=0.0)
 TINY_AE = AutoencoderConfig(base_channels=4, channel_mults=(1, 2, 2, 2), blocks=1,
@@ -479,7 +479,7 @@ def test_best_of_many_with_decoded_frames_equals_brute_force_over_every_sample(b
 
 def test_predictor_training_refuses_bad_train_samples_and_no_variant():
     from lopr.config import PredictorTraining, replace
-    from ogmbench.config import ConfigError
+    from ogmbench.config_loader import ConfigError
     with pytest.raises(ConfigError, match="train_samples"):
         PredictorTraining(train_samples=0)
     with pytest.raises(ConfigError, match="decoded_weight is a best-of-many term"):

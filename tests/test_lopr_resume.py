@@ -7,10 +7,10 @@ import json
 
 import pytest
 
-from lopr.train import train
 from ogmbench.grid import GridSpec
-from ogmbench.train_report import read_lightning_logs
-from ogmbench.training import TrainingError, TrainRequest
+from ogmbench.models.train_report import read_lightning_logs
+from ogmbench.models.training import TrainingError, TrainRequest
+from lopr.train import train
 from tests.conftest import SceneSpec, write_synthetic_store
 
 TINY_AE = {"base_channels": 4, "latent_size": 4, "patch": 1, "channel_mults": [1, 2, 2, 2], "blocks": 1,

@@ -11,6 +11,8 @@ import pytest
 import torch
 from torch.distributions import Laplace, Normal, kl_divergence
 
+from ogmbench.data.store import OgmStore
+from ogmbench.grid import GridSpec
 from lopr import losses
 from lopr.autoencoder import Decoder, Encoder
 from lopr.config import CPU, PAPER, AutoencoderConfig, LoprConfig, PredictorConfig, replace
@@ -20,8 +22,6 @@ from lopr.latents import encode_store, load_latents
 from lopr.modules import (AutoencoderModule, PredictorModule, mask_prob, teacher_forcing_prob)
 from lopr.predictor import LoprPredictor
 from lopr.preprocess import as_images
-from ogmbench.grid import GridSpec
-from ogmbench.store import OgmStore
 
 SMALL = PredictorConfig(d_embed=32, d_ff=32, z_stoch=8, dropout=0.0)
 ALL = dataclasses.replace(SMALL, inputs=("ogm", "camera", "map"))

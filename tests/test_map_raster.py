@@ -5,9 +5,9 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ogmbench.formats.tfrecord import TFRecordError
+from ogmbench.data.formats.tfrecord import TFRecordError
+from ogmbench.data.sources.map_raster import MapRaster
 from ogmbench.grid import GridSpec, transform_matrix
-from ogmbench.sources.map_raster import MapRaster
 
 
 @settings(max_examples=40, deadline=None)

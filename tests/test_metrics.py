@@ -1,4 +1,4 @@
-"""Tests of ogmbench.metrics: IS against an independent scipy oracle, Acc against numpy.
+"""Tests of ogmbench.evaluation.metrics: IS against an independent scipy oracle, Acc against numpy.
 
 The oracle classes cells with plain numpy comparisons in float64 and measures distances with
 ``scipy.ndimage.distance_transform_cdt(~mask, metric="taxicab")``, applying the empty-class
@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.ndimage import distance_transform_cdt
 
-from ogmbench.metrics import CLASS_NAMES, image_similarity, occupied_accuracy
+from ogmbench.evaluation.metrics import CLASS_NAMES, image_similarity, occupied_accuracy
 
 OCC, FREE = 0.85, 0.20
 RULES = ("reference", "zero_if_both_empty")
@@ -243,7 +243,7 @@ def test_empty_stack_and_noncontiguous_input():
 
 def test_kernel_transform_equals_scipy():
     # the docstring claim of _pair_parts: after the sweeps, lane c is the taxicab transform
-    from ogmbench import metrics
+    from ogmbench.evaluation import metrics
 
     rng = np.random.default_rng(9)
     for shape in [(128, 128), (37, 53), (300, 20)]:

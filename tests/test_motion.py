@@ -11,8 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ogmbench.grid import GridSpec
-from ogmbench.motion import (DisplacementErrors, boxes_into_frame, metres_to_cells,
-                             splat_forward, true_displacements)
+from ogmbench.models.motion import (DisplacementErrors, boxes_into_frame, metres_to_cells,
+                                    splat_forward, true_displacements)
 
 GRID = GridSpec(64, 64, 0.5)
 
@@ -118,7 +118,7 @@ def driving_box_batch(speed: float = 6.0, past: int = 5):
     for t in range(past):
         x = -10.0 + speed * 0.1 * (t - past + 1)
         b = box(x, 0.0, 0.0)
-        from ogmbench.agents import box_cells
+        from ogmbench.data.agent_boxes import box_cells
         cells = box_cells(b, grid)
         ogm[0, t].reshape(-1)[cells] = 0.95
         boxes[0, t, 0] = (x, 0.0, 4.0, 2.0, 0.0)
@@ -133,7 +133,7 @@ def driving_box_batch(speed: float = 6.0, past: int = 5):
 
 @pytest.mark.parametrize("name", ["cv-agents", "flow-warp"])
 def test_the_field_of_a_car_at_constant_speed_is_right_within_one_cell_at_one_second(name):
-    from ogmbench.forecaster import create_forecaster
+    from ogmbench.models.registry import create_forecaster
 
     grid, batch, truth = driving_box_batch()
     model = create_forecaster(name, grid=grid)
@@ -183,7 +183,7 @@ TINY_MOTIONNET = {"arch": {"channels": [4, 4, 8, 8]},
 
 def test_motionnet_labels_are_the_window_truth(tmp_path):
     from baselines.motionnet_train import MotionNetArch, labels
-    from ogmbench.windows import WindowConfig, WindowDataset
+    from ogmbench.models.windows import WindowConfig, WindowDataset
 
     store = car_scenes_store(tmp_path / "s.zarr")
     ds = WindowDataset(store, "train", WindowConfig(past=5, future=30, ego_pose=True))
@@ -202,8 +202,8 @@ def test_motionnet_trains_and_evaluates_through_the_cli(tmp_path):
 
     from click.testing import CliRunner
 
-    from cli.main import main
-    from ogmbench.forecaster import load_checkpoint
+    from ogmbench.cli.main import main
+    from ogmbench.models.registry import load_checkpoint
 
     store = car_scenes_store(tmp_path / "s.zarr")
     cfg = tmp_path / "tiny.json"
@@ -232,7 +232,7 @@ def test_motionnet_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tmp
 
     from safetensors.torch import load_file
 
-    from ogmbench.training import TrainingError, TrainRequest, train
+    from ogmbench.models.training import TrainingError, TrainRequest, train
 
     store = car_scenes_store(tmp_path / "s.zarr")
     cfg = tmp_path / "tiny.json"
@@ -257,8 +257,8 @@ def test_motionnet_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(tmp
 def test_the_arrow_figure_draws_the_truth_beside_each_field(tmp_path):
     from baselines.cv_agents import CvAgents
     from baselines.cv_warp import CvWarp
-    from ogmbench.evaluate import EvalConfig, evaluate
-    from ogmbench.figures import FigureError, plot_motion_fields
+    from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+    from ogmbench.evaluation.figures import FigureError, plot_motion_fields
 
     store = car_scenes_store(tmp_path / "s.zarr")
     config = EvalConfig(bootstrap_resamples=10, stride=5)
@@ -275,7 +275,7 @@ def test_the_arrow_figure_draws_the_truth_beside_each_field(tmp_path):
     # the leaderboard: motion columns for the row with a field, empty for the other
     import csv
 
-    from ogmbench.leaderboard import write_leaderboard
+    from ogmbench.evaluation.leaderboard import write_leaderboard
     table, md = write_leaderboard([warp, agents], tmp_path / "lb.csv")
     rows = {r["model"]: r for r in csv.DictReader(table.open())}
     assert rows["cv-warp"]["disp_err_slow_mean"] == ""
@@ -301,7 +301,7 @@ def test_a_mirrored_batch_is_the_same_physics():
 def test_the_paper_preset_builds_the_paper_width_and_runs():
     from baselines.motionnet import MotionNet
     from baselines.motionnet_train import PRESETS
-    from ogmbench.config import to_dict
+    from ogmbench.config_loader import to_dict
 
     paper = PRESETS["paper"].arch
     assert paper.channels == (32, 64, 128, 256, 512)

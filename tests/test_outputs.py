@@ -6,7 +6,7 @@ import os
 import pytest
 from click.testing import CliRunner
 
-from cli.main import main
+from ogmbench.cli.main import main
 from ogmbench.grid import GridSpec
 from ogmbench.outputs import OutputError, write_atomic
 from tests.conftest import SceneSpec, write_synthetic_store
@@ -39,7 +39,7 @@ def test_results_overwrite_only_results(store, tmp_path):
     assert evaluate(store, out).exit_code == 0
     first = json.loads(out.read_text())
     assert evaluate(store, out).exit_code == 0          # a results file is replaced
-    from ogmbench.results import RESULTS_FORMAT
+    from ogmbench.evaluation.results import RESULTS_FORMAT
 
     assert json.loads(out.read_text())["format"] == first["format"] == RESULTS_FORMAT
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]

@@ -4,9 +4,9 @@ import pytest
 from hypothesis import assume, given, settings, strategies as st
 
 from ogmbench.bench.synthetic import synthetic_sweep
+from ogmbench.data.raycast import (FREE, OCCUPIED, UNKNOWN, RayCastParams, mark_hits,
+                                   ray_cast_sweep, trace_rays, trace_rays_naive)
 from ogmbench.grid import GridSpec, apply_transform
-from ogmbench.raycast import (FREE, OCCUPIED, UNKNOWN, RayCastParams, mark_hits, ray_cast_sweep,
-                              trace_rays, trace_rays_naive)
 
 GRID = GridSpec(height=32, width=32, resolution=0.5)   # small, so rays often leave the grid
 

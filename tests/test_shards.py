@@ -8,9 +8,9 @@ import pytest
 from click.testing import CliRunner
 from test_agent_metrics import GRID, crossing_cars_store
 
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.evaluation.shards import MergeError, evaluate_sharded, merge_shards, shard_scenes
 from baselines.cv_agents import CvAgents
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.shards import MergeError, evaluate_sharded, merge_shards, shard_scenes
 
 CONFIG = EvalConfig(bootstrap_resamples=50, stride=3)
 
@@ -60,19 +60,19 @@ def test_three_shards_merged_equal_one_process(sharded):
 
 
 def test_the_merge_cli_writes_the_whole_run(sharded):
-    from cli.main import main
+    from ogmbench.cli.main import main
 
     tmp, _, whole, _ = sharded
-    out = tmp / "merged-cli.json"
+    out = tmp / "merged-ogmbench.cli.json"
     result = CliRunner().invoke(main, ["merge", *(str(tmp / f"part{i}.json") for i in (1, 2, 3)),
                                        "--out", str(out)])
     assert result.exit_code == 0, result.output
-    from ogmbench.evaluate import load_results
+    from ogmbench.evaluation.evaluate import load_results
     assert figures(load_results(out)) == figures(whole)
 
 
 def test_mismatched_merges_are_refused_with_one_line(sharded, tmp_path):
-    from cli.main import main
+    from ogmbench.cli.main import main
     from baselines.cv_warp import CvWarp
 
     tmp, store, _, _ = sharded
@@ -103,7 +103,7 @@ def test_shards_run_as_ray_tasks_merge_equal_one_process(sharded, tmp_path):
     _, store, whole, _ = sharded
     out = evaluate_sharded("cv-agents", store.path, CONFIG, 3, out=tmp_path / "ray.json",
                            executor="ray")
-    from ogmbench.evaluate import load_results
+    from ogmbench.evaluation.evaluate import load_results
     merged = load_results(out)
     assert figures(merged) == figures(whole)
     assert sorted(p.name for p in tmp_path.glob("ray.shard-*.json")) == [
@@ -111,8 +111,8 @@ def test_shards_run_as_ray_tasks_merge_equal_one_process(sharded, tmp_path):
 
 
 def test_shard_auto_takes_the_rank_and_writes_its_own_file(sharded, tmp_path):
-    from cli.main import main
-    from ogmbench.evaluate import load_results
+    from ogmbench.cli.main import main
+    from ogmbench.evaluation.evaluate import load_results
 
     tmp, store, whole, _ = sharded
     for rank in range(3):

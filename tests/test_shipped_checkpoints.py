@@ -14,12 +14,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from cli.main import main
-from ogmbench import forecaster as registry
-from ogmbench.forecaster import (CheckpointError, available_forecasters, file_sha256,
-                                 load_forecaster, resolve_checkpoint, save_checkpoint,
-                                 shipped_checkpoint)
+from ogmbench.cli.main import main
 from ogmbench.grid import GridSpec
+from ogmbench.models import registry as registry
+from ogmbench.models.registry import (CheckpointError, available_forecasters, file_sha256,
+                                      load_forecaster, resolve_checkpoint, save_checkpoint,
+                                      shipped_checkpoint)
 from tests.conftest import SceneSpec, write_synthetic_store
 
 GRID = GridSpec(32, 32, 1.0)
@@ -169,7 +169,8 @@ def test_ship_checkpoint_copies_into_the_package_and_records_the_run(plugin, tmp
     assert shipped.path.parent == tmp_path / "blurpkg" / "weights"
     assert file_sha256(shipped.path) == shipped.sha256 == file_sha256(trained)
     assert shipped.record == record
-    assert (record["steps"], record["train_wall_s"], record["load_1min_mean"]) == (12, 5.5, 1.9)
+    assert (record["steps"], record["train_wall_s"]) == (12, 5.5)
+    assert "load_1min_mean" not in record          # the manifest keeps no load figures
     assert record["selected"] == "best val IS_5->15" and record["store_recipe"]["seed"] == 26
     loaded, _ = load_forecaster("blur-test", checkpoint=shipped.path)
     assert float(loaded.scale) == 0.5
@@ -192,7 +193,9 @@ def test_ship_checkpoint_of_two_stages_records_each_and_sums_their_wall(plugin, 
                     extra={"calibration": calibration})
     record = ship("blur-test", trained, [tmp_path / "ae", tmp_path / "pred"], "two stages",
                   {"name": "bench"})
-    assert record["calibration"] == {k: v for k, v in calibration.items() if k != "store"}
+    # the chosen setting and how it was chosen; the sweep stays in the checkpoint's metadata
+    assert record["calibration"] == {k: v for k, v in calibration.items()
+                                     if k not in ("store", "sweep")}
     assert record["steps"] == 12 and record["machine"] == {"cpu_count": 2}
     assert [(s["stage"], s["steps"], s["wall_s"], s["wall_covers"]) for s in record["stages"]] \
         == [("autoencoder", 40, 7.0, "the last attempt only"), ("predictor", 12, 3.0, "all attempts")]

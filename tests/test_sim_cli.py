@@ -6,7 +6,7 @@ import sys
 import pytest
 from click.testing import CliRunner
 
-from cli.simulate import simulate
+from ogmbench.cli.simulate import simulate
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -54,7 +54,7 @@ def test_non_empty_out_needs_overwrite(tmp_path):
 
 
 def test_subprocess_one_line_exit_2(tmp_path):
-    cmd = [sys.executable, "-c", "from cli.simulate import simulate; simulate()",
+    cmd = [sys.executable, "-c", "from ogmbench.cli.simulate import simulate; simulate()",
            "--out", str(tmp_path / "x"), "--scenes", "-4"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=60)
     assert r.returncode == 2

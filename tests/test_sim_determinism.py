@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from ogmbench.sim.run import SimConfig, simulate
+from ogmbench.data.sim.run import SimConfig, simulate
 
 
 def _digest(root):

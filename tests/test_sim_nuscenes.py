@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
+from ogmbench.data.sim import labels as L
+from ogmbench.data.sim.run import SimConfig, simulate
 from ogmbench.grid import apply_transform, invert_transform, transform_matrix
-from ogmbench.sim import labels as L
-from ogmbench.sim.run import SimConfig, simulate
 
 SECONDS = 2.0
 SCENES = 2
@@ -182,7 +182,7 @@ def test_map_expansion_mask(nusc):
 def test_annotation_poses_equal_the_devkits_get_boxes(nusc):
     """build-grids' box interpolation (libm arithmetic) against the devkit's own get_boxes, on
     every LIDAR_TOP sample_data: key frames and the interpolated sweeps between them."""
-    from ogmbench.sources.nuscenes import annotation_poses
+    from ogmbench.data.sources.nuscenes import annotation_poses
 
     interpolated = 0
     for sd in nusc.sample_data:

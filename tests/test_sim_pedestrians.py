@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from ogmbench.sim.agents import BLOCK_FIXED, BLOCK_NONE, DT, AgentSpec, Trajectories, pedestrian_freezes
-from ogmbench.sim.geometry import rect_polygon
-from ogmbench.sim.scene import make_scene
+from ogmbench.data.sim.agents import BLOCK_FIXED, BLOCK_NONE, DT, AgentSpec, Trajectories, pedestrian_freezes
+from ogmbench.data.sim.geometry import rect_polygon
+from ogmbench.data.sim.scene import make_scene
 
 
 def _ped():

@@ -5,14 +5,14 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
+from ogmbench.data.sim import labels as L
+from ogmbench.data.sim import camera
+from ogmbench.data.sim.agents import DT
+from ogmbench.data.sim.geometry import rect_polygon
+from ogmbench.data.sim.scene import make_scene
+from ogmbench.data.sim.scene import scene_rng
+from ogmbench.data.sim.world import LAYOUTS, generate_world
 from ogmbench.grid import invert_transform
-from ogmbench.sim import labels as L
-from ogmbench.sim import sensors as S
-from ogmbench.sim.agents import DT
-from ogmbench.sim.geometry import rect_polygon
-from ogmbench.sim.scene import make_scene
-from ogmbench.sim.world import LAYOUTS, generate_world
-from ogmbench.sim.scene import scene_rng
 
 
 @pytest.fixture(scope="module", params=LAYOUTS)
@@ -81,10 +81,10 @@ def _slab(o, d, c, size, yaw):
 
 def test_camera_pixel_colour_matches_object_hit():
     sc = make_scene(2, 0, 1.0, layout="4-way")
-    cam = S.nuscenes_cameras(160, 90, False)[0]
+    cam = camera.nuscenes_cameras(160, 90, False)[0]
     g_from_ego = sc.global_from_ego(0.5)
     boxes, ego_first = sc.boxes_at(0.5)
-    rgb, hit, depth, _ = S.render(cam, g_from_ego, boxes, sc.world, exclude=ego_first)
+    rgb, hit, depth, _ = camera.render(cam, g_from_ego, boxes, sc.world, exclude=ego_first)
     assert (hit >= 0).sum() > 200 and (hit == -1).sum() > 200 and (hit == -2).sum() > 50
     # rays from the recorded calibration, independent of the renderer's own
     g_from_cam = g_from_ego @ cam.ego_from_sensor
@@ -114,7 +114,7 @@ def test_camera_pixel_colour_matches_object_hit():
             gx = int((p[0] - sc.world.ground_origin[0]) // sc.world.ground_res)
             gy = int((p[1] - sc.world.ground_origin[1]) // sc.world.ground_res)
             base = np.array(L.GROUND_RGB[sc.world.ground[gy, gx]], float)
-        expect = base * (0.45 + 0.55 * max(0.0, float(n_best @ S.SUN)))
+        expect = base * (0.45 + 0.55 * max(0.0, float(n_best @ camera.SUN)))
         assert np.all(np.abs(rgb[v, u].astype(float) - expect) <= 1.0), (rgb[v, u], expect)
 
 

@@ -1,6 +1,6 @@
 """The simulator's output is pinned, and the same on every x86-64 CPU.
 
-``tests/data/sim_reference.json`` holds the decoded content (``ogmbench.sim.content``: points,
+``tests/data/sim_reference.json`` holds the decoded content (``ogmbench.data.sim.content``: points,
 labels, poses, boxes, image pixels, range images, traffic arrays, per frame) of three small jobs:
 one nuScenes scene and one Waymo segment of 2 s, and 20 s of a pedestrian-heavy scene's traffic.
 Every array is compared exactly (the simulator is bit-stable, docs/simulator.md); a failure names
@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 import pytest
 
-from ogmbench.sim.content import compare_content, content_from_json, dataset_content, traffic_content
-from ogmbench.sim.run import SimConfig, simulate
-from ogmbench.sim.scene import make_scene
+from ogmbench.data.sim.content import compare_content, content_from_json, dataset_content, traffic_content
+from ogmbench.data.sim.run import SimConfig, simulate
+from ogmbench.data.sim.scene import make_scene
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = json.loads((Path(__file__).parent / "data" / "sim_reference.json").read_text())

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ogmbench.sim import labels as L
-from ogmbench.sim.scene import make_scene
-from ogmbench.sim.terrain import generate_height, heights_at, march_ground, terrain_rng, tile_bounds
+from ogmbench.data.sim import labels as L
+from ogmbench.data.sim.scene import make_scene
+from ogmbench.data.sim.terrain import generate_height, heights_at, march_ground, terrain_rng, tile_bounds
 
 
 def _brute_hit(height, res, o, d, t_max, dt=1e-3):
@@ -72,12 +72,12 @@ def test_terrain_generation_is_seeded():
 
 
 def test_lidar_ground_returns_lie_on_the_terrain():
-    from ogmbench.sim import sensors as S
+    from ogmbench.data.sim import lidar
 
     sc = make_scene(4, 0, 1.0, terrain="varied")
     boxes, _ = sc.boxes_at(0.0)
-    g = sc.global_from_ego(0.0) @ S.HDL32E.ego_from_sensor
-    ret = S.nuscenes_sweep(S.HDL32E, sc.global_from_ego(0.0), boxes, sc.world, np.random.default_rng(0))
+    g = sc.global_from_ego(0.0) @ lidar.HDL32E.ego_from_sensor
+    ret = lidar.nuscenes_sweep(lidar.HDL32E, sc.global_from_ego(0.0), boxes, sc.world, np.random.default_rng(0))
     world = ret.points[:, :3].astype(np.float64) @ g[:3, :3].T + g[:3, 3]
     ground = np.isin(ret.label, L.GROUND_CLASSES)
     w = sc.world
@@ -92,8 +92,8 @@ def test_lidar_ground_returns_lie_on_the_terrain():
 def test_cli_terrain_option(tmp_path):
     from click.testing import CliRunner
 
-    from cli.main import main
-    from ogmbench.sim.run import SimConfig, SimulationError
+    from ogmbench.cli.main import main
+    from ogmbench.data.sim.run import SimConfig, SimulationError
 
     res = CliRunner().invoke(main, ["simulate", "--out", str(tmp_path / "o"), "--terrain", "hilly"])
     assert res.exit_code == 2 and "hilly" in res.output and "Traceback" not in res.output

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ogmbench.formats.tfrecord import TFRecordError, iter_records
-from ogmbench.sim.run import SimConfig, simulate
+from ogmbench.data.formats.tfrecord import TFRecordError, iter_records
+from ogmbench.data.sim.run import SimConfig, simulate
 
 dataset_pb2 = pytest.importorskip("waymo_open_dataset.dataset_pb2")
 
@@ -163,7 +163,7 @@ def test_camera_projection_matches_the_calibration(segment_all):
 
 
 def test_reader_gives_five_lasers_times_two_returns(segment_all):
-    from ogmbench.sources.waymo import WaymoSource, frame_points
+    from ogmbench.data.sources.waymo import WaymoSource, frame_points
 
     out, frames = segment_all
     src = WaymoSource(str(out), lasers="all", returns=(1, 2))
@@ -184,8 +184,8 @@ def test_reader_gives_five_lasers_times_two_returns(segment_all):
 def test_build_grids_with_all_lasers_and_both_returns(segment_all, tmp_path):
     from click.testing import CliRunner
 
-    from cli.main import main
-    from ogmbench.store import OgmStore
+    from ogmbench.cli.main import main
+    from ogmbench.data.store import OgmStore
 
     out, _ = segment_all
     ogm = {}

@@ -11,12 +11,12 @@ import pytest
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
-from cli.main import main
+from ogmbench.cli.main import main
+from ogmbench.data.sources import open_source
+from ogmbench.data.sources.base import FrameError, SourceError, hash_split
+from ogmbench.data.sources.kitti import DEFAULT_SENSOR_HEIGHT, KittiSource, read_labels
+from ogmbench.data.store import OgmStore, uint8_to_probability
 from ogmbench.grid import GridSpec, invert_transform
-from ogmbench.sources import open_source
-from ogmbench.sources.base import FrameError, SourceError, hash_split
-from ogmbench.sources.kitti import DEFAULT_SENSOR_HEIGHT, KittiSource, read_labels
-from ogmbench.store import OgmStore, uint8_to_probability
 
 GRID = GridSpec()
 #: velodyne (x forward, y left, z up) -> camera (x right, y down, z forward), KITTI's axes,

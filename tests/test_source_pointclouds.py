@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from ogmbench.data.sources.base import FrameError, SourceError, hash_split
+from ogmbench.data.sources.pointclouds import PointCloudSource, parse_extrinsic, read_scan
 from ogmbench.grid import GridSpec, apply_transform
-from ogmbench.sources.base import FrameError, SourceError, hash_split
-from ogmbench.sources.pointclouds import PointCloudSource, parse_extrinsic, read_scan
 
 HEADER = "timestamp,x,y,z,qw,qx,qy,qz\n"
 
@@ -191,8 +191,8 @@ def test_one_scene_per_subdirectory(tmp_path):
 
 def test_sweeps_feed_the_occupancy_pipeline(tmp_path):
     """Ego-frame scans (default): a wall 6 m ahead ends up occupied in front of the ego."""
-    from ogmbench.occupancy import sweep_measurement
-    from ogmbench.raycast import OCCUPIED
+    from ogmbench.data.occupancy import sweep_measurement
+    from ogmbench.data.raycast import OCCUPIED
 
     ys, zs = np.meshgrid(np.linspace(-3, 3, 61), np.linspace(0.3, 2.0, 10))
     wall = np.stack([np.full(ys.size, 6.0), ys.ravel(), zs.ravel(), np.ones(ys.size)], axis=1)
@@ -253,8 +253,9 @@ def test_without_open3d_pcd_is_a_one_line_error_and_bin_still_works(tmp_path, mo
 def test_the_store_records_the_sensor_height_that_ran(tmp_path):
     """With an extrinsic the sensor height is its z (1.73), never the 1.8 default; the build
     record says the segmenter took its height from ego_from_sensor, each scene which one."""
-    from ogmbench.build import BuildConfig, build_store
-    from ogmbench.store import OgmStore
+    from ogmbench.data.build import BuildConfig
+    from ogmbench.data.build_store import build_store
+    from ogmbench.data.store import OgmStore
 
     ys, zs = np.meshgrid(np.linspace(-3, 3, 61), np.linspace(-1.4, 0.3, 10))
     wall = np.stack([np.full(ys.size, 6.0), ys.ravel(), zs.ravel(), np.ones(ys.size)], axis=1)

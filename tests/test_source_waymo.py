@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ogmbench.formats.tfrecord import write_records
+from ogmbench.data.formats.tfrecord import write_records
+from ogmbench.data.sources.base import FrameError, SourceError, hash_split
+from ogmbench.data.sources.waymo import (WaymoSource, row_inclinations, scene_name_from_path)
 from ogmbench.grid import GridSpec
-from ogmbench.sources.base import FrameError, SourceError, hash_split
-from ogmbench.sources.waymo import (WaymoSource, row_inclinations, scene_name_from_path)
 
 pb = pytest.importorskip("waymo_open_dataset.dataset_pb2")
 from waymo_open_dataset.protos import map_pb2  # noqa: E402
@@ -442,15 +442,15 @@ def test_scene_names_splits_pickling_and_bad_roots(tmp_path):
         WaymoSource(str(tmp_path), lasers=("TOPP",))
 
 
-# ----- a simulated segment (ogmbench.sim writes Waymo TFRecords) ----------------------------
+# ----- a simulated segment (ogmbench.data.sim writes Waymo TFRecords) ----------------------------
 
 def test_simulated_segment_matches_the_simulator_ground_truth(tmp_path):
     """Read a tiny simulated segment; check points against the simulator's own labels and the
     derived drivable area against the simulated world's drivable polygons."""
     shapely = pytest.importorskip("shapely")
-    sim_scene = pytest.importorskip("ogmbench.sim.scene")
-    writer = pytest.importorskip("ogmbench.sim.waymo_writer")
-    from ogmbench.formats.tfrecord import iter_records
+    sim_scene = pytest.importorskip("ogmbench.data.sim.scene")
+    writer = pytest.importorskip("ogmbench.data.sim.waymo_writer")
+    from ogmbench.data.formats.tfrecord import iter_records
     from ogmbench.grid import apply_transform
 
     sc = sim_scene.make_scene(0, 0, 0.2)
@@ -499,7 +499,7 @@ def test_simulated_segment_matches_the_simulator_ground_truth(tmp_path):
 def test_close_gaps_fills_a_junction_between_lane_ends():
     from shapely.geometry import Point
 
-    from ogmbench.sources.waymo import drivable_area_polygons
+    from ogmbench.data.sources.waymo import drivable_area_polygons
     lanes = [np.array([[-20.0, 0.0], [-2.0, 0.0]]), np.array([[2.0, 0.0], [20.0, 0.0]])]
     plain = drivable_area_polygons(lanes, [], [], 1.8)
     closed = drivable_area_polygons(lanes, [], [], 1.8, close_gaps=3.0)
@@ -519,7 +519,7 @@ def test_inclination_list_is_reversed_not_sorted():
 
 def test_truncated_last_record_is_named_and_the_rest_read(tmp_path):
     """The Waymo index reads records with the one TFRecord reader
-    (``ogmbench.formats.tfrecord.read_record_at``) and keeps its error reporting per record."""
+    (``ogmbench.data.formats.tfrecord.read_record_at``) and keeps its error reporting per record."""
     seg = write_segment(tmp_path / "seg-t.tfrecord", [make_frame(i * 100_000) for i in range(3)])
     offs = _record_offsets(seg)
     seg.write_bytes(seg.read_bytes()[:offs[2] + 30])      # record 2 cut inside its data
@@ -533,15 +533,15 @@ def test_truncated_last_record_is_named_and_the_rest_read(tmp_path):
 
 
 def test_no_module_of_the_waymo_source_imports_one_that_imports_it_back():
-    """Every import between the modules of ogmbench/sources/waymo (at any depth: inside
+    """Every import between the modules of ogmbench/data/sources/waymo (at any depth: inside
     functions and TYPE_CHECKING blocks too) forms no cycle."""
     import ast
     from pathlib import Path
 
-    import ogmbench.sources.waymo as package
+    import ogmbench.data.sources.waymo as package
 
     folder = Path(package.__file__).parent
-    prefix = "ogmbench.sources.waymo."
+    prefix = "ogmbench.data.sources.waymo."
     graph = {}
     for path in folder.glob("*.py"):
         if path.name == "__init__.py":

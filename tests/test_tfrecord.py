@@ -3,7 +3,7 @@ import struct
 
 import pytest
 
-from ogmbench.formats import tfrecord as tfr
+from ogmbench.data.formats import tfrecord as tfr
 
 
 def test_crc32c_check_value():

@@ -1,8 +1,8 @@
-"""ogmbench.train_report: merged Lightning logs, curves and the summary JSON."""
+"""ogmbench.models.train_report: merged Lightning logs, curves and the summary JSON."""
 import csv
 import json
 
-from ogmbench.train_report import read_lightning_logs, write_train_report
+from ogmbench.models.train_report import read_lightning_logs, write_train_report
 
 
 def _write_log(run_dir, version, rows):

@@ -7,10 +7,10 @@ import torch
 from conftest import SceneSpec
 from torch.utils.data import BatchSampler, DataLoader, RandomSampler, SequentialSampler
 
+from ogmbench.data.store import StoreError, probability_to_uint8, uint8_to_probability
 from ogmbench.grid import GridSpec
-from ogmbench.store import StoreError, probability_to_uint8, uint8_to_probability
-from ogmbench.windows import (WindowConfig, WindowDataset, WindowError, gap_free_runs,
-                              window_starts)
+from ogmbench.models.windows import (WindowConfig, WindowDataset, WindowError, gap_free_runs,
+                                     window_starts)
 
 
 def test_gap_free_runs_split_at_irregular_steps():

@@ -1,4 +1,4 @@
-"""Benchmarks that print what this machine measures (``ogmbench bench ...``)."""
+"""Timings and self-checks of this machine (``ogmbench bench ...``, ``ogmbench selfcheck``)."""
 from __future__ import annotations
 
 import os

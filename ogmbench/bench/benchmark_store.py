@@ -1,6 +1,6 @@
 """The fixed benchmark stores: the exact data the shipped checkpoints were trained and scored on.
 
-``python -m ogmbench.bench.benchmark_store --out DIR`` simulates and builds
+``ogmbench bench store --out DIR`` simulates and builds
 
 - ``DIR/bench.zarr``: 40 simulated nuScenes scenes of 20 s, seed 26. Splits follow
   ``hash_split`` of the scene names: 27 train, 5 val, 8 test scenes.
@@ -24,15 +24,15 @@ in the tiles whose signature differs, against ``DRIFT_TOLERANCE``.
 """
 from __future__ import annotations
 
-import argparse
 import base64
 import hashlib
 import json
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ogmbench.data.store import OgmStore
 
 VERSION = "v1.0-mini"
 TILE = 32              # cells per side of an ogm tile signature
@@ -59,8 +59,6 @@ RECIPES = (BENCH, UNSEEN)
 def store_fingerprint(path: str | Path) -> dict:
     """{scene: {split, frames, sha256 of each array's bytes}} of a store's complete scenes
     (the grids, camera, map, timestamps, poses and, in format-2 stores, the agent boxes)."""
-    from ogmbench.store import OgmStore
-
     store = OgmStore.open(path)
     out = {}
     for name in store.scene_names():
@@ -143,9 +141,10 @@ def build(recipe: StoreRecipe, out: Path, workers: int = 2, progress: bool = Tru
           overwrite: bool = False) -> Path:
     """Simulate ``recipe`` into ``out/sim-<name>`` (unless there) and build ``out/<name>.zarr``
     (resumed, or rebuilt with ``overwrite``)."""
-    from ogmbench.build import BuildConfig, build_store
-    from ogmbench.sim.run import SimConfig, simulate
-    from ogmbench.sources.nuscenes import NuScenesSource
+    from ogmbench.data.build import BuildConfig
+    from ogmbench.data.build_store import build_store
+    from ogmbench.data.sim.run import SimConfig, simulate
+    from ogmbench.data.sources.nuscenes import NuScenesSource
 
     dataroot = out / f"sim-{recipe.name}"
     if not (dataroot / VERSION / "scene.json").is_file():
@@ -158,46 +157,42 @@ def build(recipe: StoreRecipe, out: Path, workers: int = 2, progress: bool = Tru
     return store
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", required=True, type=Path)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--only", choices=[r.name for r in RECIPES])
-    parser.add_argument("--rebuild", action="store_true",
-                        help="rebuild the stores from the simulated data already in --out")
-    parser.add_argument("--check", action="store_true",
-                        help="compare with docs/benchmark_store.json (exit 1 on a difference)")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    reference_file = Path(__file__).resolve().parents[2] / "docs" / "benchmark_store.json"
-    reference = json.loads(reference_file.read_text()) if reference_file.is_file() else {}
+REFERENCE_FILE = Path(__file__).resolve().parents[2] / "docs" / "benchmark_store.json"
+
+
+def build_benchmark_stores(out: str | Path, workers: int = 2, only: str | None = None,
+                           rebuild: bool = False, check: bool = False,
+                           echo=print) -> int:
+    """Build the fixed benchmark stores under ``out`` (``ogmbench bench store``), write each
+    one's fingerprint beside it and, with ``check``, compare it with ``docs/benchmark_store.json``.
+
+    :return: 0, or 1 when a store differs from its reference beyond the drift tolerance (or has
+        no reference).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    reference = json.loads(REFERENCE_FILE.read_text()) if REFERENCE_FILE.is_file() else {}
     status = 0
     for recipe in RECIPES:
-        if args.only and recipe.name != args.only:
+        if only and recipe.name != only:
             continue
-        store = build(recipe, args.out, args.workers, overwrite=args.rebuild)
+        store = build(recipe, out, workers, overwrite=rebuild)
         fp = {"recipe": asdict(recipe), "scenes": store_fingerprint(store)}
-        (args.out / f"{recipe.name}.fingerprint.json").write_text(json.dumps(fp, indent=1))
-        if args.check:
+        (out / f"{recipe.name}.fingerprint.json").write_text(json.dumps(fp, indent=1))
+        if check:
             want = reference.get(recipe.name)
             if want is None:
-                print(f"{recipe.name}: no reference fingerprint in {reference_file}")
+                echo(f"{recipe.name}: no reference fingerprint in {REFERENCE_FILE}")
                 status = 1
                 continue
-            from ogmbench.store import OgmStore
-
             shape = OgmStore.open(store).grid.shape
             bad, lines = check_against(want, fp, shape)
             n = len(fp["scenes"])
             if not lines:
-                print(f"{recipe.name}: identical to the reference ({n} scenes)")
+                echo(f"{recipe.name}: identical to the reference ({n} scenes)")
             else:
-                print(f"{recipe.name}: {len(lines)} of {n} scene(s) differ from the reference"
-                      f"{' (all within the drift tolerance)' if not bad else ''}:")
-                print("\n".join(lines))
+                echo(f"{recipe.name}: {len(lines)} of {n} scene(s) differ from the reference"
+                     f"{' (all within the drift tolerance)' if not bad else ''}:")
+                echo("\n".join(lines))
             status |= bad
     return status
-
-
-if __name__ == "__main__":
-    sys.exit(main())

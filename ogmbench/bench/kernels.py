@@ -12,11 +12,11 @@ from typing import Callable
 import numpy as np
 
 from ogmbench.bench.synthetic import synthetic_sweep
-from ogmbench.fusion import FusionParams, OccupancyFilter
+from ogmbench.data.fusion import FusionParams, OccupancyFilter
+from ogmbench.data.ground import GroundParams, segment_ground
+from ogmbench.data.occupancy import sweep_measurement
+from ogmbench.data.raycast import mark_hits, ray_cast_sweep, trace_rays_naive
 from ogmbench.grid import GridSpec, apply_transform, transform_matrix
-from ogmbench.ground import GroundParams, segment_ground
-from ogmbench.occupancy import sweep_measurement
-from ogmbench.raycast import mark_hits, ray_cast_sweep, trace_rays_naive
 
 
 def best_time_ms(fn: Callable[[], object], loops: int, repeats: int = 5) -> float:

@@ -18,8 +18,8 @@ from typing import Callable
 import numba
 import numpy as np
 
-from ogmbench import metrics
-from ogmbench.metrics import image_similarity
+from ogmbench.evaluation import metrics
+from ogmbench.evaluation.metrics import image_similarity
 
 
 # ---------------------------------------------------------------------------------------------

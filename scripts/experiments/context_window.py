@@ -18,9 +18,9 @@ import json
 from pathlib import Path
 
 from experiment_args import checkpoint_parser
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.forecaster import load_forecaster
-from ogmbench.store import OgmStore
+from ogmbench.data.store import OgmStore
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.models.registry import load_forecaster
 
 
 def compare(store: str, checkpoint: str, out: str | Path, *, model: str = "lopr-det",

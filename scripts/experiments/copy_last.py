@@ -18,10 +18,10 @@ import json
 import torch
 
 from experiment_args import checkpoint_parser
+from ogmbench.data.store import OgmStore
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.models.registry import load_forecaster
 from lopr.forecaster import Lopr, LoprDeterministic
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.forecaster import load_forecaster
-from ogmbench.store import OgmStore
 
 
 def copy_last_forecaster(checkpoint: str, grid, sharpness: float, speed_scales) -> torch.nn.Module:

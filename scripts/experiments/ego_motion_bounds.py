@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ogmbench.data.store import OgmStore
+from ogmbench.evaluation.evaluate import EvalConfig, evaluate
+from ogmbench.evaluation.leaderboard import write_leaderboard
+from ogmbench.models.registry import create_forecaster
+from ogmbench.models.windows import poses_in_last_frame
 from baselines.cv_warp import FILLS, CvWarp, warp_into_frames
-from ogmbench.evaluate import EvalConfig, evaluate
-from ogmbench.forecaster import create_forecaster
-from ogmbench.leaderboard import write_leaderboard
-from ogmbench.store import OgmStore
-from ogmbench.windows import poses_in_last_frame
 
 
 class TruePoseWarp:

@@ -62,10 +62,10 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
 
     from lopr.train import train
-    from ogmbench.evaluate import EvalConfig, evaluate_model
-    from ogmbench.leaderboard import leaderboard_rows
-    from ogmbench.train_report import read_lightning_logs
-    from ogmbench.training import TrainRequest
+    from ogmbench.evaluation.evaluate import EvalConfig, evaluate_model
+    from ogmbench.evaluation.leaderboard import leaderboard_rows
+    from ogmbench.models.train_report import read_lightning_logs
+    from ogmbench.models.training import TrainRequest
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

@@ -22,12 +22,12 @@ import numpy as np
 import torch
 
 from experiment_args import checkpoint_parser
-from ogmbench import metrics
+from ogmbench.data.store import OgmStore
 from ogmbench.errors import OgmbenchError
-from ogmbench.evaluate import best_of_k
-from ogmbench.forecaster import load_forecaster
-from ogmbench.store import OgmStore
-from ogmbench.windows import WindowConfig, WindowDataset
+from ogmbench.evaluation import metrics
+from ogmbench.evaluation.evaluate import best_of_k
+from ogmbench.models.registry import load_forecaster
+from ogmbench.models.windows import WindowConfig, WindowDataset
 
 
 def _scores(forecaster, latents_past, truth_latents, truth_frames, z) -> tuple[np.ndarray, float]:

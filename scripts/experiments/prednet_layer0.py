@@ -19,10 +19,10 @@ import time
 
 import torch
 
+from ogmbench.evaluation.evaluate import EvalConfig
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from baselines.configs import preset_from_fields
 from baselines.train import BaselineModule, manual_step, train_loader
-from ogmbench.evaluate import EvalConfig
-from ogmbench.windows import WindowConfig, WindowDataset
 
 
 OCCUPIED, FREE = EvalConfig().occupied_threshold, EvalConfig().free_threshold

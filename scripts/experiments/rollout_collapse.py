@@ -22,9 +22,9 @@ import torch
 import torch.nn.functional as F
 
 from experiment_args import checkpoint_parser
+from ogmbench.models.registry import load_forecaster
+from ogmbench.models.windows import WindowConfig, WindowDataset
 from lopr.predictor import split_tokens
-from ogmbench.forecaster import load_forecaster
-from ogmbench.windows import WindowConfig, WindowDataset
 
 
 def token_similarity(z: torch.Tensor, k: int) -> torch.Tensor:

@@ -14,7 +14,7 @@ import argparse
 
 import torch
 
-from ogmbench.forecaster import load_checkpoint, load_forecaster, save_checkpoint
+from ogmbench.models.registry import load_checkpoint, load_forecaster, save_checkpoint
 
 
 def z_noise_checkpoint(name: str, checkpoint: str, out: str, std: float, seed: int) -> str:

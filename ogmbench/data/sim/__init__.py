@@ -1,0 +1,1 @@
+"""The built-in simulated world: scenes written as real nuScenes and Waymo files."""
