@@ -27,7 +27,9 @@ paper's STPN with one input channel (occupancy probability) instead of 13 height
 The post-processing (``moving_threshold``, ``min_displacement_m``, ``occupied``) was chosen on
 the val split of the benchmark store with the shipped weights, by the rule cv-agents' options
 were (the highest MAR 5->30, ties within 0.01 broken by the lower IS_5->30;
-``scripts/sweep_on_val.py``, every candidate in docs/records/choose-motionnet.json).
+``scripts/sweep_on_val.py``, every candidate in docs/records/choose-motionnet.json). ``occupied``
+must lie above the stored unknown level (``UNKNOWN_STORED`` = 128/255, a little above 0.5):
+an unknown cell is no evidence of an object, so it carries no mass that moves.
 
 Training (labels from the boxes, losses, what differs from the paper): ``baselines/
 motionnet_train.py`` and docs/motionnet.md.
@@ -72,6 +74,8 @@ class STC(nn.Module):
 
 FILL = "edge"      # what cells coming into view hold, in the past frames' resampling too
 PAPER_CHANNELS = (32, 64, 128, 256, 512)
+# 0.5 (unknown) as the store keeps it, round(255 * 0.5) / 255: the lowest allowed ``occupied``
+UNKNOWN_STORED = 128 / 255
 
 
 class MotionNet(nn.Module):
@@ -87,7 +91,8 @@ class MotionNet(nn.Module):
     :param past: P, past frames the network takes.
     :param moving_threshold: Probability of the moving head above which a cell moves.
     :param min_displacement_m: ... and only if its displacement at +1 s is longer than this.
-    :param occupied: Cells of the last grid above this carry mass that moves.
+    :param occupied: Cells of the last grid above this carry mass that moves; at least
+        ``UNKNOWN_STORED``, so that unknown cells never move.
     :param vacated: What a moving cell's old place holds (cv-agents' ``VACATED``).
     :param motion, history, damping_s, fill: the ego's motion model and fill (cv-warp's).
     :param frame_period_s: Time between frames (the windows are 10 Hz).
@@ -99,8 +104,8 @@ class MotionNet(nn.Module):
 
     def __init__(self, grid: GridSpec | None = None, channels=PAPER_CHANNELS,
                  horizons: int = 6, horizon_step_s: float = 0.5, past: int = 5,
-                 moving_threshold: float = 0.2, min_displacement_m: float = 0.5,
-                 occupied: float = 0.5, vacated: str = "free", motion: str = "ca",
+                 moving_threshold: float = 0.5, min_displacement_m: float = 0.2,
+                 occupied: float = 0.6, vacated: str = "free", motion: str = "ca",
                  history: int = 2, damping_s: float = 1.0, fill: str = FILL,
                  frame_period_s: float = 0.1):
         super().__init__()
@@ -113,6 +118,9 @@ class MotionNet(nn.Module):
                                   f"of {FILLS}, vacated one of {VACATED}")
         if not horizon_step_s > 0 or not 0 < moving_threshold < 1 or not 0 < occupied < 1:
             raise ForecasterError("motionnet needs horizon_step_s > 0 and thresholds in (0, 1)")
+        if occupied < UNKNOWN_STORED:
+            raise ForecasterError(f"motionnet occupied={occupied} would move unknown cells: it must "
+                                  f"be at least {UNKNOWN_STORED:.4f} (128/255, the stored 0.5)")
         self.grid = grid or GridSpec()
         self.channels, self.horizons, self.past = channels, int(horizons), int(past)
         self.horizon_step_s = float(horizon_step_s)

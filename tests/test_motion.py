@@ -164,6 +164,29 @@ def test_motionnet_pushes_the_occupied_mass_along_its_field():
     assert model.at_time(disp, 0.75)[0, 31, 21] == pytest.approx(3.0)
 
 
+def test_motionnet_never_moves_unknown_cells():
+    from baselines.motionnet import UNKNOWN_STORED, MotionNet
+    from ogmbench.data.store import uint8_to_probability
+    from ogmbench.models.registry import ForecasterError
+
+    grid = GridSpec(32, 32, 0.5)
+    # the store keeps 0.5 as 128/255, just above 0.5: a threshold of 0.5 would move it
+    assert uint8_to_probability(np.uint8(128)) == np.float32(UNKNOWN_STORED)
+    with pytest.raises(ForecasterError, match="unknown cells"):
+        MotionNet(grid=grid, horizons=1, occupied=0.5)
+    model = MotionNet(grid=grid, horizons=1, horizon_step_s=1.0)
+    last = np.full((32, 32), UNKNOWN_STORED, np.float32)
+    last[10:12, 10:12] = 0.9
+    disp = np.zeros((1, 2, 32, 32), np.float32)
+    disp[0, 0] = 3.0                                  # everything "moves" 6 cells forward
+    frames = model.push_mass(last, disp, np.ones((32, 32), bool), np.array([1.0]), grid)
+    assert (frames[0][10:12, 16:18] > 0.85).all()     # the occupied block moved
+    assert (frames[0][10:12, 10:12] < 0.6).all()      # and left its place
+    unknown = np.ones((32, 32), bool)
+    unknown[10:12, 10:12] = unknown[10:12, 16:18] = False
+    assert np.allclose(frames[0][unknown], UNKNOWN_STORED)  # unknown stays where it was
+
+
 # -- motionnet training, end to end --------------------------------------------------------------
 
 def car_scenes_store(path):
