@@ -57,6 +57,31 @@ def store(out: str, workers: int, only: str | None, rebuild: bool, check: bool) 
         raise SystemExit(status)
 
 
+@bench.command("latency")
+@click.option("--model", required=True, help="Installed forecaster name (see `ogmbench models`).")
+@click.option("--store", required=True, type=click.Path(exists=True, file_okay=False),
+              help="Store to read the windows from.")
+@click.option("--checkpoint", default=None, type=click.Path(exists=True, dir_okay=False),
+              help="Weights (default: the shipped ones).")
+@click.option("--windows", default=11, show_default=True, type=click.IntRange(min=2),
+              help="Windows timed (the first is left out).")
+@click.option("--stride", default=25, show_default=True, type=click.IntRange(min=1))
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="Folder for the results files and latency_<model>.json.")
+def latency(model: str, store: str, checkpoint: str | None, windows: int, stride: int,
+            out: str) -> None:
+    """Prediction latency per window through the evaluator: 15 frames x 1 sample, 30 x 10."""
+    import sys
+
+    from ogmbench.bench.latency import measure_latency
+
+    summary = measure_latency(model, store, out, checkpoint, windows, stride,
+                              command=["ogmbench", *sys.argv[1:]])
+    for key, row in summary.items():
+        click.echo(f"{key}: median {row['median_ms']:.1f} ms, p90 {row['p90_ms']:.1f} ms "
+                   f"({row['batches_timed']} windows timed)")
+
+
 @bench.command("evaluation")
 @click.option("--windows/--no-windows", default=True, show_default=True,
               help="Window-reading throughput (5+15 windows, batch 16).")
