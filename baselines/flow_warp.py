@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from ogmbench.grid import GridSpec
-from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, into_future_frames, into_last_past_frame
+from ogmbench.models.ego_motion import (FILLS, MOTION_MODELS, into_future_frames,
+                                        into_last_past_frame)
 from ogmbench.models.registry import ForecasterError
 from baselines.cv_agents import VACATED, vacated_value
 

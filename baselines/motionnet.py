@@ -42,7 +42,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from ogmbench.grid import GridSpec
-from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, into_future_frames, into_last_past_frame
+from ogmbench.models.ego_motion import (FILLS, MOTION_MODELS, into_future_frames,
+                                        into_last_past_frame)
 from ogmbench.models.motion import metres_to_cells, splat_forward
 from ogmbench.models.registry import ForecasterError
 from baselines.cv_agents import VACATED, vacated_value

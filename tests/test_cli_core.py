@@ -69,3 +69,19 @@ def test_ci_runs_exactly_the_readme_test_command():
     ci_lines = [line for line in (ROOT / ".ci/run").read_text().splitlines()
                 if line and not line.startswith("#") and not line.startswith(("set ", "cd "))]
     assert ci_lines == [test_command]
+
+
+def test_bench_latency_times_predict_through_the_evaluator(make_store, tmp_path):
+    from conftest import SceneSpec
+
+    store = make_store({"a": SceneSpec(frames=60, split="test")})
+    out = CliRunner().invoke(main, ["bench", "latency", "--model", "last-frame", "--store",
+                                    str(store.path), "--windows", "3", "--stride", "5",
+                                    "--out", str(tmp_path / "lat")])
+    assert out.exit_code == 0, out.output
+    summary = json.loads((tmp_path / "lat" / "latency_last-frame.json").read_text())
+    assert set(summary) == {"15_frames_1_sample", "30_frames_best_of_10"}
+    for row in summary.values():
+        assert row["batches_timed"] == 2 and row["median_ms"] > 0     # the first batch left out
+        assert Path(row["results"]).is_file()
+    assert "15_frames_1_sample: median" in out.output

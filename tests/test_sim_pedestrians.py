@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from ogmbench.data.sim.agents import BLOCK_FIXED, BLOCK_NONE, DT, AgentSpec, Trajectories, pedestrian_freezes
+from ogmbench.data.sim.agents import (BLOCK_FIXED, BLOCK_NONE, DT, AgentSpec, Trajectories,
+                                      pedestrian_freezes)
 from ogmbench.data.sim.geometry import rect_polygon
 from ogmbench.data.sim.scene import make_scene
 

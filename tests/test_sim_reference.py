@@ -27,7 +27,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ogmbench.data.sim.content import compare_content, content_from_json, dataset_content, traffic_content
+from ogmbench.data.sim.content import (compare_content, content_from_json, dataset_content,
+                                       traffic_content)
 from ogmbench.data.sim.run import SimConfig, simulate
 from ogmbench.data.sim.scene import make_scene
 

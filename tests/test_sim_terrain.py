@@ -7,7 +7,8 @@ from hypothesis import given, settings, strategies as st
 
 from ogmbench.data.sim import labels as L
 from ogmbench.data.sim.scene import make_scene
-from ogmbench.data.sim.terrain import generate_height, heights_at, march_ground, terrain_rng, tile_bounds
+from ogmbench.data.sim.terrain import (generate_height, heights_at, march_ground, terrain_rng,
+                                       tile_bounds)
 
 
 def _brute_hit(height, res, o, d, t_max, dt=1e-3):

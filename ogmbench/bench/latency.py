@@ -1,4 +1,4 @@
-"""Prediction latency of any forecaster, measured by the common evaluator (``ogmbench bench latency``).
+"""Prediction latency of any forecaster through the common evaluator (``ogmbench bench latency``).
 
 Two evaluator runs with batch size 1 on a few windows: (a) one 15-frame prediction, one sample;
 (b) one best-of-10 30-frame prediction (a stochastic model batches its K = 10 samples in one

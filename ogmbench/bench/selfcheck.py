@@ -13,7 +13,8 @@ from typing import Callable
 import numpy as np
 
 from ogmbench.bench.synthetic import synthetic_sweep
-from ogmbench.data.fusion import dempster_shafer_update, grid_affine, pignistic_probability, warp_bilinear
+from ogmbench.data.fusion import (dempster_shafer_update, grid_affine, pignistic_probability,
+                                  warp_bilinear)
 from ogmbench.data.ground import GroundParams, segment_ground
 from ogmbench.data.raycast import FREE, OCCUPIED, mark_hits, ray_cast_sweep, trace_rays_naive
 from ogmbench.grid import GridSpec, apply_transform

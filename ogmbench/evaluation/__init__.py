@@ -1,1 +1,1 @@
-"""The common evaluator: metrics, agent and motion scores, results records, shards, leaderboard and figures."""
+"""The common evaluator: metrics, results records, shards, the leaderboard and figures."""

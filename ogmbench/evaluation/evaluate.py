@@ -2,21 +2,23 @@
 
 Protocol, exactly (see ``docs/evaluation.md``):
 
-- windows of P = 5 past and F = 30 future frames of the asked split (``ogmbench.models.windows``), in
-  their deterministic order, stride 1 unless asked; ``max_windows`` keeps the first n;
+- windows of P = 5 past and F = 30 future frames of the asked split
+  (``ogmbench.models.windows``), in their deterministic order, stride 1 unless asked;
+  ``max_windows`` keeps the first n;
 - the model sees ``batch["past"]`` only (OGMs, timestamps and, when it asks, camera/map/ego pose
   of the past frames); the evaluator also checks every past timestamp precedes every future one;
 - IS per future frame t = 1..F (``ogmbench.evaluation.metrics.image_similarity``, batched);
   ``IS_5->15`` of a window is its mean over t = 1..15, ``IS_5->30`` over t = 1..30;
-- ``Acc`` is ``ogmbench.evaluation.metrics.occupied_accuracy`` at t = 30; a window whose truth at t = 30 has
-  no occupied cell is left out of Acc's mean and counted;
+- ``Acc`` is ``ogmbench.evaluation.metrics.occupied_accuracy`` at t = 30; a window whose truth
+  at t = 30 has no occupied cell is left out of Acc's mean and counted;
 - stochastic models draw K samples (default 10); per window the sample with the lowest mean IS
   over t = 1..F is the best-of-K sample, and all its metrics (IS curve, parts, Acc, missing
   classes) are that sample's; the mean over the K samples of each per-window metric is reported
   beside it;
-- agent metrics (stores with ground-truth boxes; ``ogmbench.evaluation.agent_metrics``): per future frame the
-  moving agents the prediction keeps (overall and by speed group) and the occupied cells it
-  recalls on the moving agents and on the static rest; best-of-K takes the best-IS sample's;
+- agent metrics (stores with ground-truth boxes; ``ogmbench.evaluation.agent_metrics``): per
+  future frame the moving agents the prediction keeps (overall and by speed group) and the
+  occupied cells it recalls on the moving agents and on the static rest; best-of-K takes the
+  best-IS sample's;
 - reported: mean over windows with a scene-level (block) bootstrap standard error (and the
   per-window i.i.d. one beside it), per-frame curves, per-class IS parts, the missing-class rate
   of the predictions, latency of ``predict`` per window (median, p90 over batches), parameters.
@@ -140,7 +142,7 @@ class _Accumulator:
     missing_mean: list = field(default_factory=list)  # (F, 3) fraction of the K samples
     acc_best: list = field(default_factory=list)
     acc_mean: list = field(default_factory=list)
-    agents_best: list = field(default_factory=list)  # (F, 10) counts of ogmbench.evaluation.agent_metrics
+    agents_best: list = field(default_factory=list)  # (F, 10) counts (agent_metrics.COUNT_NAMES)
     agents_mean: list = field(default_factory=list)
 
     def add(self, scenes, starts, is_total, is_parts, acc, missing, agents=None) -> None:

@@ -1,1 +1,1 @@
-"""What every forecaster shares: windows of a store, the Forecaster protocol and registry, ego and agent motion, training."""
+"""What every forecaster shares: windows, the Forecaster registry, ego and agent motion, training."""

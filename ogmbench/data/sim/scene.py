@@ -15,7 +15,8 @@ from ogmbench.data.sim import labels as L
 from ogmbench.data.sim.agents import EGO_CENTRE_AHEAD_OF_REAR_AXLE, Trajectories, simulate_traffic
 from ogmbench.data.sim.lidar import yaw_quaternion
 from ogmbench.data.sim.rays import BoxScene
-from ogmbench.data.sim.terrain import TERRAINS, generate_height, heights_at, terrain_rng, tile_bounds
+from ogmbench.data.sim.terrain import (TERRAINS, generate_height, heights_at, terrain_rng,
+                                       tile_bounds)
 from ogmbench.data.sim.world import World, generate_world
 from ogmbench.grid import transform_matrix
 
