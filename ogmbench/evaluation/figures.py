@@ -155,7 +155,9 @@ def plot_motion_fields(results_paths: Iterable[str | Path], out: str | Path, *,
     Only runs with motion metrics (a model with ``motion_field``, a store with boxes) are
     drawn; the window is ``window`` (an index into the first run's windows) or the one whose
     last past grid has the most moving occupied cells. Arrows are drawn on every ``every``-th
-    cell where the displacement exceeds ``min_arrow_m``, to scale (one cell = one cell).
+    cell that the last past grid shows occupied (the cells the displacement errors score, and
+    the content a forecast moves) where the displacement exceeds ``min_arrow_m``, to scale
+    (one cell = one cell).
     """
     from ogmbench.models.motion import window_motion
 
@@ -203,7 +205,7 @@ def plot_motion_fields(results_paths: Iterable[str | Path], out: str | Path, *,
     for ax, (label, field) in zip(axes[0], fields):
         ax.imshow(1.0 - last, cmap="gray", vmin=0.0, vmax=1.0)
         d = field[:, rows, cols]
-        show = np.hypot(d[0], d[1]) > min_arrow_m
+        show = (np.hypot(d[0], d[1]) > min_arrow_m) & (last[rows, cols] >= proto.occupied_threshold)
         # metres to cells on the image: +x is +col, +y is -row
         ax.quiver(cols[show], rows[show], d[0][show] / grid.resolution,
                   -d[1][show] / grid.resolution, color="tab:red", angles="xy",
