@@ -7,13 +7,12 @@ the past poses (``ego_pose`` input), extrapolates the ego along a circular arc o
 probabilities, and cells that come into view from outside the grid are 0.5 (unknown) by
 default. ``fill="edge"`` gives them the value of the nearest edge cell of the last grid instead
 (OpenCV's replicated border): a guess that the world at the edge goes on, which IS rewards at
-3 s (docs/results.md, "What the bar of issue 10 asks for").
+3 s (docs/results.md, "Reference: the last frame moved by the ego's motion").
 
 Motion models (``motion``) and fills (``fill``) are those of ``ogmbench.models.ego_motion``.
 
 The default (``damped``, ``history=1``, ``damping_s=1.0``) was chosen on the val split by
-measurement: the lowest IS_5->30 among the candidates whose IS_5->15 is below last-frame's (see
-``docs/results.md``, "cv-warp", for every candidate's figures).
+measurement: the lowest IS_5->30 among the candidates whose IS_5->15 is below last-frame's.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ chosen on the same criterion.
 
 Why: the OGM decoder regresses occupancy under L1, so an uncertain latent decodes to values
 between 0 and 1. IS counts a cell as occupied only at p >= 0.85, and most of what LOPR loses to
-last-frame is in the occupied part of IS (docs/results.md).
+last-frame is in the occupied part of IS (docs/leaderboard.md, the per-class diagnostics).
 """
 from __future__ import annotations
 

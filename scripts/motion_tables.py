@@ -1,4 +1,4 @@
-"""The two tables of docs/results.md, "Forecasters that move the agents", from results files.
+"""The agent and motion-field tables of docs/results.md, from results files.
 
     python scripts/motion_tables.py --run benchmark=runs/bench-test --run "unseen seeds=runs/unseen-test" \\
         --model last-frame --model cv-warp --model cv-warp-ca-edge --model flow-warp \\

@@ -11,8 +11,8 @@ cell), on one split of a store, with the common evaluator:
   knowing the ego's motion alone is worth.
 
 ``python scripts/experiments/ego_motion_bounds.py --store S.zarr --split val --out DIR``
-writes one results JSON per row and ``DIR/leaderboard.{csv,md}`` (docs/results.md, "What the bar
-of issue 10 asks for").
+writes one results JSON per row and ``DIR/leaderboard.{csv,md}`` (docs/results.md, "Reference:
+the last frame moved by the ego's motion").
 """
 from __future__ import annotations
 

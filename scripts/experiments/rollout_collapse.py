@@ -9,8 +9,7 @@ checkpoint's own autoencoder (posterior means, normalised as the predictor sees 
 out ``horizon`` frames from the first 5 with z = 0, and prints one JSON line per frame: the
 MSE against the encoded truth, the std over a frame's latent values (predicted, true), and the
 mean pairwise cosine similarity of a frame's Q quadrant tokens (predicted, true). Tokens that
-collapse onto one vector decode into a lattice of one repeated patch (docs/results.md, "What
-limits LOPR").
+collapse onto one vector decode into a lattice of one repeated patch (docs/lopr.md).
 """
 from __future__ import annotations
 
