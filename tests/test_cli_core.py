@@ -60,6 +60,8 @@ def test_bench_kernels_json_reports_measured_figures():
         assert occ[key] > 0
     assert occ["ground_precision"] > 0.9
     assert results["machine"]["cores"] >= 1
+    is_ = results["image_similarity"]
+    assert is_["single_pair_us"] > 0 and is_["numpy_two_pass_minimum_accumulate_us"] > 0
 
 
 def test_ci_runs_exactly_the_readme_test_command():

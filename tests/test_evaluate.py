@@ -16,6 +16,7 @@ from ogmbench.data.store import uint8_to_probability
 from ogmbench.evaluation import metrics
 from ogmbench.evaluation.evaluate import (EvalConfig, ResultsFormatError, evaluate, evaluate_model,
                                           load_results, missing_classes, read_results,
+                                          score_frames,
                                           scene_bootstrap_se)
 from ogmbench.grid import GridSpec
 from ogmbench.models.registry import ForecasterError, save_checkpoint
@@ -230,10 +231,31 @@ def test_predictions_that_break_the_protocol_are_errors(make_store):
         def predict(self, batch, horizon, num_samples=1):
             return super().predict(batch, horizon, num_samples) * 3.0
 
+    class NotFinite(LastFrame):
+        name = "not-finite"
+
+        def predict(self, batch, horizon, num_samples=1):
+            pred = super().predict(batch, horizon, num_samples).clone()
+            pred[-1, 0, -1, 3, 4] = float("nan")     # one cell of the last frame of a batch
+            return pred
+
+    class JustOver(LastFrame):   # rounding beyond [0, 1] by < 1e-6 classes as 0 and 1 would
+        name = "just-over"
+
+        def predict(self, batch, horizon, num_samples=1):
+            pred = super().predict(batch, horizon, num_samples)
+            return torch.where(pred > 0.5, pred + 5e-7, pred - 5e-7)
+
     with pytest.raises(ForecasterError, match=r"shape \(4, 1, 29, 32, 32\).*\(4, 1, 30, 32, 32\)"):
         evaluate(WrongShape(), store, EvalConfig(batch_size=4), progress=False)
     with pytest.raises(ForecasterError, match="outside \\[0, 1\\]"):
         evaluate(OutOfRange(), store, EvalConfig(), progress=False)
+    with pytest.raises(ForecasterError, match="not finite"):
+        evaluate(NotFinite(), store, EvalConfig(), progress=False)
+    config = EvalConfig(bootstrap_resamples=10)
+    over = evaluate(JustOver(), store, config, progress=False).metrics.best_of_k
+    exact = evaluate(LastFrame(), store, config, progress=False).metrics.best_of_k
+    assert over.IS["IS_5->30"].mean == exact.IS["IS_5->30"].mean and over.Acc.mean == exact.Acc.mean
 
 
 class NoisySampler:
@@ -479,11 +501,22 @@ def test_missing_class_rates_count_predicted_frames_without_a_class(make_store):
     pred = np.random.default_rng(0).choice(np.float32([0.1, 0.5, 0.9]), size=(2, 2, 3, 4, 4))
     pred[0, 1, 2] = 0.1
     got = missing_classes(pred, EvalConfig())
+    # the evaluator's own: the class counts of the IS pass, on the same stack (thresholds on the
+    # edge included: 0.85 and 0.2 exactly)
+    pred[1, 0, 1, 0, :2] = [0.85, 0.2]
+    scores_config = EvalConfig(future=3, is_horizons=(3,), acc_frame=3, motion_horizon_s=0.3)
+    scores = score_frames(pred, np.full((2, 3, 4, 4), 0.5, np.float32), scores_config)
+    assert scores.pred_invalid == 0
+    over = pred.copy()
+    over[0, 0, 0, 0, 0] = 1.1                  # one value out of range is one invalid value
+    assert score_frames(over, np.full((2, 3, 4, 4), 0.5, np.float32), scores_config).pred_invalid == 1
     for idx in np.ndindex(2, 2, 3):
         cells = pred[idx].ravel()
         want = [not any(c >= 0.85 for c in cells), not any(0.2 <= c < 0.85 for c in cells),
                 not any(c < 0.2 for c in cells)]
-        assert got[idx].tolist() == want
+        assert scores.missing[idx].tolist() == want
+        if idx != (1, 0, 1):
+            assert got[idx].tolist() == want
 
 
 @pytest.mark.parametrize("edit, message", [

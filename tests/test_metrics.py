@@ -251,8 +251,9 @@ def test_kernel_transform_equals_scipy():
         p[0, 0], p[-1, -1] = 0.0, 1.0  # occupied and free present; occluded from the ogm
         work = metrics._new_work(*shape, *metrics._lane_types(*shape))
         parts = np.empty(3)
-        thresholds = (np.float64(OCC), np.float64(FREE))
-        metrics._pair_parts(p, p, thresholds, metrics._cell_codes(*shape), 0, work, parts)
+        thresholds = (np.float64(OCC), np.float64(FREE), *[np.float64(v) for v in (0, 1, 0, 1)])
+        stats = np.empty(4, np.int64)
+        metrics._pair_parts(p, p, thresholds, metrics._cell_codes(*shape), 0, work, parts, stats)
         dist_t = work[4].reshape(shape[1], shape[0], 4)
         for c, mask in enumerate((p >= OCC, (p >= FREE) & (p < OCC), p < FREE)):
             np.testing.assert_array_equal(dist_t[:, :, c].T, distance_transform_cdt(~mask, metric="taxicab"))
@@ -374,3 +375,25 @@ def test_self_similarity(pair):
     n_empty = 3 - classes_present
     assert image_similarity(a, a) == n_empty * 2 * (h + w)
     assert image_similarity(a, a, empty_class_rule="zero_if_both_empty") == 0.0
+
+
+def test_pred_stats_count_classes_and_values_outside_the_range_in_the_is_pass():
+    rng = np.random.default_rng(4)
+    pred = rng.choice(np.float32([-0.5, 0.1, 0.5, 0.9, 1.5]), size=(3, 16, 16))
+    truth = np.stack([make_grid(rng, (16, 16), "ogm") for _ in range(3)]).astype(np.float32)
+    total, stats = image_similarity(pred, truth, pred_stats=True)
+    np.testing.assert_array_equal(total, image_similarity(pred, truth))   # same IS
+    for n in range(3):
+        p = pred[n]
+        assert stats.class_counts[n].tolist() == [(p >= OCC).sum(), ((p >= FREE) & (p < OCC)).sum(),
+                                                  (p < FREE).sum()]
+        assert stats.invalid[n] == ((p < 0) | (p > 1)).sum()
+    # the range is exact in the store's uint8 encoding too: q / 255 >= 0.5 from q = 128
+    q = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    _, stats = image_similarity(q, q, pred_stats=True, valid_range=(0.5, 1.0))
+    assert stats.invalid[0] == 128
+    nan = pred.copy()
+    nan[1, 2, 3] = np.nan
+    _, stats = image_similarity(nan, truth, pred_stats=True)       # counted, not raised
+    assert stats.invalid[1] == ((nan[1] < 0) | (nan[1] > 1) | np.isnan(nan[1])).sum()
+    assert stats.invalid[0] == ((pred[0] < 0) | (pred[0] > 1)).sum()

@@ -198,6 +198,8 @@ def bench_image_similarity(n_batch: int = 10_000, n_repeat: int = 5, n_reference
         ``first_call_batched_source`` saying "compiled", "loaded from cache" or "already loaded";
         ``single_pair_us``: one public call on one (H, W) pair, validation included, best of
         the repeats (mean over a loop of up to 200 distinct pairs); ``single_pair_us_median``;
+        ``numpy_two_pass_minimum_accumulate_us``: ``np.minimum.accumulate`` along both axes of
+        one grid, the pure-NumPy floor of one class's two-pass transform, best of the repeats;
         ``serial_batch_us_per_pair``: one (N, H, W) call with ``parallel=False``, per pair;
         ``parallel_batch_us_per_pair``: the same with ``parallel=True``;
         ``parallel_speedup``: serial over parallel batch time (best of each; the two alternate
@@ -231,6 +233,18 @@ def bench_image_similarity(n_batch: int = 10_000, n_repeat: int = 5, n_reference
     single = [t / n_distinct * 1e6 for t in _timings_s(single_loop, n_repeat)]
     out["single_pair_us"] = min(single)
     out["single_pair_us_median"] = statistics.median(single)
+
+    # A pure-NumPy floor for a two-pass transform of one grid: np.minimum.accumulate along
+    # each axis of one (H, W) float32 grid (one class of one grid; IS transforms three classes
+    # of two grids, then sums them).
+    grid = pred[0].astype(np.float32) / np.float32(255)
+
+    def numpy_two_passes():
+        for k in range(n_distinct):
+            np.minimum.accumulate(np.minimum.accumulate(grid, axis=0), axis=1)
+
+    floor = [t / n_distinct * 1e6 for t in _timings_s(numpy_two_passes, n_repeat)]
+    out["numpy_two_pass_minimum_accumulate_us"] = min(floor)
 
     # Serial and parallel repeats alternate so that both meet the same outside load.
     serial, parallel = [], []

@@ -64,8 +64,8 @@ from ogmbench.outputs import check_output
 
 # EvalConfig, is_key, summarize and scene_bootstrap_se are defined in protocol.py and
 # summary.py; they are named here too, as the evaluator's public names.
-__all__ = ["EvalConfig", "evaluate", "evaluate_model", "best_of_k", "frame_scores",
-           "missing_classes",
+__all__ = ["EvalConfig", "FrameScores", "evaluate", "evaluate_model", "best_of_k", "frame_scores",
+           "score_frames", "missing_classes",
            "scene_bootstrap_se", "summarize", "is_key", "load_results", "read_results",
            "write_results", "Results", "ResultsFormatError", "RESULTS_FORMAT",
            "RESULTS_FORMAT_VERSION"]
@@ -75,33 +75,72 @@ __all__ = ["EvalConfig", "evaluate", "evaluate_model", "best_of_k", "frame_score
 # Per-window scores
 # --------------------------------------------------------------------------------------------
 
-def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """IS per frame and class, and Acc at ``config.acc_frame``, for every sample.
+PRED_TOLERANCE = 1e-6   # how far beyond [0, 1] a predicted value may round
+
+
+@dataclass(frozen=True)
+class FrameScores:
+    """The scores of one batch, and what the same pass found of the prediction.
+
+    :param is_total: <np.float64: B, K, F> IS per frame.
+    :param is_parts: <np.float64: B, K, F, 3> per class, in ``IS_CLASSES`` order.
+    :param acc: <np.float64: B, K> Acc at ``config.acc_frame``, NaN where truth has no occupied
+        cell.
+    :param missing: <np.bool_: B, K, F, 3> True where a class has no cell in a predicted frame
+        (:func:`missing_classes`).
+    :param pred_invalid: predicted values that are not finite or lie outside
+        ``[-PRED_TOLERANCE, 1 + PRED_TOLERANCE]``.
+    """
+
+    is_total: np.ndarray
+    is_parts: np.ndarray
+    acc: np.ndarray
+    missing: np.ndarray
+    pred_invalid: int
+
+
+def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig) -> FrameScores:
+    """IS per frame and class, and Acc at ``config.acc_frame``, for every sample; the missing
+    classes and the range of the prediction come from the IS pass itself (its classification
+    visits every predicted cell), so the prediction is read once.
 
     :param pred: <np.float32: B, K, F, H, W> predicted probabilities.
     :param truth: <np.float32: B, F, H, W> ground truth.
-    :return: (is_total <np.float64: B, K, F>, is_parts <np.float64: B, K, F, 3> in
-        ``IS_CLASSES`` order, acc <np.float64: B, K> NaN where truth has no occupied cell).
     """
     b, k, f, h, w = pred.shape
     opts = config.metric_options()
     truth_frames = np.ascontiguousarray(truth.reshape(b * f, h, w))
     totals = np.empty((b, k, f))
     parts = np.empty((b, k, f, len(IS_CLASSES)))
+    missing = np.empty((b, k, f, len(IS_CLASSES)), bool)
+    invalid = 0
     for s in range(k):  # one sample at a time keeps memory at one (B*F, H, W) stack
-        total, by_class = metrics.image_similarity(
+        total, by_class, stats = metrics.image_similarity(
             np.ascontiguousarray(pred[:, s].reshape(b * f, h, w)), truth_frames, per_class=True,
-            **opts)
+            pred_stats=True, valid_range=(-PRED_TOLERANCE, 1.0 + PRED_TOLERANCE), **opts)
         totals[:, s] = np.asarray(total, dtype=np.float64).reshape(b, f)
         parts[:, s] = np.asarray(by_class, dtype=np.float64).reshape(b, f, len(IS_CLASSES))
+        missing[:, s] = (stats.class_counts == 0).reshape(b, f, len(IS_CLASSES))
+        invalid += int(stats.invalid.sum())
+    if invalid:   # no Acc (its kernel would raise on NaN): the caller refuses the prediction
+        return FrameScores(totals, parts, np.full((b, k), np.nan), missing, invalid)
     t = config.acc_frame - 1
     acc_pred = np.ascontiguousarray(pred[:, :, t].reshape(b * k, h, w))
     acc_truth = np.ascontiguousarray(np.repeat(truth[:, t], k, axis=0))
     acc = np.asarray(metrics.occupied_accuracy(acc_pred, acc_truth,
                                                occupied_threshold=config.occupied_threshold),
                      dtype=np.float64).reshape(b, k)
-    return totals, parts, acc
+    return FrameScores(totals, parts, acc, missing, invalid)
+
+
+def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(is_total, is_parts, acc) of :func:`score_frames`; a prediction that is not finite or
+    outside [0, 1] (beyond ``PRED_TOLERANCE``) raises ``ValueError``."""
+    scores = score_frames(pred, truth, config)
+    if scores.pred_invalid:
+        raise ValueError(f"pred has {scores.pred_invalid} values outside [0, 1] or not finite")
+    return scores.is_total, scores.is_parts, scores.acc
 
 
 def best_of_k(is_total: np.ndarray) -> np.ndarray:
@@ -198,12 +237,15 @@ def _check_prediction(pred: Any, model: Forecaster, b: int, k: int, f: int,
                               f"expected (B, K, horizon, H, W) = {want}")
     if pred.dtype != torch.float32:
         raise ForecasterError(f"{model.name}.predict returned {pred.dtype}, expected float32")
-    arr = pred.detach().cpu().numpy()
-    lo, hi = float(arr.min()), float(arr.max())  # NaN propagates into both
-    if not (-1e-6 <= lo and hi <= 1 + 1e-6):
+    return pred.detach().cpu().numpy()
+
+
+def _check_range(scores: FrameScores, pred: np.ndarray, model: Forecaster) -> None:
+    """Values within ``PRED_TOLERANCE`` of [0, 1] pass: they class as 0 and 1 would, so no
+    score changes. The range itself is computed only for the message."""
+    if scores.pred_invalid:
         raise ForecasterError(f"{model.name}.predict returned values outside [0, 1] or not finite "
-                              f"(min {lo}, max {hi})")
-    return np.clip(arr, 0.0, 1.0) if lo < 0 or hi > 1 else arr
+                              f"(min {float(pred.min())}, max {float(pred.max())})")
 
 
 def _machine(device: str) -> dict:
@@ -288,8 +330,10 @@ def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tup
             pred = _check_prediction(pred, model, b, k, config.future, hw)
             t0 = time.perf_counter()
             truth = batch["future"]["ogm"].numpy()
-            is_total, is_parts, acc = frame_scores(pred, truth, config)
-            missing = missing_classes(pred, config)
+            scores = score_frames(pred, truth, config)
+            _check_range(scores, pred, model)
+            is_total, is_parts, acc, missing = (scores.is_total, scores.is_parts, scores.acc,
+                                                scores.missing)
             # Future boxes are read only now, after predict, and never reach the model.
             agents = None if scorer is None else scorer.counts(batch["index"].tolist(), pred)
             metric_s += time.perf_counter() - t0

@@ -28,6 +28,7 @@ from __future__ import annotations
 import functools
 import math
 import threading
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -36,6 +37,7 @@ from numba import njit, prange, uintp
 __all__ = [
     "CLASS_NAMES",
     "EMPTY_CLASS_RULES",
+    "PredStats",
     "image_similarity",
     "occupied_accuracy",
 ]
@@ -52,38 +54,57 @@ _RULE_CODES = {"reference": _RULE_REFERENCE, "zero_if_both_empty": _RULE_ZERO_IF
 _N_LANES = 4  # occupied, occluded, free, padding (keeps a cell a power-of-two bytes wide)
 
 
+@dataclass(frozen=True)
+class PredStats:
+    """What ``image_similarity(..., pred_stats=True)`` finds of each predicted grid in its pass.
+
+    :param class_counts: <np.int64: N, 3> cells occupied, occluded, free (``CLASS_NAMES``).
+    :param invalid: <np.int64: N> values outside ``valid_range``, or NaN.
+    """
+
+    class_counts: np.ndarray
+    invalid: np.ndarray
+
+
 # ---------------------------------------------------------------------------------------------
 # Kernels
 # ---------------------------------------------------------------------------------------------
 
 @njit(cache=True)
-def _classify_to_lanes(p, occupied_from, free_below, cells, cell_occupied, cell_occluded, cell_free):
+def _classify_to_lanes(p, occupied_from, free_below, low, high, cells, cell_occupied, cell_occluded,
+                       cell_free):
     """Class every cell of a grid and write its distance-transform seed lanes.
 
     Equals ``cells[i, j] = cell_occupied if p >= occupied_from else cell_free if
     p < free_below else cell_occluded``, where the ``cell_*`` constants pack the lanes
-    (0 on the cell's own class, the lane maximum elsewhere).
+    (0 on the cell's own class, the lane maximum elsewhere), and counts the values outside
+    ``[low, high]``, NaN included (it fails both comparisons). The select is branch-free (the
+    classes are exclusive, so each code's difference is XOR-ed in under its mask) and the one
+    reduction is an integer count, so the loop vectorizes; the class counts come later, from
+    the transforms (``_cross_sums``).
 
     :param p: <number: H, W> grid, compared as given (thresholds already in p's dtype, exact).
+    :param low, high: in p's dtype; ``low > high`` checks nothing.
     :param cells: <np.uint32 or np.uint64: H, W> output, a cell view of the <lane: H, W*4> seeds.
-    :return: (number occupied, number free, number of non-finite values).
+    :return: the number of values outside [low, high] or NaN.
     """
-    n_rows, n_cols = p.shape
-    n_occupied = 0
-    n_free = 0
-    n_bad = 0
-    for i in range(n_rows):
-        row = p[i]
-        out = cells[i]
-        for j in range(n_cols):
-            v = row[j]
-            is_occupied = v >= occupied_from
-            is_free = v < free_below
-            n_occupied += is_occupied
-            n_free += is_free
-            n_bad += (v - v) != 0  # NaN and +-inf give NaN here; always 0 for integers
-            out[j] = cell_occupied if is_occupied else (cell_free if is_free else cell_occluded)
-    return n_occupied, n_free, n_bad
+    src = p.ravel()
+    dst = cells.ravel()
+    to_occupied = cell_occluded ^ cell_occupied
+    to_free = cell_occluded ^ cell_free
+    if low > high:   # nothing to check (``_finite_range`` of uint8): the select alone
+        for k in range(src.size):
+            v = src[k]
+            dst[k] = (cell_occluded ^ (to_occupied * (v >= occupied_from))
+                      ^ (to_free * (v < free_below)))
+        return 0
+    n_invalid = 0
+    for k in range(src.size):
+        v = src[k]
+        n_invalid += not ((v >= low) & (v <= high))
+        dst[k] = (cell_occluded ^ (to_occupied * (v >= occupied_from))
+                  ^ (to_free * (v < free_below)))
+    return n_invalid
 
 
 @njit(cache=True)
@@ -143,23 +164,27 @@ def _transpose_cells(cells, cells_t):
 
 
 @njit(cache=True)
-def _cross_sums(dist_a, dist_b, sum_a_over_b, sum_b_over_a):
-    """Sums of each transform over the other grid's class cells, per lane position.
+def _cross_sums(dist_a, dist_b, sum_a_over_b, sum_b_over_a, zeros_a, zeros_b):
+    """Sums of each transform over the other grid's class cells, per lane position, and the
+    class cells of each grid.
 
-    Equals ``sum_a_over_b = (dist_a * (dist_b == 0)).sum(axis=0)`` and the same with a and b
-    swapped: a transform is 0 exactly on its own class cells, so ``dist_b == 0`` marks grid b's
-    cells of that lane's class.
+    Equals ``sum_a_over_b = (dist_a * (dist_b == 0)).sum(axis=0)``, the same with a and b
+    swapped, and ``zeros_a = (dist_a == 0).sum(axis=0)``: a transform is 0 exactly on its own
+    class cells, so ``dist_b == 0`` marks grid b's cells of that lane's class.
 
     :param dist_a: <np.uint8 or np.uint16: W, H*4> transposed lane transforms of grid a.
     :param dist_b: like ``dist_a``, grid b.
     :param sum_a_over_b: <np.uint16 or np.uint32: H*4> output (see ``_lane_types`` on why it
         cannot overflow).
     :param sum_b_over_a: like ``sum_a_over_b``.
+    :param zeros_a, zeros_b: like ``sum_a_over_b``, the class-cell counts per lane position.
     """
     n, m = dist_a.shape
     for k in range(m):
         sum_a_over_b[k] = 0
         sum_b_over_a[k] = 0
+        zeros_a[k] = 0
+        zeros_b[k] = 0
     for j in range(n):
         row_a = dist_a[j]
         row_b = dist_b[j]
@@ -168,6 +193,8 @@ def _cross_sums(dist_a, dist_b, sum_a_over_b, sum_b_over_a):
             b = row_b[k]
             sum_a_over_b[k] += a if b == 0 else 0
             sum_b_over_a[k] += b if a == 0 else 0
+            zeros_a[k] += a == 0
+            zeros_b[k] += b == 0
 
 
 @njit(cache=True)
@@ -181,7 +208,7 @@ def _direction_score(cell_sum, n_from, n_to, far, rule):
 
 
 @njit(cache=True)
-def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts):
+def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts, out_stats):
     """Per-class IS parts of one pair, ``out_parts[c] = d(m1, m2, c) + d(m2, m1, c)``.
 
     After the sweeps, lane c of ``dist1_t`` equals, for a class c present in grid 1,
@@ -189,20 +216,23 @@ def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts):
     lane maximum everywhere when grid 1 lacks c); likewise grid 2.
 
     :param p1: <number: H, W> first grid; ``p2`` likewise, same dtype.
-    :param thresholds: (occupied_from, free_below) in that dtype, see ``_threshold_in_dtype``.
+    :param thresholds: (occupied_from, free_below, low1, high1, low2, high2) in that dtype, see
+        ``_threshold_in_dtype``; [low, high] the range each grid's values are checked against.
     :param cell_codes: <np.uint32 or np.uint64: 3> packed seeds of occupied, occluded, free.
     :param work: scratch from ``_new_work``.
     :param out_parts: <np.float64: 3> output.
-    :return: (non-finite values in p1, in p2).
+    :param out_stats: <np.int64: 4> output, of grid 1: cells occupied, occluded, free, and
+        values outside [low1, high1] or NaN.
+    :return: values of p2 outside [low2, high2] or NaN.
     """
-    seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21 = work
+    (seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21,
+     zeros1, zeros2) = work
     n_rows, n_cols = p1.shape
-    n_cells = n_rows * n_cols
-    occupied_from, free_below = thresholds
-    occ1, free1, bad1 = _classify_to_lanes(p1, occupied_from, free_below, cells1,
-                                           cell_codes[0], cell_codes[1], cell_codes[2])
-    occ2, free2, bad2 = _classify_to_lanes(p2, occupied_from, free_below, cells2,
-                                           cell_codes[0], cell_codes[1], cell_codes[2])
+    occupied_from, free_below, low, high, low2, high2 = thresholds
+    bad1 = _classify_to_lanes(p1, occupied_from, free_below, low, high, cells1,
+                              cell_codes[0], cell_codes[1], cell_codes[2])
+    bad2 = _classify_to_lanes(p2, occupied_from, free_below, low2, high2, cells2,
+                              cell_codes[0], cell_codes[1], cell_codes[2])
     _sweep_axis0(seeds1)
     _sweep_axis0(seeds2)
     _transpose_cells(cells1, cells1_t)
@@ -210,26 +240,31 @@ def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts):
     _sweep_axis0(dist1_t)
     _sweep_axis0(dist2_t)
     # sum21[k]: transform of grid 1 summed over grid 2's cells -> numerator of d(m2, m1, c)
-    _cross_sums(dist1_t, dist2_t, sum21, sum12)
-    count1 = (occ1, n_cells - occ1 - free1, free1)
-    count2 = (occ2, n_cells - occ2 - free2, free2)
+    _cross_sums(dist1_t, dist2_t, sum21, sum12, zeros1, zeros2)
     far = float(n_rows + n_cols)
     for c in range(3):
         s12 = 0
         s21 = 0
+        count1 = 0
+        count2 = 0
         for k in range(c, sum12.shape[0], _N_LANES):
             s12 += sum12[k]
             s21 += sum21[k]
-        out_parts[c] = (_direction_score(s12, count1[c], count2[c], far, rule)
-                        + _direction_score(s21, count2[c], count1[c], far, rule))
-    return bad1, bad2
+            count1 += zeros1[k]
+            count2 += zeros2[k]
+        out_parts[c] = (_direction_score(s12, count1, count2, far, rule)
+                        + _direction_score(s21, count2, count1, far, rule))
+        out_stats[c] = count1
+    out_stats[3] = bad1
+    return bad2
 
 
 @njit(cache=True)
 def _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype):
     """Scratch arrays for ``_pair_parts``: the seeds <lane: H, W*4> of both grids and their
     <cell: H, W> views, the transposed transforms <lane: W, H*4> and their <cell: W, H> views,
-    two <sum: H*4> position sums (dtypes from ``_lane_types``)."""
+    two <sum: H*4> position sums and two <sum: H*4> class-cell counts (dtypes from
+    ``_lane_types``)."""
     seeds1 = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
     seeds2 = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
     dist1_t = np.empty((n_cols, n_rows * _N_LANES), lane_dtype)
@@ -240,27 +275,30 @@ def _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype):
     cells2_t = dist2_t.view(cell_dtype)
     sum12 = np.empty(n_rows * _N_LANES, sum_dtype)
     sum21 = np.empty(n_rows * _N_LANES, sum_dtype)
-    return seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21
+    zeros1 = np.empty(n_rows * _N_LANES, sum_dtype)
+    zeros2 = np.empty(n_rows * _N_LANES, sum_dtype)
+    return (seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21,
+            zeros1, zeros2)
 
 
 @njit(cache=True)
-def _is_parts_serial(p1, p2, thresholds, cell_codes, rule, work, out_parts, bad):
+def _is_parts_serial(p1, p2, thresholds, cell_codes, rule, work, out_parts, out_stats, bad2):
     """IS parts of every pair of two stacks, one thread.
 
     :param p1: <number: N, H, W>; ``p2`` likewise.
     :param work: scratch from ``_new_work`` (reused across calls by the caller).
     :param out_parts: <np.float64: N, 3> output, per-class parts.
-    :param bad: <np.int64: N, 2> output, non-finite value counts of p1[n] and p2[n].
+    :param out_stats: <np.int64: N, 4> output, p1[n]'s stats (see ``_pair_parts``).
+    :param bad2: <np.int64: N> output, p2[n]'s values outside its range or NaN.
     """
     for n in range(p1.shape[0]):
-        b1, b2 = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work, out_parts[n])
-        bad[n, 0] = b1
-        bad[n, 1] = b2
+        bad2[n] = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work, out_parts[n],
+                              out_stats[n])
 
 
 @njit(cache=True, parallel=True)
 def _is_parts_parallel(p1, p2, thresholds, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype, out_parts,
-                       bad, n_chunks):
+                       out_stats, bad2, n_chunks):
     """``_is_parts_serial`` with the stack split into ``n_chunks`` contiguous chunks run on
     numba's threads; each chunk allocates its scratch once."""
     n_pairs, n_rows, n_cols = p1.shape
@@ -271,9 +309,8 @@ def _is_parts_parallel(p1, p2, thresholds, cell_codes, rule, lane_dtype, cell_dt
         if start < stop:
             work = _new_work(n_rows, n_cols, lane_dtype, cell_dtype, sum_dtype)
             for n in range(start, stop):
-                b1, b2 = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work, out_parts[n])
-                bad[n, 0] = b1
-                bad[n, 1] = b2
+                bad2[n] = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work,
+                                      out_parts[n], out_stats[n])
 
 
 @njit(cache=True)
@@ -391,11 +428,41 @@ def _threshold_in_dtype(threshold: float, dtype: np.dtype):
         return t32
     if dtype == np.uint8:
         p = np.arange(256, dtype=np.float32) / np.float32(255)
-        return np.int64(np.searchsorted(p.astype(np.float64), threshold, side="left"))
+        # int16: q's comparisons stay 16 bits wide in the vectorized loops (0..256 fits)
+        return np.int16(np.searchsorted(p.astype(np.float64), threshold, side="left"))
     raise AssertionError(f"unhandled dtype {dtype}")
 
 
 _cached_threshold = functools.lru_cache(maxsize=256)(_threshold_in_dtype)
+
+
+@functools.lru_cache(maxsize=8)
+def _finite_range(dtype: np.dtype) -> tuple:
+    """(low, high) in ``dtype`` outside which a value is not finite; for uint8, whose values
+    always are, an empty range, which ``_classify_to_lanes`` reads as "check nothing"."""
+    if dtype == np.uint8:
+        return np.int16(1), np.int16(0)
+    big = np.finfo(dtype).max
+    return -big, big
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_range(valid_range: tuple, dtype: np.dtype) -> tuple:
+    """(low, high) in ``dtype`` such that ``low <= v <= high`` holds exactly when the
+    probability of v lies in ``valid_range`` (uint8 q as the store reads it, float32(q) / 255)."""
+    low, high = (_check_threshold(v, "valid_range") for v in valid_range)
+    if dtype == np.uint8:
+        p = (np.arange(256, dtype=np.float32) / np.float32(255)).astype(np.float64)
+        return (np.int16(np.searchsorted(p, low, side="left")),
+                np.int16(np.searchsorted(p, high, side="right") - 1))
+    if dtype == np.float32:
+        lo32, hi32 = np.float32(low), np.float32(high)
+        if float(lo32) < low:
+            lo32 = np.nextafter(lo32, np.float32(np.inf))
+        if float(hi32) > high:
+            hi32 = np.nextafter(hi32, np.float32(-np.inf))
+        return lo32, hi32
+    return np.float64(low), np.float64(high)
 
 
 def _lane_types(n_rows: int, n_cols: int):
@@ -441,9 +508,9 @@ def _work_for(n_rows: int, n_cols: int) -> tuple:
     return work
 
 
-def _raise_non_finite(bad: np.ndarray, single: bool) -> None:
-    for column, name in ((0, "pred"), (1, "truth")):
-        where = np.flatnonzero(bad[:, column])
+def _raise_non_finite(bad_pred: np.ndarray, bad_truth: np.ndarray, single: bool) -> None:
+    for bad, name in ((bad_pred, "pred"), (bad_truth, "truth")):
+        where = np.flatnonzero(bad)
         if where.size:
             at = "" if single else f" (first at index {int(where[0])} of the stack)"
             raise ValueError(f"{name} contains NaN or infinite values{at}")
@@ -455,7 +522,8 @@ def _raise_non_finite(bad: np.ndarray, single: bool) -> None:
 
 def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_threshold: float = 0.20,
                      empty_class_rule: str = "reference", per_class: bool = False,
-                     parallel: bool | None = None):
+                     parallel: bool | None = None, pred_stats: bool = False,
+                     valid_range: tuple[float, float] = (0.0, 1.0)):
     """Image similarity psi (Birk & Carpin 2006) of predicted and true occupancy grids.
 
     ``psi(m1, m2) = sum over classes c of d(m1, m2, c) + d(m2, m1, c)``, ``d(m1, m2, c)`` the mean
@@ -474,9 +542,14 @@ def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_thre
     :param per_class: also return the per-class parts ``d(m1, m2, c) + d(m2, m1, c)``.
     :param parallel: run a stack on numba's threads; default: stacks of more than one pair do,
         single pairs don't.
+    :param pred_stats: also return, from the same pass, what the evaluator checks of a
+        prediction: :class:`PredStats` of ``pred`` (class counts, values outside
+        ``valid_range`` or NaN). Such values of ``pred`` are then counted there, not raised.
+    :param valid_range: (low, high) probabilities ``pred_stats`` counts values outside of.
     :return: a float for two (H, W) grids, <np.float64: N> for two stacks; with ``per_class``,
         ``(total, parts)`` where parts is <np.float64: 3> or <np.float64: N, 3> in the order of
-        ``CLASS_NAMES`` (occupied, occluded, free) and sums to total.
+        ``CLASS_NAMES`` (occupied, occluded, free) and sums to total; with ``pred_stats``, the
+        :class:`PredStats` last.
     :raises ValueError: wrong ndim, shape mismatch, non-numeric or ambiguous dtype, NaN or
         infinite values (naming ``pred`` or ``truth``), or bad options.
     """
@@ -490,30 +563,40 @@ def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_thre
     p1, p2, single = _check_pair(pred, truth)
     n_pairs, n_rows, n_cols = p1.shape
     cell_codes = _cell_codes(n_rows, n_cols)
+    finite = _finite_range(p1.dtype)   # p1 and p2 share a dtype here
     thresholds = (_cached_threshold(occupied_threshold, p1.dtype),
-                  _cached_threshold(free_threshold, p1.dtype))  # p1 and p2 share a dtype here
+                  _cached_threshold(free_threshold, p1.dtype),
+                  *(_cached_range(tuple(valid_range), p1.dtype) if pred_stats else finite),
+                  *finite)
     rule = _RULE_CODES[empty_class_rule]
     parts = np.empty((n_pairs, 3), np.float64)
-    bad = np.zeros((n_pairs, 2), np.int64)
+    stats = np.zeros((n_pairs, 4), np.int64)  # of pred: occupied, occluded, free, invalid
+    bad_truth = np.zeros(n_pairs, np.int64)
     if parallel is None:
         parallel = n_pairs > 1
     if parallel and n_pairs > 1:
         lane_dtype, cell_dtype, sum_dtype = _lane_types(n_rows, n_cols)
         n_chunks = min(n_pairs, 4 * numba.get_num_threads())
         _is_parts_parallel(p1, p2, thresholds, cell_codes, rule, lane_dtype, cell_dtype, sum_dtype,
-                           parts, bad, n_chunks)
+                           parts, stats, bad_truth, n_chunks)
     elif n_pairs:
-        _is_parts_serial(p1, p2, thresholds, cell_codes, rule, _work_for(n_rows, n_cols), parts, bad)
-    if single:  # the short path: a single call is dominated by fixed costs
-        if bad[0, 0] or bad[0, 1]:
-            _raise_non_finite(bad, single)
+        _is_parts_serial(p1, p2, thresholds, cell_codes, rule, _work_for(n_rows, n_cols), parts,
+                         stats, bad_truth)
+    if single and not pred_stats:  # the short path: a single call is dominated by fixed costs
+        if stats[0, 3] or bad_truth[0]:
+            _raise_non_finite(stats[:, 3], bad_truth, single)
         occupied, occluded, free = parts[0].tolist()
         total = occupied + occluded + free
         return (total, parts[0]) if per_class else total
-    if bad.any():
-        _raise_non_finite(bad, single)
+    if bad_truth.any() or (not pred_stats and stats[:, 3].any()):
+        _raise_non_finite(np.zeros(n_pairs) if pred_stats else stats[:, 3], bad_truth, single)
     total = parts[:, 0] + parts[:, 1] + parts[:, 2]  # the same order of additions as above
-    return (total, parts) if per_class else total
+    if single:
+        total, parts, stats = float(total[0]), parts[0], stats[:1]
+    out = (total, parts) if per_class else (total,)
+    if pred_stats:
+        out += (PredStats(class_counts=stats[:, :3], invalid=stats[:, 3]),)
+    return out if len(out) > 1 else out[0]
 
 
 def occupied_accuracy(pred, truth, *, occupied_threshold: float = 0.85, pred_threshold: float | None = None):
@@ -543,7 +626,7 @@ def occupied_accuracy(pred, truth, *, occupied_threshold: float = 0.85, pred_thr
         _occupied_recall_counts(p, t, _cached_threshold(pred_threshold, p.dtype),
                                 _cached_threshold(occupied_threshold, t.dtype), hits, n_truth, bad)
     if bad.any():
-        _raise_non_finite(bad, single)
+        _raise_non_finite(bad[:, 0], bad[:, 1], single)
     with np.errstate(invalid="ignore", divide="ignore"):
         acc = np.where(n_truth > 0, hits / np.maximum(n_truth, 1), np.nan)
     return float(acc[0]) if single else acc
