@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ogmbench.data.store import probability_to_uint8, uint8_to_probability
 from ogmbench.grid import GridSpec
 from ogmbench.models.ego_motion import (FILLS, MOTION_MODELS, into_future_frames,
                                         into_last_past_frame)
@@ -75,8 +76,9 @@ class STC(nn.Module):
 
 FILL = "edge"      # what cells coming into view hold, in the past frames' resampling too
 PAPER_CHANNELS = (32, 64, 128, 256, 512)
-# 0.5 (unknown) as the store keeps it, round(255 * 0.5) / 255: the lowest allowed ``occupied``
-UNKNOWN_STORED = 128 / 255
+# 0.5 (unknown) as windows read it back from the store (128 / 255 in float32): the lowest
+# allowed ``occupied``, since a cell moves when it lies above ``occupied``
+UNKNOWN_STORED = float(uint8_to_probability(probability_to_uint8(np.float32(0.5))))
 
 
 class MotionNet(nn.Module):

@@ -88,8 +88,8 @@ class FrameScores:
         cell.
     :param missing: <np.bool_: B, K, F, 3> True where a class has no cell in a predicted frame
         (:func:`missing_classes`).
-    :param pred_invalid: predicted values that are not finite or lie outside
-        ``[-PRED_TOLERANCE, 1 + PRED_TOLERANCE]``.
+    :param pred_invalid: predicted values that are not finite or lie outside the
+        ``valid_range`` of :func:`score_frames`.
     """
 
     is_total: np.ndarray
@@ -99,13 +99,16 @@ class FrameScores:
     pred_invalid: int
 
 
-def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig) -> FrameScores:
+def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
+                 valid_range: tuple[float, float] = (-PRED_TOLERANCE, 1.0 + PRED_TOLERANCE)
+                 ) -> FrameScores:
     """IS per frame and class, and Acc at ``config.acc_frame``, for every sample; the missing
     classes and the range of the prediction come from the IS pass itself (its classification
     visits every predicted cell), so the prediction is read once.
 
     :param pred: <np.float32: B, K, F, H, W> predicted probabilities.
     :param truth: <np.float32: B, F, H, W> ground truth.
+    :param valid_range: predicted values outside it (or NaN) count in ``pred_invalid``.
     """
     b, k, f, h, w = pred.shape
     opts = config.metric_options()
@@ -117,7 +120,7 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig) -> Fra
     for s in range(k):  # one sample at a time keeps memory at one (B*F, H, W) stack
         total, by_class, stats = metrics.image_similarity(
             np.ascontiguousarray(pred[:, s].reshape(b * f, h, w)), truth_frames, per_class=True,
-            pred_stats=True, valid_range=(-PRED_TOLERANCE, 1.0 + PRED_TOLERANCE), **opts)
+            pred_stats=True, valid_range=valid_range, **opts)
         totals[:, s] = np.asarray(total, dtype=np.float64).reshape(b, f)
         parts[:, s] = np.asarray(by_class, dtype=np.float64).reshape(b, f, len(IS_CLASSES))
         missing[:, s] = (stats.class_counts == 0).reshape(b, f, len(IS_CLASSES))
@@ -135,11 +138,12 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig) -> Fra
 
 def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(is_total, is_parts, acc) of :func:`score_frames`; a prediction that is not finite or
-    outside [0, 1] (beyond ``PRED_TOLERANCE``) raises ``ValueError``."""
-    scores = score_frames(pred, truth, config)
+    """(is_total, is_parts, acc) of :func:`score_frames`; values out of [0, 1] are scored by
+    their class, NaN or infinite ones raise ``ValueError`` (as the metrics do)."""
+    finite = float(np.finfo(np.float64).max)
+    scores = score_frames(pred, truth, config, valid_range=(-finite, finite))
     if scores.pred_invalid:
-        raise ValueError(f"pred has {scores.pred_invalid} values outside [0, 1] or not finite")
+        raise ValueError("pred contains NaN or infinite values")
     return scores.is_total, scores.is_parts, scores.acc
 
 

@@ -113,6 +113,15 @@ def run_label(run: Results) -> str:
     return label + (f" [+{'+'.join(extra)}]" if extra else "")
 
 
+def _save_figure(fig, out: Path) -> Path:
+    """Lay ``fig`` out, write it to ``out`` (creating its folder) and free it."""
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def plot_is_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
                        selection: str = "best_of_k", title: str | None = None) -> Path:
     """Mean IS per future frame (± one standard error) for several runs, one line each.
@@ -139,11 +148,7 @@ def plot_is_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
                           f"{runs[0].windows.count} windows; band: ± scene-bootstrap SE)")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save_figure(fig, out)
 
 
 def plot_motion_fields(results_paths: Iterable[str | Path], out: str | Path, *,
@@ -216,11 +221,7 @@ def plot_motion_fields(results_paths: Iterable[str | Path], out: str | Path, *,
     scene, start = dataset.window(index)
     fig.suptitle(f"where each cell is {first.motion['horizon_s']:g} s after the last past frame "
                  f"({scene}, window start {start}; forward is right)", fontsize=9)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save_figure(fig, out)
 
 
 def plot_agent_recall_vs_horizon(results_paths: Iterable[str | Path], out: str | Path, *,
@@ -264,11 +265,7 @@ def plot_agent_recall_vs_horizon(results_paths: Iterable[str | Path], out: str |
     ax.set_title(text, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save_figure(fig, out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -434,11 +431,7 @@ def draw_prediction_strip(predictions: list[dict], out: str | Path, *,
     models = sorted({p["model"] for p in predictions if "model" in p})
     if models:
         fig.suptitle(", ".join(models), fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save_figure(fig, out)
 
 
 def _corners(p: dict, t: int) -> list[np.ndarray]:

@@ -449,20 +449,21 @@ def _finite_range(dtype: np.dtype) -> tuple:
 @functools.lru_cache(maxsize=64)
 def _cached_range(valid_range: tuple, dtype: np.dtype) -> tuple:
     """(low, high) in ``dtype`` such that ``low <= v <= high`` holds exactly when the
-    probability of v lies in ``valid_range`` (uint8 q as the store reads it, float32(q) / 255)."""
+    probability of v lies in ``valid_range`` (uint8 q as the store reads it, float32(q) / 255).
+
+    ``low`` is ``_threshold_in_dtype``'s: the smallest v at or above it; ``high`` the largest v
+    at or below its bound, the mirror of that rule."""
     low, high = (_check_threshold(v, "valid_range") for v in valid_range)
+    low_v = _threshold_in_dtype(low, dtype)
     if dtype == np.uint8:
         p = (np.arange(256, dtype=np.float32) / np.float32(255)).astype(np.float64)
-        return (np.int16(np.searchsorted(p, low, side="left")),
-                np.int16(np.searchsorted(p, high, side="right") - 1))
+        return low_v, np.int16(np.searchsorted(p, high, side="right") - 1)
     if dtype == np.float32:
-        lo32, hi32 = np.float32(low), np.float32(high)
-        if float(lo32) < low:
-            lo32 = np.nextafter(lo32, np.float32(np.inf))
+        hi32 = np.float32(high)
         if float(hi32) > high:
             hi32 = np.nextafter(hi32, np.float32(-np.inf))
-        return lo32, hi32
-    return np.float64(low), np.float64(high)
+        return low_v, hi32
+    return low_v, np.float64(high)
 
 
 def _lane_types(n_rows: int, n_cols: int):
