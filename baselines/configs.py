@@ -39,10 +39,11 @@ labelled as such.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from ogmbench.config_loader import from_dict, to_dict
+from ogmbench.models.frames import PROTOCOLS
 
 
 # ---------------------------------------------------------------------------------------------
@@ -70,6 +71,10 @@ class TrainConfig:
     :param val_every: Steps between validations.
     :param checkpoint_every: Steps between Lightning checkpoints.
     :param num_threads: ``torch.set_num_threads`` for the run (None: leave torch's default).
+    :param protocol: ``ogmbench.models.frames.PROTOCOLS``: ``"paper"`` (every frame in its own
+        ego frame) or ``"compensated"`` (trained in each window's last past ego frame, the
+        future frames resampled by their true poses and the loss on the cells they see; the
+        checkpoint declares the protocol, so evaluation moves the forecast the same way).
     """
 
     max_steps: int = 20000
@@ -87,8 +92,12 @@ class TrainConfig:
     val_every: int = 1000
     checkpoint_every: int = 1000
     num_threads: int | None = None
+    protocol: str = "paper"
 
     def __post_init__(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got "
+                             f"{self.protocol!r}")
         if self.max_steps < 1 or self.batch_size < 1 or self.val_every < 1:
             raise ValueError("max_steps, batch_size and val_every must be positive")
         if self.loss not in ("bce", "mse"):
@@ -342,6 +351,14 @@ PRESETS: dict[str, dict[str, Preset]] = {
                       _cpu_train(620), E3DLSTMTraining()),
     },
 }
+
+
+# The compensated protocol's presets: the same models and steps, trained in the last past frame.
+for _presets in PRESETS.values():
+    _cpu_preset = _presets["cpu"]
+    _presets["cpu-compensated"] = Preset(_cpu_preset.arch,
+                                         replace(_cpu_preset.train, protocol="compensated"),
+                                         _cpu_preset.model_training)
 
 
 def model_config(name: str, overrides: dict[str, Any]):

@@ -32,6 +32,7 @@ schedule, step count, sampling draws, data order and best-so-far. At the end,
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -45,6 +46,8 @@ import torch.nn.functional as F
 
 from ogmbench.evaluation import metrics
 from ogmbench.evaluation.evaluate import EvalConfig
+from ogmbench.models.frames import (PROTOCOLS, LastPastFrameBatches, ProtocolForecaster,
+                                   future_from_last_past)
 from ogmbench.models.registry import ForecasterError, create_forecaster, save_checkpoint
 from ogmbench.models.train_report import write_train_report
 from ogmbench.models.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
@@ -57,22 +60,33 @@ OCCUPIED_THRESHOLD = EvalConfig().occupied_threshold
 
 
 def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, kind: str,
-                   occupied_weight: float = 1.0) -> torch.Tensor:
+                   occupied_weight: float = 1.0, seen: torch.Tensor | None = None
+                   ) -> torch.Tensor:
     """Loss on the predicted frames. :param logits, target: <B, F, H, W> (target: probabilities).
 
     ``bce``: mean over cells of -c (y log p + (1 - y) log(1 - p)), where the class weight c is
     ``occupied_weight`` for cells whose target is occupied (y >= the evaluator's 0.85) and 1 for
     the rest (1: plain BCE). Weighting by the target's class leaves an occluded target's
     optimum at its own value (0.5 stays occluded), which a weight on ``y log p`` would not.
+    ``mse``: mean squared error of the probabilities.
+
+    :param seen: <bool: B, F, H, W> the cells with a target (the last past frame's cells a future
+        frame sees); the mean is over those only. None: every cell.
     """
     if kind == "bce":
         weight = None
         if occupied_weight != 1.0:
             weight = torch.where(target >= OCCUPIED_THRESHOLD, occupied_weight, 1.0)
-        return F.binary_cross_entropy_with_logits(logits, target, weight=weight)
-    if kind == "mse":
-        return F.mse_loss(torch.sigmoid(logits), target)
-    raise TrainingError(f"loss must be 'bce' or 'mse', got {kind!r}")
+        per_cell = F.binary_cross_entropy_with_logits(logits, target, weight=weight,
+                                                      reduction="none")
+    elif kind == "mse":
+        per_cell = (torch.sigmoid(logits) - target) ** 2
+    else:
+        raise TrainingError(f"loss must be 'bce' or 'mse', got {kind!r}")
+    if seen is None:
+        return per_cell.mean()
+    seen = seen.to(per_cell.dtype)
+    return (per_cell * seen).sum() / seen.sum().clamp(min=1.0)
 
 
 def validation_image_similarity(probs: np.ndarray, truth: np.ndarray) -> float:
@@ -89,19 +103,30 @@ def validation_image_similarity(probs: np.ndarray, truth: np.ndarray) -> float:
 
 def val_windows(store: str, preset: Preset) -> dict[str, torch.Tensor] | None:
     """The fixed validation set: ``val_windows`` windows evenly spaced over the ``val`` split,
-    ``past`` + ``val_frames`` frames each (``past``/``future`` <float32: N, P|F, H, W>), or
+    ``past`` + ``val_frames`` frames each (``past``/``future`` <float32: N, P|F, H, W>, the
+    future in its own ego frames, as the evaluator scores it; with the past ``ego_pose``
+    <float32: N, P, 3> and ``timestamp_us`` <int64: N, P> for the compensated protocol), or
     None when validation is off or the store has no usable val split."""
     t = preset.train
     if not t.val_windows:
         return None
     try:
-        ds = WindowDataset(store, "val", WindowConfig(past=t.past, future=t.val_frames))
+        ds = WindowDataset(store, "val", WindowConfig(past=t.past, future=t.val_frames,
+                                                      ego_pose=True))
     except ValueError:  # StoreError / WindowError: no val scenes or none long enough
         return None
     idx = np.unique(np.linspace(0, len(ds) - 1, min(t.val_windows, len(ds))).round().astype(int))
     raw = ds[idx.tolist()]
     return {"past": torch.from_numpy(raw["past"]["ogm"]).float(),
-            "future": torch.from_numpy(raw["future"]["ogm"]).float()}
+            "future": torch.from_numpy(raw["future"]["ogm"]).float(),
+            "ego_pose": torch.from_numpy(raw["past"]["ego_pose"]),
+            "timestamp_us": torch.from_numpy(raw["past"]["timestamp_us"])}
+
+
+def checkpoint_config(preset: Preset) -> dict:
+    """What a forecaster checkpoint of ``preset`` records to rebuild the model: the
+    architecture's keywords and the protocol's fields (``ogmbench.models.frames``)."""
+    return {**preset.to_dict()["arch"], **PROTOCOLS[preset.train.protocol].to_config()}
 
 
 class BaselineModule(pl.LightningModule):
@@ -127,13 +152,16 @@ class BaselineModule(pl.LightningModule):
 
     def losses(self, batch: dict, step: int) -> dict[str, torch.Tensor]:
         t, extra_cfg = self.preset.train, self.preset.model_training
-        past = batch["past"]["ogm"].float()
-        future = batch["future"]["ogm"].float()
+        past = torch.as_tensor(batch["past"]["ogm"]).float()
+        future = torch.as_tensor(batch["future"]["ogm"]).float()
+        seen = batch["future"].get("seen")  # the compensated protocol's cells with a target
+        seen = None if seen is None else torch.as_tensor(seen).to(future.device)
         mask = self.model.teacher_mask(extra_cfg, step / t.max_steps, past.shape[0], t.past,
                                        future.shape[1], self._gen)
         out = self.model(past, future.shape[1], future=None if mask is None else future,
                          true_mask=None if mask is None else mask.to(past.device))
-        terms = {"frames": occupancy_loss(out["logits"], future, t.loss, t.occupied_weight)}
+        terms = {"frames": occupancy_loss(out["logits"], future, t.loss, t.occupied_weight,
+                                          seen)}
         terms.update(self.model.extra_losses(extra_cfg, out))
         terms["loss"] = sum(terms.values())
         return terms
@@ -156,12 +184,23 @@ class BaselineModule(pl.LightningModule):
         t = self.preset.train
         was_training = self.model.training
         self.model.eval()
+        past = self.val["past"]
+        framed = ProtocolForecaster(self.model, PROTOCOLS[t.protocol], self.grid)
+        if t.protocol != "paper":  # the past in the last past frame, as evaluation gives it
+            past = framed.model_batch({"ogm": past, "ego_pose": self.val["ego_pose"]})["ogm"]
         logits = torch.cat([self.model(p.to(self.device), t.val_frames)["logits"].cpu()
-                            for p in self.val["past"].split(t.batch_size)])
+                            for p in past.split(t.batch_size)])
         self.model.train(was_training)
         truth = self.val["future"]
-        loss = float(occupancy_loss(logits, truth, t.loss, t.occupied_weight))
-        score = validation_image_similarity(torch.sigmoid(logits).numpy(), truth.numpy())
+        probs = torch.sigmoid(logits)
+        if t.protocol != "paper":  # moved into the future ego frames at the extrapolated speed
+            probs = torch.from_numpy(future_from_last_past(
+                probs[:, None].numpy(), self.val["ego_pose"].numpy(),
+                self.val["timestamp_us"].numpy(), self.grid,
+                dataclasses.replace(framed.protocol, speed_scales=(1.0,)))[:, 0])
+        loss = float(occupancy_loss(torch.logit(probs.clamp(1e-6, 1 - 1e-6)), truth, t.loss,
+                                    t.occupied_weight))
+        score = validation_image_similarity(probs.numpy(), truth.numpy())
         self.val_history.append((step, score))
         for logger in self.loggers:
             logger.log_metrics({f"val/{self.val_metric}": score, "val/loss": loss}, step=step)
@@ -179,7 +218,7 @@ class BaselineModule(pl.LightningModule):
         if self.best_val is not None:
             extra["val_" + self.val_metric] = self.best_val
         save_checkpoint(self.checkpoint_path, self.model, self.grid,
-                        config=self.preset.to_dict()["arch"], extra=extra)
+                        config=checkpoint_config(self.preset), extra=extra)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # what a resumed run needs to continue exactly: sampling draws and the best so far
@@ -299,12 +338,16 @@ def train(request: TrainRequest) -> Path:
     ckpt_path = resume_path(request, out_dir)
     start_step = _check_resume(out_dir, preset) if ckpt_path else 0
 
+    compensated = t.protocol != "paper"
     try:
         train_ds = WindowDataset(request.store, "train",
-                                 WindowConfig(past=t.past, future=t.future, stride=t.train_stride))
+                                 WindowConfig(past=t.past, future=t.future, stride=t.train_stride,
+                                              ego_pose=compensated))
     except ValueError as exc:  # StoreError / WindowError: no usable train split
         raise TrainingError(f"--store: {exc}") from None
     grid = train_ds.grid
+    if compensated:  # every frame in its window's last past ego frame, the loss on seen cells
+        train_ds = LastPastFrameBatches(train_ds, PROTOCOLS[t.protocol].fill)
     forecaster_ckpt = out_dir / f"{name}.safetensors"
     try:
         module = BaselineModule(name, preset, grid, seed=request.seed,

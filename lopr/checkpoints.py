@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from ogmbench.config_loader import from_dict
+from ogmbench.models.frames import split_config
 from ogmbench.models.registry import file_sha256, save_checkpoint
 from ogmbench.models.training import TrainingError
 from lopr.autoencoder import VAE
@@ -50,11 +51,11 @@ def load_autoencoders(path: str | Path) -> tuple[dict[str, VAE], dict, str]:
 def write_forecaster(path: Path, cls, predictor: LoprPredictor, vaes: dict, ae_configs: dict,
                      grid, extra: dict, options: dict | None = None) -> Path:
     """A forecaster checkpoint of class ``cls`` (its autoencoders + ``predictor``);
-    ``options``: further constructor keywords (``LoprConfig.forecaster_options``)."""
+    ``options``: further config keys, the protocol fields (``LoprConfig.forecaster_options``)."""
     config = {f"{m}_autoencoder": ae_configs[m] for m in cls.inputs}
     config["predictor"] = dataclasses.asdict(predictor.cfg)
     config.update(options or {})
-    model = cls(grid=grid, **config)
+    model = cls(grid=grid, **split_config(config)[0])  # the protocol fields are not LOPR's
     for m in cls.inputs:
         model.autoencoders[m].load_state_dict(vaes[m].state_dict())
     model.predictor.load_state_dict(predictor.state_dict())

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 from ogmbench.config_loader import ConfigError, from_dict
 from ogmbench.models.ego_motion import FILLS, MOTION_MODELS
+from ogmbench.models.frames import FRAMES
 
 
 @dataclass(frozen=True)
@@ -276,11 +277,13 @@ class LoprConfig:
                               f"{self.frame!r}")
 
     def forecaster_options(self) -> dict:
-        """Constructor keywords of the forecasters this config's runs write (beyond weights)."""
+        """The protocol fields (``ogmbench.models.frames``) of the forecasters this config's
+        runs write: camera and map stay each past frame's own (``map_frame="ego"``), as
+        ``lopr.data.LastPastFrameWindows`` trains them."""
         if self.frame == "ego":
             return {}
         return {"frame": self.frame, "fill": self.fill, "ego_motion": self.ego_motion,
-                "speed_scales": list(self.speed_scales)}
+                "speed_scales": list(self.speed_scales), "map_frame": "ego"}
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "LoprConfig",
@@ -305,7 +308,6 @@ def replace(config, **changes):
     return from_dict(type(config), changes, "replace", base=config)
 
 
-FRAMES = ("ego", "last_past")
 PAPER = LoprConfig()
 
 # Sized for an otherwise idle 2-core CPU within the "Trained models that predict" budget

@@ -113,8 +113,19 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
 
     ``grid=`` is passed on only when the constructor takes it (or ``**kwargs``), so models without
     a grid parameter still build from the same call.
+
+    The protocol fields (``ogmbench.models.frames.PROTOCOL_KEYS``: frame, fill, speed samples,
+    calibration) are not the model's: they are taken out of ``config`` and applied around the
+    model (``ogmbench.models.frames.ProtocolForecaster``), the same for every model.
     """
+    from ogmbench.models.frames import ProtocolError, apply_protocol, split_config
+
     cls = forecaster_class(name)
+    try:
+        config, protocol = split_config(config)
+    except (ProtocolError, TypeError) as exc:
+        raise ForecasterError(f"model {name!r}: protocol {exc}") from None
+    grid = config.get("grid")
     if "grid" in config and not _accepts(cls, "grid"):
         config = {k: v for k, v in config.items() if k != "grid"}
     try:
@@ -123,7 +134,7 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
         raise ForecasterError(f"cannot build model {name!r} with config {sorted(config)}: {exc}") \
             from exc
     check_forecaster(model)
-    return model
+    return apply_protocol(model, protocol, grid)
 
 
 def _accepts(cls, keyword: str) -> bool:
@@ -449,6 +460,6 @@ def load_forecaster(name: str, *, grid: GridSpec | None = None,
             if misfit:
                 raise CheckpointError(f"{ckpt.path}: weights do not fit model {name!r} ({misfit})")
             model.load_state_dict(ckpt.state_dict)
-    if isinstance(model, torch.nn.Module):
+    if hasattr(model, "eval"):
         model.eval()
     return model, ckpt
