@@ -276,14 +276,16 @@ class LoprConfig:
                               'frame="last_past" (the cells a future frame sees), got '
                               f"{self.frame!r}")
 
-    def forecaster_options(self) -> dict:
+    def forecaster_options(self, stochastic: bool = True) -> dict:
         """The protocol fields (``ogmbench.models.frames``) of the forecasters this config's
         runs write: camera and map stay each past frame's own (``map_frame="ego"``), as
-        ``lopr.data.LastPastFrameWindows`` trains them."""
+        ``lopr.data.LastPastFrameWindows`` trains them; the deterministic ``lopr-det`` is
+        scored at the extrapolated speed alone (one sample)."""
         if self.frame == "ego":
             return {}
         return {"frame": self.frame, "fill": self.fill, "ego_motion": self.ego_motion,
-                "speed_scales": list(self.speed_scales), "map_frame": "ego"}
+                "speed_scales": list(self.speed_scales) if stochastic else [1.0],
+                "map_frame": "ego"}
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "LoprConfig",
@@ -340,68 +342,54 @@ CPU = LoprConfig(
                                          val_windows=16, val_samples=10),
 )
 
-# The `cpu` recipe's second predictor stage (ours): the `cpu` predictors, trained on 15-frame
-# rollouts, collapse past frame 15 of a 30-frame rollout (python -m
-# scripts/experiments/rollout_collapse.py), so each is trained on for 350 steps on 30-frame rollouts,
-# starting from its `cpu` checkpoint in <out>/../lopr-predictor/. The deterministic stage
-# re-selects lopr-det; conditioning tokens are no longer masked (the first stage annealed it);
-# val IS, and so checkpoint selection, is over the 30 frames the benchmark scores.
+# The shipped recipes, one explicit preset per shipped checkpoint (docs/lopr.md, "Recipes", says
+# why each value is what it is). Both forecast in the last past ego frame; their checkpoints
+# declare that protocol (ogmbench.models.frames) and the autoencoders are the `cpu` stage's.
+
+# lopr and lopr-det: the `cpu` predictor trained from scratch on 30-frame windows in the last
+# past frame.
+CPU_MC = LoprConfig(
+    ogm=CPU.ogm, camera=CPU.camera, map=CPU.map, autoencoder=CPU.autoencoder,
+    predictor=CPU.predictor,
+    predictor_training=PredictorTraining(
+        lr=5e-4, batch_size=32, future=30, train_stride=2, weight_decay=0.01,
+        det_steps=250, low_steps=175, high_steps=175, ramp_steps=50, mask_steps=300,
+        val_every=100, val_windows=16, val_samples=10),
+    frame="last_past", fill="edge", ego_motion="cv",
+    speed_scales=(0.5, 0.5889, 0.6778, 0.7667, 0.8556, 0.9444, 1.0333, 1.1222, 1.2111, 1.3))
+
+# lopr-all: CPU_MC's lopr-all trained on (from <out>/../lopr-predictor-mc/) under best of many
+# with the class-balanced L1 of its decoded frames.
+CPU_MC_DEC_CB = LoprConfig(
+    ogm=CPU.ogm, camera=CPU.camera, map=CPU.map, autoencoder=CPU.autoencoder,
+    predictor=PredictorConfig(d_embed=128, n_enc=2, n_dec=2, n_heads=4, d_ff=256, dropout=0.0,
+                              z_stoch=64, quadrants=4, z_to_tokens=True),
+    predictor_training=PredictorTraining(
+        lr=2.5e-4, batch_size=8, future=30, train_stride=2, weight_decay=0.01,
+        unconditioned=False, train_samples=4, z_tokens_init_std=0.2,
+        det_steps=0, low_steps=300, high_steps=0, ramp_steps=0,
+        mask_start=0.0, mask_end=0.0, mask_steps=0,
+        decoded_weight=4.5, decoded_frames=6, decoded_class_balanced=True,
+        probe_seen_only=True, val_every=60, val_windows=16, val_samples=10),
+    predictor_init="lopr-predictor-mc",
+    frame="last_past", fill="edge", ego_motion="cv",
+    speed_scales=CPU_MC.speed_scales)
+
+# Stages tried on the way, not shipped (docs/lopr.md): the `cpu` predictors on 30-frame
+# rollouts in the ego frame; lopr-all under best of many alone, and with the plain decoded L1.
 CPU_HORIZON30 = dataclasses.replace(
     CPU, predictor_init="lopr-predictor",
     predictor_training=dataclasses.replace(
         CPU.predictor_training, future=30, lr=2.5e-4, det_steps=150, low_steps=100,
         high_steps=100, ramp_steps=50, mask_start=0.0, mask_end=0.0, mask_steps=0,
         val_every=100))
-
-# The `cpu` recipe in the last past frame (ours; docs/lopr.md, "The last past frame"): the
-# same autoencoders and predictor, trained from scratch on 30-frame windows whose frames are all
-# resampled into the window's last past ego frame, where the static world stands still. The
-# forecast is moved into each future ego frame by constant-velocity extrapolation of the past
-# poses, with edge fill; lopr and lopr-all draw the ego's speed from 10 scales (0.5-1.3x), the
-# prior over the ego's own motion that best-of-K selects from. Fill and motion chosen on val by
-# python scripts/experiments/ego_motion_bounds.py; the speed scales set by hand (docs/lopr.md).
-CPU_MC = dataclasses.replace(
-    CPU, frame="last_past", fill="edge", ego_motion="cv",
-    speed_scales=tuple(round(0.5 + 0.8 * i / 9, 4) for i in range(10)),
-    predictor_training=dataclasses.replace(
-        CPU.predictor_training, future=30, det_steps=250, low_steps=175, high_steps=175,
-        ramp_steps=50, mask_steps=300, val_every=100, train_stride=2))
-
-# `cpu-mc`'s lopr-all, trained on under best of many (ours; docs/lopr.md): the `cpu-mc`
-# predictor regresses its rollout towards the mean of the futures, which decodes to a blur
-# that best-of-K cannot undo. Starting from <out>/../lopr-predictor-mc/lopr-all.safetensors
-# (also a candidate, scored before the first step), each window's 4 prior draws are rolled out
-# and only the closest is trained. Batch 8 x 4 rollouts costs what cpu-mc's batch of 32 does.
-# z also enters every decoder token (z_to_tokens), at 0.2 of std from the first step: in the
-# cpu-mc checkpoint z barely moves the rollout, and best of many among equal samples is MSE.
 CPU_MC_BOM = dataclasses.replace(
-    CPU_MC, predictor_init="lopr-predictor-mc",
-    predictor_training=dataclasses.replace(
-        CPU_MC.predictor_training, unconditioned=False, train_samples=4, batch_size=8,
-        lr=2.5e-4, det_steps=0, low_steps=240, high_steps=0, ramp_steps=0, mask_start=0.0,
-        mask_end=0.0, mask_steps=0, val_every=60, z_tokens_init_std=0.2),
-    predictor=dataclasses.replace(CPU_MC.predictor, z_to_tokens=True))
-
-# `cpu-mc-bom` with a loss on the decoded frames (ours; docs/lopr.md, "Decoded frames"): the
-# latent MSE of the closest sample still pulls it to the mean of the futures, which decodes to
-# faded walls and agents; the L1 of its decoded frames to the true ones, on the cells each
-# future frame sees, pulls each cell to the median of its futures. decoded_weight 8 makes the
-# two terms equal at the start (measured on 4 batches from cpu-mc's lopr-all: latent MSE 0.45,
-# seen L1 0.058). 6 of the 30 frames decoded per step cost about what the rollout does. The val
-# probe scores the cells each future frame sees, as the evaluator does. 300 steps replace
-# cpu-mc-bom's 240 in the 2 h recipe.
+    CPU_MC_DEC_CB, predictor_training=dataclasses.replace(
+        CPU_MC_DEC_CB.predictor_training, low_steps=240, decoded_weight=0.0,
+        decoded_class_balanced=False, probe_seen_only=False))
 CPU_MC_DEC = dataclasses.replace(
-    CPU_MC_BOM, predictor_training=dataclasses.replace(
-        CPU_MC_BOM.predictor_training, decoded_weight=8.0, decoded_frames=6,
-        probe_seen_only=True, low_steps=300))
-
-# `cpu-mc-dec` with the decoded L1 balanced over the truth's three IS classes (ours): per cell,
-# the occupied cells (about 2 % of them) weigh almost nothing in `cpu-mc-dec`'s L1, while IS
-# weighs the occupied class as much as free space. decoded_weight 4.5 makes the two terms
-# equal at the start again (measured on 6 batches: latent MSE 0.44, balanced L1 0.094).
-CPU_MC_DEC_CB = dataclasses.replace(
-    CPU_MC_DEC, predictor_training=dataclasses.replace(
-        CPU_MC_DEC.predictor_training, decoded_weight=4.5, decoded_class_balanced=True))
+    CPU_MC_DEC_CB, predictor_training=dataclasses.replace(
+        CPU_MC_DEC_CB.predictor_training, decoded_weight=8.0, decoded_class_balanced=False))
 
 PRESETS = {"paper": PAPER, "cpu": CPU, "cpu-horizon30": CPU_HORIZON30, "cpu-mc": CPU_MC,
            "cpu-mc-bom": CPU_MC_BOM, "cpu-mc-dec": CPU_MC_DEC, "cpu-mc-dec-cb": CPU_MC_DEC_CB}

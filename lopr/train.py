@@ -304,7 +304,7 @@ def _train_variant(request, cfg, name, cls, inputs, steps, store, vaes, ae_confi
                          {**common, "selected_on_val": chosen[path.stem],
                           "stage": "initial weights" if chosen[path.stem]["step"] == 0
                           else beta_schedule(chosen[path.stem]["step"] - 1, t)[0]},
-                         cfg.forecaster_options())
+                         cfg.forecaster_options(stochastic=model_cls.stochastic))
         written.append(path)
     summary = {"model": name, "stage": "predictor", "config": request.config,
                "steps": int(trainer.global_step),

@@ -4,7 +4,11 @@
 --run-dir DIR --command "ogmbench train ..." [--store-recipe bench]``
 
 Copies the checkpoint to ``<package>/weights/<model>.safetensors`` (the package of the model's
-entry point: ``lopr``, ``baselines``), checks it loads as that model and fits the 15 MB limit,
+entry point: ``lopr``, ``baselines``) as the model's default checkpoint, checks it loads as that
+model and fits the 15 MB limit, records the protocol it declares (``ogmbench.models.frames``)
+and, if the default it replaces was of another protocol, keeps that one as
+``<model>@<protocol>`` (file ``<model>-<protocol>.safetensors``: what ``ogmbench evaluate
+--protocol`` picks). ``--variant`` ships it as ``<model>@<protocol>`` instead of the default,
 and records it in ``<package>/weights/manifest.json`` (read by
 ``ogmbench.models.registry.shipped_checkpoint``): sha256, the training command, the benchmark store
 recipe it was trained on (from ``docs/benchmark_store.json``), steps, wall seconds of all the
@@ -21,6 +25,7 @@ import shutil
 from importlib.resources import files
 from pathlib import Path
 
+from ogmbench.models.frames import split_config
 from ogmbench.models.registry import (MANIFEST, SHIPPED_DIR, _entry_points, file_sha256,
                                       load_forecaster)
 
@@ -28,7 +33,7 @@ MAX_BYTES = 15 * 2 ** 20
 
 
 def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command: str,
-         store_recipe: dict, package_dir: Path | None = None) -> dict:
+         store_recipe: dict, package_dir: Path | None = None, variant: bool = False) -> dict:
     """Copy ``checkpoint`` into the shipping package and record it; return the record.
 
     ``run_dir`` may be a list of the run folders of every stage the checkpoint came from
@@ -43,13 +48,26 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
         package_dir = Path(str(files(package)))
     weights = package_dir / SHIPPED_DIR
     weights.mkdir(parents=True, exist_ok=True)
-    target = weights / f"{model}.safetensors"
+    protocol = split_config(loaded.config)[1].name
+    manifest_path = weights / MANIFEST
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
+    records = manifest.setdefault("checkpoints", {})
+    key = f"{model}@{protocol}" if variant else model
+    old = records.get(model)
+    if not variant and old and old.get("protocol", "paper") != protocol:
+        # the displaced default stays available under its protocol's key
+        kept = f"{model}-{old.get('protocol', 'paper')}.safetensors"
+        shutil.move(weights / old["file"], weights / kept)
+        records[f"{model}@{old.get('protocol', 'paper')}"] = {
+            **old, "file": kept, "protocol": old.get("protocol", "paper")}
+    target = weights / (f"{model}-{protocol}.safetensors" if variant else f"{model}.safetensors")
     shutil.copyfile(checkpoint, target)
     run_dirs = [Path(d) for d in (run_dir if isinstance(run_dir, (list, tuple)) else [run_dir])]
     summaries = [json.loads((d / "train_summary.json").read_text()) for d in run_dirs]
     summary = summaries[-1]
     stages = [_stage(d, sm) for d, sm in zip(run_dirs, summaries)]
-    record = {"file": target.name, "sha256": file_sha256(target), "command": command,
+    record = {"file": target.name, "sha256": file_sha256(target), "protocol": protocol,
+              "command": command,
               "store_recipe": store_recipe,
               "steps": stages[-1]["steps"],
               "train_wall_s": sum(st["wall_s"] for st in stages),
@@ -63,9 +81,7 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
     if calibration:  # a post-training choice made on val (e.g. lopr.calibrate's sharpness)
         record["calibration"] = {k: calibration.get(k) for k in
                                  ("split", "stride", "samples", "criterion", "chosen")}
-    manifest_path = weights / MANIFEST
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
-    manifest.setdefault("checkpoints", {})[model] = record
+    records[key] = record
     manifest_path.write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return record
 
@@ -98,12 +114,14 @@ def main(argv=None) -> None:
     ap.add_argument("--store-recipe", default="bench",
                     help="recipe name in docs/benchmark_store.json")
     ap.add_argument("--fingerprints", default="docs/benchmark_store.json")
+    ap.add_argument("--variant", action="store_true",
+                    help="ship as <model>@<protocol>, leaving the default as it is")
     args = ap.parse_args(argv)
     recipes = json.loads(Path(args.fingerprints).read_text())
     recipe = {"name": args.store_recipe, **recipes[args.store_recipe]["recipe"],
               "rebuild": "ogmbench bench store --out DIR --check"}
-    print(json.dumps(ship(args.model, args.checkpoint, args.run_dir, args.command, recipe),
-                     indent=1))
+    print(json.dumps(ship(args.model, args.checkpoint, args.run_dir, args.command, recipe,
+                          variant=args.variant), indent=1))
 
 
 if __name__ == "__main__":

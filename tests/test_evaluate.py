@@ -24,7 +24,8 @@ from ogmbench.models.windows import WindowDataset
 from baselines.last_frame import LastFrame
 
 LEADERBOARD_COLUMNS = [
-    "model", "inputs", "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se",
+    "model", "inputs", "protocol", "frame", "fill", "calibration", "samples_vary",
+    "IS_5->15", "IS_5->15_se", "IS_5->30", "IS_5->30_se", "Acc", "Acc_se",
     "params", "latency_ms", "windows", "scenes", "K", "latency_p90_ms", "Acc_windows",
     "Acc_left_out", "IS_5->15_sample_mean", "IS_5->30_sample_mean", "Acc_sample_mean",
     *[f"IS_5->{h}_{c}" for h in (15, 30) for c in ("occupied", "occluded", "free")],
@@ -351,7 +352,7 @@ def test_end_to_end_last_frame_through_the_cli(make_store, tmp_path):
     assert int(row["Acc_windows"]) == 16 and int(row["Acc_left_out"]) == 3
     assert float(row["latency_ms"]) > 0
     md = lb.with_suffix(".md").read_text().splitlines()
-    assert md[0].startswith("| model | inputs | IS_5->15 | IS_5->30 | Acc |")
+    assert md[0].startswith("| model | inputs | protocol | frame | fill | calibration | K |")
     assert md[2].startswith("| last-frame | ogm | ")
     assert sum(line.startswith("| last-frame |") for line in md) == 2  # scores and diagnostics
 

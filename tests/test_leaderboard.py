@@ -85,8 +85,9 @@ def test_sorting_and_markdown(runs):
     rows = leaderboard_rows([runs["all-unknown"], runs["last-frame"]], sort_by="IS_5->30")
     assert rows[0]["IS_5->30"] <= rows[1]["IS_5->30"]
     md = markdown_table(rows).splitlines()
-    assert md[0] == ("| model | inputs | IS_5->15 | IS_5->30 | Acc | params | "
-                     "latency (ms/window) | windows | K | store |")
+    assert md[0] == ("| model | inputs | protocol | frame | fill | calibration | K | "
+                     "samples vary | IS_5->15 | IS_5->30 | Acc | params | latency (ms/window) | "
+                     "windows | store |")
     assert len(md) == 4 + 3 + 4 and " ± " in md[2]  # scores, caption, diagnostics
     diag = [line for line in md[7:] if line.startswith("| all-unknown | ")]
     assert len(diag) == 1 and diag[0].endswith("| 100.0 % | 0.0 % | 100.0 % |")
@@ -118,7 +119,9 @@ def test_write_leaderboard_files(runs, tmp_path):
     assert columns[columns.index("store") + 1:] == ["split", "checkpoint_sha256", "results"]
     assert [r["store"] for r in rows] == ["store0.zarr", "store0.zarr"]
     md = md_path.read_text().splitlines()
-    assert md[0].endswith("| K | store |") and md[2].endswith("| store0.zarr |")
+    assert md[0].endswith("| windows | store |") and md[2].endswith("| store0.zarr |")
+    assert [(r["protocol"], r["frame"], r["calibration"]) for r in rows] == \
+        [("paper", "ego", "none")] * 2
 
 
 def test_leaderboard_cli(runs, tmp_path):
@@ -297,7 +300,7 @@ def test_leaderboard_run_scores_models_on_the_same_windows_and_skips_unweighted(
     from ogmbench.evaluation.evaluate import read_results
 
     # as an installation that ships no weights (prednet's shipped ones are for 128x128 grids)
-    monkeypatch.setattr(forecaster, "shipped_checkpoint", lambda name: None)
+    monkeypatch.setattr(forecaster, "shipped_checkpoint", lambda name, protocol=None: None)
 
     store = make_store({"t0": SceneSpec(frames=45, split="test"),
                         "t1": SceneSpec(frames=40, split="test")})

@@ -124,82 +124,56 @@ def test_predictor_init_continues_from_a_previous_run(tiny_store):
     assert "Traceback" not in result.output
 
 
-def test_calibrate_writes_the_val_best_sharpness_and_the_evaluator_agrees(tiny_store):
-    """`python -m lopr.calibrate` picks the sharpness with the lowest val IS_5->30; the
-    evaluator, run on the written checkpoint, reproduces the sweep's row for it."""
-    from lopr.calibrate import main as calibrate_main
+def test_calibrate_writes_the_val_best_sharpness_line_and_the_evaluator_agrees(tiny_store):
+    """`ogmbench calibrate` on a LOPR checkpoint tries each constant and rising line, writes
+    the lowest val IS_5->30 into the checkpoint (weights unchanged), and the evaluator, run on
+    that checkpoint (and with the line forced by --model-option), reproduces the sweep's rows."""
     from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
-    for name in ("lopr-det", "lopr"):
-        src = runs / "lopr-predictor" / f"{name}.safetensors"
-        out = tiny_store / f"{name}-calibrated.safetensors"
-        calibrate_main(["--model", name, "--checkpoint", str(src), "--store", store,
-                        "--out", str(out), "--candidates", "1", "2", "4"])
-        ckpt = load_checkpoint(out, model=name)
-        record = ckpt.extra["calibration"]
-        assert record["split"] == "val" and record["calibrated_from"]["path"] == str(src)
-        best = min(record["sweep"], key=lambda r: r["IS_5->30"])
-        assert ckpt.config["sharpness"] == record["chosen"] == best["sharpness"]
-        assert {r["sharpness"] for r in record["sweep"]} == {1.0, 2.0, 4.0}
-        assert all((ckpt.state_dict[k] == v).all()
-                   for k, v in load_checkpoint(src).state_dict.items())
-        res_path = tiny_store / "results" / f"{name}-calibrated-val.json"
-        _run(["evaluate", "--model", name, "--store", store, "--checkpoint", str(out),
+    src, out = runs / "lopr-predictor" / "lopr.safetensors", tiny_store / "lopr-cal.safetensors"
+    printed = _run(["calibrate", "--model", "lopr", "--checkpoint", str(src), "--store", store,
+                    "--out", str(out), "--candidates", "1", "--candidates", "8"])
+    assert "<- chosen" in printed
+    ckpt = load_checkpoint(out, model="lopr")
+    record = ckpt.extra["calibration"]
+    rows = {(r["sharpness"], r["sharpness_end"]): r for r in record["sweep"]}
+    assert set(rows) == {(1.0, None), (1.0, 8.0), (8.0, None)}
+    best = min(record["sweep"], key=lambda r: r["IS_5->30"])
+    assert record["split"] == "val" and record["calibrated_from"]["path"] == str(src)
+    assert ckpt.config.get("sharpness", 1.0) == best["sharpness"]
+    assert ckpt.config.get("sharpness_end") == best["sharpness_end"]
+    assert all((ckpt.state_dict[k] == v).all() for k, v in load_checkpoint(src).state_dict.items())
+    for forced, row in ((), best), (("sharpness=1", "sharpness_end=8"), rows[(1.0, 8.0)]):
+        res_path = tiny_store / "results" / f"lopr-cal-{len(forced)}-val.json"
+        _run(["evaluate", "--model", "lopr", "--store", store, "--checkpoint", str(out),
               "--split", "val", "--stride", "5", "--no-agent-metrics", "--out", str(res_path),
-              "--no-progress"])
+              "--no-progress", *[a for f in forced for a in ("--model-option", f)]])
         res = json.loads(res_path.read_text())
         scored = res["metrics"]["best_of_k"]["IS"]
-        assert scored["IS_5->30"]["mean"] == pytest.approx(best["IS_5->30"], rel=1e-9)
-        assert scored["IS_5->15"]["mean"] == pytest.approx(best["IS_5->15"], rel=1e-9)
-        assert res["windows"]["count"] == best["windows"]
-
-
-def test_calibrate_schedule_writes_a_rising_sharpness_and_the_evaluator_agrees(tiny_store):
-    """`lopr.calibrate --schedule`: (start, end) pairs beside the constants; the written
-    checkpoint sharpens frame t on the chosen line, and the evaluator reproduces its row."""
-    from lopr.calibrate import calibrate, schedule_candidates
-    from ogmbench.models.registry import load_checkpoint
-    store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
-    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
-        test_train_evaluate_leaderboard(tiny_store)
-    assert schedule_candidates((1.0, 4.0)) == [1.0, (1.0, 4.0), 4.0]
-    src, out = runs / "lopr-predictor" / "lopr.safetensors", tiny_store / "lopr-scheduled.safetensors"
-    record = calibrate("lopr", src, store, out, [1.0, (1.0, 8.0), (8.0, 1.0)])
-    rows = {(r["sharpness"], r["sharpness_end"]): r for r in record["sweep"]}
-    assert set(rows) == {(1.0, None), (1.0, 8.0), (8.0, 1.0)}
-    best = min(record["sweep"], key=lambda r: r["IS_5->30"])
-    ckpt = load_checkpoint(out, model="lopr")
-    assert (ckpt.config["sharpness"], ckpt.config["sharpness_end"]) == \
-        (best["sharpness"], best["sharpness_end"])
-    assert ckpt.config["sharpness_frames"] == 30
-    forced = tiny_store / "lopr-rising.safetensors"   # the rising row, whichever won
-    from ogmbench.models.registry import load_forecaster, save_checkpoint
-    model, _ = load_forecaster("lopr", checkpoint=out, sharpness=1.0, sharpness_end=8.0)
-    save_checkpoint(forced, model, ckpt.grid, config={**ckpt.config, "sharpness": 1.0,
-                                                      "sharpness_end": 8.0})
-    res_path = tiny_store / "results" / "lopr-rising-val.json"
-    _run(["evaluate", "--model", "lopr", "--store", store, "--checkpoint", str(forced),
-          "--split", "val", "--stride", "5", "--no-agent-metrics", "--out", str(res_path),
-          "--no-progress"])
-    scored = json.loads(res_path.read_text())["metrics"]["best_of_k"]["IS"]
-    assert scored["IS_5->30"]["mean"] == pytest.approx(rows[(1.0, 8.0)]["IS_5->30"], rel=1e-9)
+        assert scored["IS_5->30"]["mean"] == pytest.approx(row["IS_5->30"], rel=1e-9)
+        assert scored["IS_5->15"]["mean"] == pytest.approx(row["IS_5->15"], rel=1e-9)
+        assert res["windows"]["count"] == row["windows"]
     assert rows[(1.0, 8.0)]["IS_5->30"] != rows[(1.0, None)]["IS_5->30"]
 
 
-def test_calibrate_refuses_the_test_split(tiny_store):
-    from lopr.calibrate import calibrate
-    from ogmbench.errors import OgmbenchError
+def test_calibrate_refuses_the_test_split_and_a_folder_out(tiny_store, tmp_path):
+    from ogmbench.evaluation.calibrate import CalibrationError, calibrate
     from ogmbench.evaluation.evaluate import EvalConfig
     runs = tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
-    with pytest.raises(OgmbenchError, match="never on the test split"):
-        calibrate("lopr-det", runs / "lopr-predictor" / "lopr-det.safetensors",
-                  tiny_store / "tiny.zarr", tiny_store / "x.safetensors",
+    with pytest.raises(CalibrationError, match="val only"):
+        calibrate("lopr-det", tiny_store / "tiny.zarr", tiny_store / "x.safetensors",
+                  checkpoint=runs / "lopr-predictor" / "lopr-det.safetensors",
                   config=EvalConfig(split="test"))
-
+    result = CliRunner().invoke(main, ["calibrate", "--model", "lopr-det", "--checkpoint",
+                                       str(runs / "lopr-predictor" / "lopr-det.safetensors"),
+                                       "--store", str(tiny_store / "tiny.zarr"),
+                                       "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "is a folder" in result.output
+    assert "Traceback" not in result.output
 
 def test_posterior_z_experiment_scores_each_z_and_best_of_k_is_no_worse(tiny_store):
     from posterior_z import z_scores
@@ -239,24 +213,6 @@ def test_predictor_init_refuses_weights_normalised_for_other_latents(tiny_store)
     assert "Traceback" not in result.output
 
 
-def test_calibrate_refuses_a_folder_out_and_a_model_without_sharpness(tiny_store, tmp_path):
-    from lopr.calibrate import main as calibrate_main, sweep_sharpness
-    from ogmbench.errors import OgmbenchError
-    from ogmbench.evaluation.evaluate import EvalConfig
-    from ogmbench.models.registry import create_forecaster
-    from ogmbench.data.store import OgmStore
-    runs = tiny_store / "runs"
-    if not (runs / "lopr-predictor" / "lopr.safetensors").is_file():
-        test_train_evaluate_leaderboard(tiny_store)
-    with pytest.raises(SystemExit, match="is a folder"):
-        calibrate_main(["--model", "lopr-det", "--checkpoint",
-                        str(runs / "lopr-predictor" / "lopr-det.safetensors"),
-                        "--store", str(tiny_store / "tiny.zarr"), "--out", str(tmp_path)])
-    store = OgmStore.open(tiny_store / "tiny.zarr")
-    with pytest.raises(OgmbenchError, match="no sharpness"):
-        sweep_sharpness(create_forecaster("last-frame"), store, EvalConfig(split="val"))
-
-
 # --------------------------------------------------------------------------------------------
 # frame = "last_past" (the cpu-mc recipe)
 # --------------------------------------------------------------------------------------------
@@ -276,7 +232,8 @@ def test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_po
     assert "last past frame:" in out
     for name in ("lopr-det", "lopr", "lopr-all"):
         ckpt = load_checkpoint(runs / "lopr-predictor-mc" / f"{name}.safetensors", model=name)
-        assert ckpt.config["frame"] == "last_past" and ckpt.config["speed_scales"] == [0.8, 1.2]
+        speeds = [1.0] if name == "lopr-det" else [0.8, 1.2]   # lopr-det: one sample
+        assert ckpt.config["frame"] == "last_past" and ckpt.config["speed_scales"] == speeds
     res_path = tiny_store / "results" / "lopr-mc.json"
     _run(["evaluate", "--model", "lopr", "--store", store, "--checkpoint",
           str(runs / "lopr-predictor-mc" / "lopr.safetensors"), "--max-windows", "2",
@@ -292,24 +249,30 @@ def test_last_past_frame_run_trains_writes_its_options_and_evaluates_with_ego_po
     assert "Traceback" not in result.output
 
 
-def test_copy_last_experiment_rolls_out_the_last_latent_and_scores_through_the_evaluator(
-        tiny_store, capsys):
+def test_copy_last_reference_rolls_out_the_last_latent_and_scores_through_the_cli(tiny_store):
     import torch
 
     from copy_last import copy_last_forecaster, main as copy_last_main
     from ogmbench.data.store import OgmStore
+    from ogmbench.models.registry import load_checkpoint
     store, runs = str(tiny_store / "tiny.zarr"), tiny_store / "runs"
     if not (runs / "lopr-predictor" / "lopr-det.safetensors").is_file():
         test_train_evaluate_leaderboard(tiny_store)
     ckpt = str(runs / "lopr-predictor" / "lopr-det.safetensors")
-    model = copy_last_forecaster(ckpt, OgmStore.open(store).grid, 8.0, [0.9, 1.1])
+    model = copy_last_forecaster(ckpt, OgmStore.open(store).grid)
     past = torch.randn(2, 5, *model.predictor.latent_shapes["ogm"])
     roll = model.predictor.rollout({"ogm": past}, 4, torch.randn(2, model.predictor.cfg.z_stoch))
     torch.testing.assert_close(roll, past[:, -1:].expand(-1, 4, -1, -1, -1))
-    copy_last_main(["--store", store, "--checkpoint", ckpt, "--split", "val",
-                    "--speed-scales", "0.9,1.1"])
-    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert row["windows"] > 0 and row["IS_5->30"] > 0 and "2 speeds" in row["label"]
+    out = tiny_store / "copy-last.safetensors"
+    copy_last_main(["--store", store, "--checkpoint", ckpt, "--write", str(out)])
+    assert load_checkpoint(out, model="lopr-det").config["frame"] == "last_past"
+    res_path = tiny_store / "results" / "copy-last.json"
+    _run(["evaluate", "--model", "lopr-det", "--checkpoint", str(out), "--store", store,
+          "--split", "val", "--max-windows", "3", "--samples", "2", "--label", "copy-last",
+          "--no-agent-metrics", "--out", str(res_path), "--no-progress"])
+    res = json.loads(res_path.read_text())
+    assert res["label"] == "copy-last" and res["protocol"]["K"] == 2
+    assert res["model"]["forecast_protocol"]["samples_vary"] == "ego speed"
 
 
 @pytest.mark.parametrize("decoded", [False, True], ids=["latent", "decoded"])

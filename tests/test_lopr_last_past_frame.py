@@ -13,7 +13,6 @@ from ogmbench.grid import GridSpec
 from lopr.autoencoder import VAE
 from lopr.config import AutoencoderConfig
 from lopr.data import LastPastFrameWindows, latent_stats
-from lopr.forecaster import LoprDeterministic
 from lopr.latents import encode_store, load_latents
 
 TINY_AE = dict(base_channels=4, latent_size=4, patch=1, channel_mults=(1, 2, 4, 4), blocks=1,
@@ -102,10 +101,12 @@ def test_seen_cells_are_those_each_future_frame_covers_and_batches_carry_them(tm
     np.testing.assert_array_equal(batch["truth"].numpy(), ds.truth(store, [1, 0]))
 
 
-def _model(frame: str, **kw) -> LoprDeterministic:
+def _model(frame: str, **kw):
+    """lopr-det (tiny), under ``frame`` (the shared protocol path of ``ogmbench.models.frames``)."""
+    from ogmbench.models.registry import create_forecaster
     torch.manual_seed(0)
     ae = dict(in_channels=1, latent_channels=8, **TINY_AE)
-    return LoprDeterministic(grid=GridSpec(32, 32, 1.0), ogm_autoencoder=ae,
+    return create_forecaster("lopr-det", grid=GridSpec(32, 32, 1.0), ogm_autoencoder=ae,
                              predictor={**TINY_PREDICTOR, "inputs": ["ogm"]}, frame=frame,
                              **kw).eval()
 
@@ -123,11 +124,11 @@ def test_standing_ego_gives_the_paper_frame_forecast_and_moving_ego_moves_it():
     # forecast is the last-past-frame forecast moved t cells back (whole cells: exact)
     moving = dict(standing, ego_pose=torch.tensor([[-1.0 * (4 - i), 0.0, 0.0] for i in range(5)]
                                                   ).repeat(2, 1, 1))
-    inside = mc.into_last_past_frame(moving)
+    inside = mc.model_batch(moving)["ogm"]
     torch.testing.assert_close(inside[:, -1], ogm[:, -1])
     torch.testing.assert_close(inside[:, 0, :, :28], ogm[:, 0, :, 4:])  # 4 frames back: 4 cells
     fixed = torch.from_numpy(rng.random((2, 1, 6, 32, 32), dtype=np.float32))
-    moved = mc.into_future_frames(fixed, moving)
+    moved = mc.finish(fixed, moving, 1, 1.0)
     for t in range(1, 7):
         torch.testing.assert_close(moved[:, 0, t - 1, :, :32 - t], fixed[:, 0, t - 1, :, t:])
         # edge fill: the columns that came into view repeat the last column

@@ -309,6 +309,7 @@ def test_config_presets_and_files(tmp_path):
     assert mc.predictor_training.future == 30 and mc.predictor_init is None
     assert len(mc.speed_scales) == 10 and min(mc.speed_scales) == 0.5 and max(mc.speed_scales) == 1.3
     assert mc.forecaster_options()["frame"] == "last_past" and CPU.forecaster_options() == {}
+    assert mc.forecaster_options()["map_frame"] == "ego"   # conditioning stays each frame's own
     assert LoprConfig.from_dict(json.loads(json.dumps(mc.to_dict()))) == mc
     with pytest.raises(ValueError, match="frame must be one of"):
         LoprConfig.from_dict({"frame": "world"})
@@ -351,7 +352,7 @@ def test_token_similarity_is_one_for_identical_tokens_and_zero_for_orthogonal_on
 @given(p=st.lists(st.floats(0.0, 1.0), min_size=2, max_size=20),
        a=st.floats(0.25, 8.0))
 def test_sharpen_is_symmetric_order_preserving_and_keeps_the_half(p, a):
-    from lopr.forecaster import sharpen
+    from ogmbench.models.frames import sharpen
     x = torch.tensor(p, dtype=torch.float64)
     y = sharpen(x, a)
     assert torch.allclose(sharpen(1.0 - x, a), 1.0 - y, atol=1e-9)
@@ -375,7 +376,7 @@ def test_sharpness_is_applied_to_predictions_and_must_be_positive():
     sharp = create_forecaster("lopr-det", grid=grid, sharpness=3.0, **small)
     sharp.load_state_dict(plain.state_dict())
     batch = {"ogm": torch.rand(2, 5, 32, 32)}
-    from lopr.forecaster import sharpen
+    from ogmbench.models.frames import sharpen
     assert torch.allclose(sharp.predict(batch, 3), sharpen(plain.predict(batch, 3), 3.0))
     with pytest.raises(ValueError, match="sharpness"):
         create_forecaster("lopr-det", grid=grid, sharpness=0.0, **small)
@@ -505,7 +506,7 @@ def test_init_z_tokens_gives_each_token_input_the_asked_std():
 
 
 def test_sharpness_schedule_is_linear_then_held_and_sharpens_each_frame_by_its_own():
-    from lopr.forecaster import sharpen, sharpness_schedule
+    from ogmbench.models.frames import sharpen, sharpness_schedule
     assert sharpness_schedule(3.0, None, 30, 30) == 3.0 and sharpness_schedule(3.0, 3.0, 30, 5) == 3.0
     a = sharpness_schedule(2.0, 8.0, 4, 6)
     assert torch.allclose(a, torch.tensor([2.0, 4.0, 6.0, 8.0, 8.0, 8.0], dtype=torch.float64))

@@ -134,9 +134,12 @@ def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_pa
     shipped = shipped_checkpoint(name)
     assert file_sha256(shipped.path) == shipped.sha256
     assert shipped.path.stat().st_size <= 15 * 2 ** 20
-    for key in ("command", "store_recipe", "steps", "train_wall_s", "machine"):
+    for key in ("command", "store_recipe", "steps", "train_wall_s", "machine", "protocol"):
         assert key in shipped.record, key
     _, ckpt = load_forecaster(name, checkpoint=shipped.path)
+    from ogmbench.models.frames import split_config   # the manifest says what the file declares
+    keys = registry._keywords(registry.forecaster_class(name))
+    assert split_config(ckpt.config, keys)[1].name == shipped.record["protocol"]
     # camera and map too: lopr-all reads them (one camera, three map layers, as the benchmark store)
     store = write_synthetic_store(tmp_path / "s.zarr", {"a": SceneSpec(frames=40, split="test")},
                                   grid=ckpt.grid, camera=True, map=True)
@@ -174,6 +177,31 @@ def test_ship_checkpoint_copies_into_the_package_and_records_the_run(plugin, tmp
     assert record["selected"] == "best val IS_5->15" and record["store_recipe"]["seed"] == 26
     loaded, _ = load_forecaster("blur-test", checkpoint=shipped.path)
     assert float(loaded.scale) == 0.5
+
+
+def test_a_new_default_of_another_protocol_keeps_the_old_one_under_its_protocol(plugin, store,
+                                                                                 tmp_path):
+    from ship_checkpoint import ship
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "train_summary.json").write_text(json.dumps({"steps": 3, "wall_s": 1.0}))
+    paper, compensated = tmp_path / "run" / "paper.safetensors", tmp_path / "run" / "c.safetensors"
+    save_checkpoint(paper, registry.create_forecaster("blur-test"), GRID)
+    save_checkpoint(compensated, registry.create_forecaster("blur-test"), GRID,
+                    config={"frame": "last_past"})
+    ship("blur-test", paper, tmp_path / "run", "paper run", {"name": "bench"})
+    ship("blur-test", compensated, tmp_path / "run", "compensated run", {"name": "bench"})
+    assert shipped_checkpoint("blur-test").record["protocol"] == "compensated"
+    kept = shipped_checkpoint("blur-test", "paper")
+    assert kept.record["command"] == "paper run" and file_sha256(kept.path) == file_sha256(paper)
+    assert shipped_checkpoint("blur-test", "compensated").sha256 == file_sha256(compensated)
+    r = CliRunner().invoke(main, ["evaluate", "--model", "blur-test", "--protocol", "paper",
+                                  "--store", str(store.path), "--max-windows", "2",
+                                  "--out", str(tmp_path / "r.json"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["model"]["checkpoint_sha256"] == file_sha256(paper)
+    assert res["model"]["forecast_protocol"]["name"] == "paper"
 
 
 def test_ship_checkpoint_of_two_stages_records_each_and_sums_their_wall(plugin, tmp_path):

@@ -30,6 +30,11 @@ from ogmbench.cli._user_errors import user_errors
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--label", default=None, help="Row name in the leaderboard (default: model name).")
+@click.option("--protocol", "protocol_name", default=None,
+              type=click.Choice(["paper", "compensated"]),
+              help="Which protocol's checkpoint to score (default: the model's shipped default, "
+                   "see `ogmbench models`); for a model without weights, the protocol applied "
+                   "to it. See docs/evaluation.md, 'Protocols'.")
 @click.option("--model-option", "model_options", multiple=True, metavar="KEY=VALUE",
               help="Constructor keyword of the model, repeatable (e.g. motion=damped for "
                    "cv-warp); recorded in the results.")
@@ -51,8 +56,8 @@ from ogmbench.cli._user_errors import user_errors
 @click.option("--address", default=None,
               help="With --executor ray: the cluster's address (default: a local Ray).")
 def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_windows, stride,
-             seed, device, label, model_options, out, no_progress, no_agent_metrics, wait,
-             shard, shards, executor, address):
+             seed, device, label, protocol_name, model_options, out, no_progress,
+             no_agent_metrics, wait, shard, shards, executor, address):
     """Evaluate MODEL on STORE with the common protocol (5 past, 30 future frames)."""
     from ogmbench.data.store import StoreLock
 
@@ -71,6 +76,11 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise click.UsageError(f"--device {device}: this torch has no CUDA device")
     model_config = _parse_options(model_options)
+    if protocol_name is not None:
+        from ogmbench.evaluation.evaluate import choose_protocol
+        with user_errors():
+            checkpoint, model_config = choose_protocol(model_name, protocol_name, checkpoint,
+                                                       model_config)
     shard_of = _shard_option(shard, shards, max_windows)
     if shard == "auto":   # every rank gets the same --out: each writes its own shard file
         from ogmbench.evaluation.shards import shard_paths

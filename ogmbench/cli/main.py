@@ -20,6 +20,7 @@ COMMANDS = (
     ("ogmbench.cli.visualize", "visualize"),
     ("ogmbench.cli.train", "train"),
     ("ogmbench.cli.evaluate", "evaluate"),
+    ("ogmbench.cli.calibrate", "calibrate"),
     ("ogmbench.cli.merge", "merge"),
     ("ogmbench.cli.models", "models"),
     ("ogmbench.cli.leaderboard", "leaderboard"),

@@ -56,6 +56,7 @@ from ogmbench.evaluation.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION,
                                          StoreInfo, Timing, WindowsInfo)
 from ogmbench.evaluation.summary import agent_window_values, scene_bootstrap_se, summarize
 from ogmbench.machine import cpu_model
+from ogmbench.models.frames import describe_protocol
 from ogmbench.models.motion import DisplacementErrors, window_motion
 from ogmbench.models.registry import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
                                       count_parameters, load_forecaster, resolve_checkpoint)
@@ -369,7 +370,8 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
             parameters=count_parameters(model),
             config={k_: _jsonable(v) for k_, v in (model_config or {}).items()},
             checkpoint=str(Path(checkpoint.path).resolve()) if checkpoint else None,
-            checkpoint_sha256=checkpoint.sha256 if checkpoint else None),
+            checkpoint_sha256=checkpoint.sha256 if checkpoint else None,
+            forecast_protocol=describe_protocol(model)),
         store=StoreInfo(path=str(Path(store.path).resolve()), attrs=_jsonable(store.attrs),
                         grid=store.grid.to_dict(), scenes=list(dataset.scene_order)),
         split=config.split,
@@ -507,6 +509,33 @@ def read_results(path: str | Path) -> dict:
     :raises ResultsFormatError: one line naming the file and what is wrong.
     """
     return load_results(path).to_dict()
+
+
+def choose_protocol(name: str, protocol: str, checkpoint: str | Path | None = None,
+                    model_config: dict | None = None) -> tuple[Path | None, dict]:
+    """(checkpoint, model config) of forecaster ``name`` under the named ``protocol``
+    (``ogmbench.models.frames.PROTOCOLS``): the checkpoint shipped for it under that protocol;
+    for a model without weights, the protocol's fields as its config (uncalibrated).
+
+    :raises ForecasterError: unknown protocol, or a ``checkpoint`` given too (a checkpoint
+        declares its own protocol), or a model that moves its own forecast.
+    :raises CheckpointError: a learned model with no checkpoint shipped under ``protocol``.
+    """
+    from ogmbench.models.frames import PROTOCOLS
+    from ogmbench.models.registry import create_forecaster, shipped_checkpoint
+
+    if protocol not in PROTOCOLS:
+        raise ForecasterError(f"--protocol: one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    if checkpoint is not None:
+        raise ForecasterError("--protocol picks a shipped checkpoint; a --checkpoint declares "
+                              "its own protocol (give one of the two)")
+    shipped = shipped_checkpoint(name, protocol)
+    if shipped is not None:
+        return resolve_checkpoint(name, None, protocol)[0], dict(model_config or {})
+    config = {**PROTOCOLS[protocol].to_config(), **(model_config or {})}
+    create_forecaster(name, **config)  # refuses a learned model (no weights) below, a double move here
+    resolve_checkpoint(name, None, protocol)
+    return None, config
 
 
 def evaluate_model(name: str, store: str | Path, config: EvalConfig | None = None, *,

@@ -4,7 +4,7 @@ Every number comes from a results file (read as :class:`~ogmbench.evaluation.res
 refuses a file with a missing or non-numeric field, naming the file and field); rows are never
 typed by hand. Columns (CSV):
 
-    model, inputs, IS_5->15, IS_5->15_se, IS_5->30, IS_5->30_se, Acc, Acc_se, params, latency_ms,
+    model, inputs, protocol, frame, fill, calibration, samples_vary, IS_5->15, IS_5->15_se, IS_5->30, IS_5->30_se, Acc, Acc_se, params, latency_ms,
     windows, scenes, K, then: latency_p90_ms, Acc_windows, Acc_left_out, IS_5->15_sample_mean,
     IS_5->30_sample_mean, Acc_sample_mean, per horizon h and class c (occupied, occluded, free)
     IS_5->h_<c> (the class's part of IS) and missing_<c>_5->h (fraction of predicted frames
@@ -19,7 +19,12 @@ typed by hand. Columns (CSV):
 IS and Acc columns are the best-of-K scores (deterministic models: K = 1, the only sample); the
 ``*_sample_mean`` columns are the means over the K samples. ``*_se`` are scene-bootstrap
 standard errors (``docs/evaluation.md``). ``inputs`` lists the modalities beside the OGM that
-the model reads (``ego_pose`` marks rows that use the ego's own motion).
+the model reads (``ego_pose`` marks rows that use the ego's own motion). The protocol columns
+say how the forecast was framed (``ogmbench.models.frames``): ``protocol`` paper / compensated
+/ own (a model that moves its forecast itself), ``frame`` ego / last_past / own, ``fill`` of
+the cells that come into view, ``calibration`` none / constant / line (the sharpness chosen on
+val), and ``samples_vary``: what the K samples of a best-of-K row differ in (z, ego speed,
+both, or - for one sample).
 
 Runs are checked before they share a table: one protocol (split, windows, thresholds, rule,
 grid) and stores built alike (the store's ``source`` and recorded ``build`` options, the scene
@@ -233,7 +238,8 @@ def _row(path: Path, run: Results) -> dict:
         if key not in best.IS:
             raise LeaderboardError(f"{path}: metrics.best_of_k.IS.{key} is missing (the run's "
                                    f"horizons are {run.is_keys})")
-    row: dict = {"model": _row_name(run), "inputs": inputs_label(run.model.inputs)}
+    row: dict = {"model": _row_name(run), "inputs": inputs_label(run.model.inputs),
+                 **protocol_columns(run)}
     for key in keys:
         row[key] = best.IS[key].mean
         row[key + "_se"] = best.IS[key].se
@@ -283,6 +289,27 @@ def _row(path: Path, run: Results) -> dict:
     return row
 
 
+def protocol_columns(run: Results) -> dict:
+    """``protocol``, ``frame``, ``fill``, ``calibration`` and ``samples_vary`` of a run, from
+    its recorded forecast protocol (or, for results written before it was recorded, from the
+    model's recorded config)."""
+    described = run.model.forecast_protocol
+    if described is None:
+        from ogmbench.models.frames import split_config
+
+        _, protocol = split_config(run.model.config)
+        own = protocol.frame == "ego" and "ego_pose" in run.model.inputs
+        moved = protocol.frame == "last_past"
+        fill = protocol.fill if moved else run.model.config.get("fill") if own else None
+        described = {"name": "own" if own else protocol.name,
+                     "frame": "own" if own else protocol.frame, "fill": fill,
+                     "calibration": protocol.calibration,
+                     "samples_vary": protocol.samples_vary(run.model.stochastic)}
+    return {"protocol": described["name"], "frame": described["frame"],
+            "fill": described.get("fill") or "-", "calibration": described["calibration"],
+            "samples_vary": described["samples_vary"] if run.protocol.K > 1 else "-"}
+
+
 def store_name(run: Results) -> str:
     """The short name of the store a run was scored on: its folder's name (``bench.zarr``)."""
     return Path(run.store.path).name
@@ -328,14 +355,16 @@ def markdown_table(rows: list[dict]) -> str:
     """The paper's columns as a Markdown table (``mean ± se``), then a diagnostics table: per
     horizon, the per-class IS parts and the share of predicted frames missing each class."""
     keys = [k for k in rows[0] if re.fullmatch(r"IS_\d+->\d+", k)]
-    head = ["model", "inputs", *keys, "Acc", "params", "latency (ms/window)", "windows", "K",
-            "store"]
+    head = ["model", "inputs", "protocol", "frame", "fill", "calibration", "K", "samples vary",
+            *keys, "Acc", "params", "latency (ms/window)", "windows", "store"]
     lines = [_md_row(head), _md_align(len(head))]
     for r in rows:
         cells = [markdown_escape(r["model"]), r["inputs"]]  # inputs: names from MODALITIES
+        cells += [markdown_escape(r[c]) for c in ("protocol", "frame", "fill", "calibration")]
+        cells += [str(r["K"]), markdown_escape(r["samples_vary"])]
         cells += [_pm(r[k], r[k + "_se"]) for k in keys]
         cells += [_pm(r["Acc"], r["Acc_se"], 3), _count(r["params"]), _num(r["latency_ms"], 3),
-                  str(r["windows"]), str(r["K"]), markdown_escape(r["store"])]
+                  str(r["windows"]), markdown_escape(r["store"])]
         lines.append(_md_row(cells))
     short = {k: k.split("_", 1)[1] for k in keys}  # IS_5->15 -> 5->15
     head = ["model"] + [f"IS_{short[k]} {c}" for k in keys for c in IS_CLASSES] \

@@ -422,7 +422,8 @@ def _threshold_in_dtype(threshold: float, dtype: np.dtype):
     if dtype == np.float64:
         return np.float64(threshold)
     if dtype == np.float32:
-        t32 = np.float32(threshold)
+        with np.errstate(over="ignore"):  # a bound beyond float32's range rounds to +-inf
+            t32 = np.float32(threshold)
         if float(t32) < threshold:
             t32 = np.nextafter(t32, np.float32(np.inf))
         return t32
@@ -459,7 +460,8 @@ def _cached_range(valid_range: tuple, dtype: np.dtype) -> tuple:
         p = (np.arange(256, dtype=np.float32) / np.float32(255)).astype(np.float64)
         return low_v, np.int16(np.searchsorted(p, high, side="right") - 1)
     if dtype == np.float32:
-        hi32 = np.float32(high)
+        with np.errstate(over="ignore"):  # beyond float32's range: inf, then its largest
+            hi32 = np.float32(high)
         if float(hi32) > high:
             hi32 = np.nextafter(hi32, np.float32(-np.inf))
         return low_v, hi32

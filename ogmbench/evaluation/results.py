@@ -257,13 +257,18 @@ class ModelInfo:
     config: dict
     checkpoint: str | None
     checkpoint_sha256: str | None
+    # the frame, fill, speeds and calibration it ran under (ogmbench.models.frames
+    # .describe_protocol); None in results written before the protocol was recorded
+    forecast_protocol: dict | None = None
 
     @classmethod
     def read(cls, r: _Reader) -> "ModelInfo":
         return cls(name=r.text("name"), stochastic=r.flag("stochastic"), inputs=r.strings("inputs"),
                    parameters=r.integer("parameters", optional=True), config=r.mapping("config"),
                    checkpoint=r.text("checkpoint", optional=True),
-                   checkpoint_sha256=r.text("checkpoint_sha256", optional=True))
+                   checkpoint_sha256=r.text("checkpoint_sha256", optional=True),
+                   forecast_protocol=r.mapping("forecast_protocol", optional=True)
+                   if "forecast_protocol" in r.data else None)
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ogmbench.errors import OgmbenchError
 from ogmbench.grid import GridSpec
 from ogmbench.models.ego_motion import FILLS, MOTION_MODELS, future_poses, invert_poses, warp_frames
 
@@ -38,8 +39,9 @@ FRAME_PERIOD_S = 0.1  # the windows are 10 Hz
 SPEED_PRIOR = tuple(round(0.5 + 0.8 * i / 9, 4) for i in range(10))
 
 
-class ProtocolError(ValueError):
-    """A protocol field out of its range (re-raised by the registry as a ForecasterError)."""
+class ProtocolError(OgmbenchError, ValueError):
+    """A protocol field out of its range, or a protocol a model cannot take (re-raised by the
+    registry as a ForecasterError)."""
 
 
 @dataclass(frozen=True)
@@ -138,13 +140,16 @@ PROTOCOLS = {
 PROTOCOL_KEYS = tuple(f.name for f in fields(ForecastProtocol))
 
 
-def split_config(config: dict) -> tuple[dict, ForecastProtocol]:
+def split_config(config: dict, model_keys=()) -> tuple[dict, ForecastProtocol]:
     """(the model's own constructor keywords, the protocol) of a checkpoint config.
 
+    :param model_keys: the model constructor's own keywords: a protocol field's name that is
+        also one of them (cv-warp's ``fill``) stays the model's.
     :raises ProtocolError: a protocol field out of range.
     """
-    own = {k: v for k, v in config.items() if k not in PROTOCOL_KEYS}
-    return own, ForecastProtocol(**{k: v for k, v in config.items() if k in PROTOCOL_KEYS})
+    taken = [k for k in config if k in PROTOCOL_KEYS and k not in model_keys]
+    own = {k: v for k, v in config.items() if k not in taken}
+    return own, ForecastProtocol(**{k: config[k] for k in taken})
 
 
 # --------------------------------------------------------------------------------------------
@@ -244,6 +249,9 @@ class ProtocolForecaster:
     """
 
     def __init__(self, model: Any, protocol: ForecastProtocol, grid: GridSpec | None = None):
+        if protocol.frame == "last_past" and "ego_pose" in model.inputs:
+            raise ProtocolError(f"{model.name} reads the past poses and moves its forecast "
+                                "itself; frame='last_past' would move it twice")
         self.model, self.protocol, self.grid = model, protocol, grid
         self.name = model.name
         moved = protocol.frame == "last_past"
@@ -298,10 +306,24 @@ class ProtocolForecaster:
                 num_samples: int = 1) -> torch.Tensor:
         """:return: <torch.float32: B, K, horizon, H, W>, K = num_samples if stochastic."""
         p = self.protocol
-        pred = self.model.predict(self.model_batch(batch), horizon,
+        pred = self.predict_in_model_frame(batch, horizon, num_samples)
+        return self.finish(pred, batch, num_samples, sharpness_schedule(
+            p.sharpness, p.sharpness_end, p.sharpness_frames, horizon))
+
+    def predict_in_model_frame(self, batch: dict[str, torch.Tensor], horizon: int,
+                               num_samples: int) -> torch.Tensor:
+        """The model's own forecast, unsharpened, in its frame: <B, K_model, horizon, H, W>."""
+        return self.model.predict(self.model_batch(batch), horizon,
                                   num_samples if self.model.stochastic else 1)
-        pred = sharpen(pred, sharpness_schedule(p.sharpness, p.sharpness_end,
-                                                p.sharpness_frames, horizon))
+
+    def finish(self, pred: torch.Tensor, batch: dict[str, torch.Tensor], num_samples: int,
+               sharpness) -> torch.Tensor:
+        """A forecast of :meth:`predict_in_model_frame` sharpened by ``sharpness`` (a float or
+        one per frame) and, for ``last_past``, moved into the future ego frames, one speed per
+        sample: what :meth:`predict` returns (``ogmbench calibrate`` tries several
+        ``sharpness`` on one forecast)."""
+        pred = sharpen(pred, sharpness)
+        p = self.protocol
         if p.frame != "last_past":
             return pred
         k = num_samples if self.stochastic else 1
@@ -394,3 +416,24 @@ class LastPastFrameBatches:
                                                               poses[p - 1], self.grid, self.fill)
         future["seen"] = seen
         return batch
+
+
+def describe_protocol(model: Any) -> dict:
+    """What a results record and the leaderboard say of a forecaster's protocol: ``name``
+    (paper / compensated / custom), ``frame`` (``ego``; ``last_past``; or ``own`` for a model
+    that reads the past poses and moves its forecast itself, such as cv-warp), ``fill``,
+    ``calibration`` (none / constant / line) with its sharpness, ``speeds`` (how many ego
+    speeds the samples take) and ``samples_vary`` (z, ego speed, both or -)."""
+    protocol = protocol_of(model)
+    inner = model.model if isinstance(model, ProtocolForecaster) else model
+    own = protocol.frame == "ego" and "ego_pose" in inner.inputs
+    moved = protocol.frame == "last_past"
+    out = {"name": "own" if own else protocol.name,
+           "frame": "own" if own else protocol.frame,
+           "fill": protocol.fill if moved else (getattr(inner, "fill", None) if own else None),
+           "ego_motion": protocol.ego_motion if moved else None,
+           "speeds": len(protocol.speed_scales) if moved else 1,
+           "samples_vary": protocol.samples_vary(bool(inner.stochastic)),
+           "calibration": protocol.calibration,
+           "sharpness": protocol.sharpness, "sharpness_end": protocol.sharpness_end}
+    return out

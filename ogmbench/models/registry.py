@@ -116,13 +116,14 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
 
     The protocol fields (``ogmbench.models.frames.PROTOCOL_KEYS``: frame, fill, speed samples,
     calibration) are not the model's: they are taken out of ``config`` and applied around the
-    model (``ogmbench.models.frames.ProtocolForecaster``), the same for every model.
+    model (``ogmbench.models.frames.ProtocolForecaster``), the same for every model; a field
+    whose name the constructor takes itself (cv-warp's ``fill``) stays the model's.
     """
     from ogmbench.models.frames import ProtocolError, apply_protocol, split_config
 
     cls = forecaster_class(name)
     try:
-        config, protocol = split_config(config)
+        config, protocol = split_config(config, _keywords(cls))
     except (ProtocolError, TypeError) as exc:
         raise ForecasterError(f"model {name!r}: protocol {exc}") from None
     grid = config.get("grid")
@@ -134,7 +135,18 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
         raise ForecasterError(f"cannot build model {name!r} with config {sorted(config)}: {exc}") \
             from exc
     check_forecaster(model)
-    return apply_protocol(model, protocol, grid)
+    try:
+        return apply_protocol(model, protocol, grid)
+    except ProtocolError as exc:
+        raise ForecasterError(f"model {name!r}: {exc}") from None
+
+
+def _keywords(cls) -> tuple[str, ...]:
+    """The named keywords of ``cls``'s constructor (none known: empty)."""
+    try:
+        return tuple(inspect.signature(cls).parameters)
+    except (TypeError, ValueError):
+        return ()
 
 
 def _accepts(cls, keyword: str) -> bool:
@@ -349,8 +361,12 @@ class ShippedCheckpoint:
     """A checkpoint installed with the package that holds the model.
 
     The package of a forecaster's entry point (``lopr``, ``baselines``, or a plug-in's own)
-    lists its trained weights in ``weights/manifest.json``: ``{"checkpoints": {name: {"file",
-    "sha256", "command", "store_recipe", "steps", "train_wall_s", "machine", ...}}}``.
+    lists its trained weights in ``weights/manifest.json``: ``{"checkpoints": {key: {"file",
+    "sha256", "protocol", "command", "store_recipe", "steps", "train_wall_s", "machine",
+    ...}}}``. ``key`` is the model's name for its default checkpoint (what ``ogmbench evaluate
+    --model NAME`` loads) and ``NAME@PROTOCOL`` for a checkpoint of another protocol
+    (``ogmbench.models.frames.PROTOCOLS``: ``simvp@paper``), chosen with ``--protocol``.
+    ``protocol`` is the one its training used (``"paper"`` when absent).
     """
 
     model: str
@@ -368,15 +384,21 @@ def _manifest(package: str) -> dict:
         return {}
 
 
-def shipped_checkpoint(name: str) -> ShippedCheckpoint | None:
-    """The checkpoint shipped for forecaster ``name``, or None if its package ships none."""
+def shipped_checkpoint(name: str, protocol: str | None = None) -> ShippedCheckpoint | None:
+    """The checkpoint shipped for forecaster ``name`` (its default, or the one trained under
+    ``protocol``), or None if its package ships none."""
     from importlib.resources import as_file, files
 
     ep = _entry_points().get(name)
     if ep is None:
         return None
     package = ep.module.split(".")[0]
-    record = _manifest(package).get("checkpoints", {}).get(name)
+    records = _manifest(package).get("checkpoints", {})
+    if protocol is None:
+        record = records.get(name)
+    else:
+        record = next((records[key] for key in (name, f"{name}@{protocol}") if key in records
+                       and records[key].get("protocol", "paper") == protocol), None)
     if not record:
         return None
     with as_file(files(package) / SHIPPED_DIR / record["file"]) as path:
@@ -388,16 +410,17 @@ def is_learned(model: Any) -> bool:
     return bool(count_parameters(model))
 
 
-def resolve_checkpoint(name: str, checkpoint: str | Path | None
+def resolve_checkpoint(name: str, checkpoint: str | Path | None, protocol: str | None = None
                        ) -> tuple[Path | None, ShippedCheckpoint | None]:
     """(checkpoint to load, the shipped record if that is what it is).
 
-    A given ``checkpoint`` wins; else the shipped one of a learned model; a learned model with
-    neither is refused (``CheckpointError``): random weights are never scored.
+    A given ``checkpoint`` wins; else the shipped one of a learned model (of ``protocol`` when
+    given); a learned model with neither is refused (``CheckpointError``): random weights are
+    never scored.
     """
     if checkpoint is not None:
         return Path(checkpoint), None
-    shipped = shipped_checkpoint(name)
+    shipped = shipped_checkpoint(name, protocol)
     if shipped is not None:
         if not shipped.path.is_file():
             raise CheckpointError(f"{name}: shipped checkpoint {shipped.path} is missing from "
@@ -409,8 +432,10 @@ def resolve_checkpoint(name: str, checkpoint: str | Path | None
                                   f"--checkpoint to use it anyway")
         return shipped.path, shipped
     if is_learned(create_forecaster(name)):
-        raise CheckpointError(f"{name}: a learned model and no checkpoint is shipped for it; "
-                              f"pass --checkpoint (train one: ogmbench train --model {name})")
+        which = "" if protocol is None else f" under the {protocol} protocol"
+        raise CheckpointError(f"{name}: a learned model and no checkpoint is shipped for it"
+                              f"{which}; pass --checkpoint (train one: ogmbench train --model "
+                              f"{name})")
     return None, None
 
 

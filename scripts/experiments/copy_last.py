@@ -1,36 +1,37 @@
-"""What LOPR in the last past frame starts from: the predictor that copies the last latent.
+"""The copy-last-latent reference: LOPR's own autoencoder, no dynamics.
 
-``python scripts/experiments/copy_last.py --store S --checkpoint C [--split val] [--stride 5]
-[--sharpness 8] [--speed-scales 0.5,...,1.3] [--out results.json]``
+``python scripts/experiments/copy_last.py --store S --checkpoint C --write OUT.safetensors
+[--protocol compensated]``
 
-Builds the ``frame="last_past"`` forecaster of the checkpoint's OGM autoencoder with a fresh
-predictor, whose zero-initialised residual head makes every predicted latent the last past
-frame's (``lopr.predictor``: a residual on frame t). Each forecast is then the decoded last
-past frame, sharpened, moved into the future ego frames by constant-velocity extrapolation
-with edge fill: the point where `cpu-mc` training starts, scored by the common evaluator
-(``--speed-scales`` with more than one value: best of that many ego speeds). A trained
-`cpu-mc` predictor has to beat this row to have learned anything.
+Writes a ``lopr-det`` checkpoint with the OGM autoencoder (and latent normalisation) of ``C``
+and a fresh predictor, whose zero-initialised residual head makes every predicted latent the
+last past frame's (``lopr.predictor``: a residual on frame t). Each forecast is then the decoded
+last past frame; under the compensated protocol it is moved into the future ego frames like
+every model's (``ogmbench.models.frames``). It is the point where LOPR's predictor training
+starts, so a trained predictor has to beat it to have learned anything. Score and calibrate it
+with the common commands::
+
+    ogmbench evaluate --model lopr-det --checkpoint OUT.safetensors --label copy-last ...
+    ogmbench calibrate --model lopr-det --checkpoint OUT.safetensors --out OUT-cal.safetensors ...
 """
 from __future__ import annotations
 
-import json
+import argparse
 
 import torch
 
-from experiment_args import checkpoint_parser
 from ogmbench.data.store import OgmStore
-from ogmbench.evaluation.evaluate import EvalConfig, evaluate
-from ogmbench.models.registry import load_forecaster
-from lopr.forecaster import Lopr, LoprDeterministic
+from ogmbench.models.frames import PROTOCOLS
+from ogmbench.models.registry import load_forecaster, save_checkpoint
+from lopr.forecaster import LoprDeterministic
 
 
-def copy_last_forecaster(checkpoint: str, grid, sharpness: float, speed_scales) -> torch.nn.Module:
-    """The ``last_past`` forecaster of ``checkpoint``'s OGM autoencoder, fresh predictor."""
+def copy_last_forecaster(checkpoint: str, grid) -> torch.nn.Module:
+    """``lopr-det`` with ``checkpoint``'s OGM autoencoder and a fresh (copying) predictor."""
     source, ckpt = load_forecaster("lopr-det", checkpoint=checkpoint, grid=grid)
-    cls = Lopr if len(speed_scales) > 1 else LoprDeterministic
-    model = cls(grid=grid, ogm_autoencoder=ckpt.config["ogm_autoencoder"],
-                predictor=ckpt.config["predictor"], sharpness=sharpness, frame="last_past",
-                fill="edge", ego_motion="cv", speed_scales=tuple(speed_scales))
+    source = getattr(source, "model", source)   # the model itself, not its protocol wrapper
+    model = LoprDeterministic(grid=grid, ogm_autoencoder=ckpt.config["ogm_autoencoder"],
+                              predictor=ckpt.config["predictor"])
     model.autoencoders["ogm"].load_state_dict(source.autoencoders["ogm"].state_dict())
     # the latent normalisation of the source; the head stays zero (copy the last latent)
     for name, buf in source.predictor.named_buffers():
@@ -39,22 +40,27 @@ def copy_last_forecaster(checkpoint: str, grid, sharpness: float, speed_scales) 
     return model.eval()
 
 
+def write_copy_last(checkpoint: str, store: str, out: str, protocol: str = "compensated") -> str:
+    """Write the copy-last reference of ``checkpoint`` under ``protocol``; return its sha256."""
+    grid = OgmStore.open(store).grid
+    model = copy_last_forecaster(checkpoint, grid)
+    _, ckpt = load_forecaster("lopr-det", checkpoint=checkpoint, grid=grid)
+    config = {"ogm_autoencoder": ckpt.config["ogm_autoencoder"],
+              "predictor": ckpt.config["predictor"], **PROTOCOLS[protocol].to_config()}
+    return save_checkpoint(out, model, grid, config=config,
+                           extra={"copy_last_of": {"path": str(ckpt.path),
+                                                   "sha256": ckpt.sha256}})
+
+
 def main(argv=None) -> None:
-    ap = checkpoint_parser(__doc__.splitlines()[0], stride=5)
-    ap.add_argument("--sharpness", type=float, default=8.0)
-    ap.add_argument("--speed-scales", default="1.0")
-    ap.add_argument("--out", default=None)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", required=True)
+    ap.add_argument("--checkpoint", required=True, help="a LOPR forecaster checkpoint")
+    ap.add_argument("--write", required=True, help="the reference checkpoint to write")
+    ap.add_argument("--protocol", default="compensated", choices=sorted(PROTOCOLS))
     args = ap.parse_args(argv)
-    store = OgmStore.open(args.store)
-    scales = [float(v) for v in args.speed_scales.split(",")]
-    model = copy_last_forecaster(args.checkpoint, store.grid, args.sharpness, scales)
-    label = f"copy-last (sharpness {args.sharpness:g}, {len(scales)} speeds)"
-    res = evaluate(model, store, EvalConfig(split=args.split, stride=args.stride,
-                                            samples=len(scales), label=label),
-                   out=args.out, progress=False)
-    best = res.metrics.best_of_k
-    print(json.dumps({"label": label, **{k: round(v.mean, 3) for k, v in best.IS.items()},
-                      "Acc": round(best.Acc.mean, 3), "windows": res.windows.count}))
+    sha = write_copy_last(args.checkpoint, args.store, args.write, args.protocol)
+    print(f"wrote {args.write} (sha256 {sha[:12]}, {args.protocol} protocol)")
 
 
 if __name__ == "__main__":
