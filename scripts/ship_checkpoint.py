@@ -25,7 +25,7 @@ import shutil
 from importlib.resources import files
 from pathlib import Path
 
-from ogmbench.models.frames import split_config
+from ogmbench.models.frames import describe_protocol
 from ogmbench.models.registry import (MANIFEST, SHIPPED_DIR, _entry_points, file_sha256,
                                       load_forecaster)
 
@@ -48,7 +48,7 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
         package_dir = Path(str(files(package)))
     weights = package_dir / SHIPPED_DIR
     weights.mkdir(parents=True, exist_ok=True)
-    protocol = split_config(loaded.config)[1].name
+    protocol = describe_protocol(load_forecaster(model, checkpoint=checkpoint)[0])["name"]
     manifest_path = weights / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     records = manifest.setdefault("checkpoints", {})

@@ -122,10 +122,26 @@ def test_models_lists_shipped_checkpoints(plugin):
 
 
 SHIPPED = [n for n in available_forecasters() if shipped_checkpoint(n) is not None]
+# checkpoints shipped for another protocol than the default's (``--protocol``)
+VARIANTS = [(n, p) for n in SHIPPED for p in ("paper", "compensated")
+            if shipped_checkpoint(n, p) is not None
+            and shipped_checkpoint(n, p).path != shipped_checkpoint(n).path]
 
 
 def test_shipped_checkpoints_stay_within_80_mb_in_all():
-    assert sum(shipped_checkpoint(n).path.stat().st_size for n in SHIPPED) <= 80 * 2 ** 20
+    files = [shipped_checkpoint(n).path for n in SHIPPED] + \
+        [shipped_checkpoint(n, p).path for n, p in VARIANTS]
+    assert sum(f.stat().st_size for f in files) <= 80 * 2 ** 20
+
+
+@pytest.mark.skipif(not VARIANTS, reason="no checkpoint of a second protocol is shipped")
+@pytest.mark.parametrize("name,protocol", VARIANTS)
+def test_each_protocol_variant_matches_its_manifest_and_declares_its_protocol(name, protocol):
+    from ogmbench.models.frames import describe_protocol
+    shipped = shipped_checkpoint(name, protocol)
+    assert file_sha256(shipped.path) == shipped.sha256 and shipped.record["protocol"] == protocol
+    model, _ = load_forecaster(name, checkpoint=shipped.path)
+    assert describe_protocol(model)["name"] == protocol
 
 
 @pytest.mark.skipif(not SHIPPED, reason="this installation ships no trained checkpoint yet")
@@ -137,9 +153,9 @@ def test_each_shipped_checkpoint_matches_its_manifest_and_evaluates(name, tmp_pa
     for key in ("command", "store_recipe", "steps", "train_wall_s", "machine", "protocol"):
         assert key in shipped.record, key
     _, ckpt = load_forecaster(name, checkpoint=shipped.path)
-    from ogmbench.models.frames import split_config   # the manifest says what the file declares
-    keys = registry._keywords(registry.forecaster_class(name))
-    assert split_config(ckpt.config, keys)[1].name == shipped.record["protocol"]
+    from ogmbench.models.frames import describe_protocol   # the manifest says what the file declares
+    model, _ = load_forecaster(name, checkpoint=shipped.path)
+    assert describe_protocol(model)["name"] == shipped.record["protocol"]
     # camera and map too: lopr-all reads them (one camera, three map layers, as the benchmark store)
     store = write_synthetic_store(tmp_path / "s.zarr", {"a": SceneSpec(frames=40, split="test")},
                                   grid=ckpt.grid, camera=True, map=True)

@@ -24,10 +24,11 @@ def models():
                   else f"{i.parameters:,} params at the default config")
         if i.parameter_groups:
             params += " (" + ", ".join(f"{k} {v:,}" for k, v in i.parameter_groups.items()) + ")"
-        weights = (f"shipped: {i.shipped}" if i.shipped
-                   else "no shipped checkpoint" if i.learned else "no weights")
+        weights = (f"shipped: {i.shipped} ({i.shipped_protocol}"
+                   + "".join(f"; --protocol {p}" for p in i.other_protocols) + ")"
+                   if i.shipped else "no shipped checkpoint" if i.learned else "no weights")
         if i.shipped_parameters is not None:
             params = f"shipped {i.shipped_parameters:,} tensor values; {params}"
         inputs = i.shipped_inputs or i.inputs  # what `evaluate --model` reads by default
         click.echo(f"{i.name:<{width}}  {kind:<13}  inputs: {'+'.join(inputs):<14}  "
-                   f"{weights:<32}  {params}")
+                   f"{weights:<46}  {params}")

@@ -30,7 +30,8 @@ from ogmbench.evaluation.evaluate import best_of_k, frame_scores, make_loader
 from ogmbench.evaluation.protocol import EvalConfig
 from ogmbench.models.frames import (PROTOCOLS, ProtocolForecaster, sharpness_schedule,
                                     split_config)
-from ogmbench.models.registry import load_forecaster, resolve_checkpoint, save_checkpoint
+from ogmbench.models.registry import (constructor_keywords, forecaster_class, load_forecaster,
+                                      resolve_checkpoint, save_checkpoint)
 
 CANDIDATES = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)
 CALIBRATION_SPLIT = "val"
@@ -113,7 +114,8 @@ def setting(row: dict):
 
 def calibrate(name: str, store: str | Path, out: str | Path, *,
               checkpoint: str | Path | None = None, protocol: str | None = None,
-              candidates=None, config: EvalConfig | None = None) -> dict:
+              candidates=None, config: EvalConfig | None = None,
+              model_config: dict | None = None) -> dict:
     """Sweep ``candidates`` on val (:func:`sweep_sharpness`) and write ``out``: the checkpoint
     (or, for a model without weights, a weightless checkpoint of its config) with the best
     sharpness (lowest IS_P->F) in its config and the sweep in its metadata.
@@ -121,6 +123,8 @@ def calibrate(name: str, store: str | Path, out: str | Path, *,
     :param checkpoint: default: the model's shipped one (a learned model needs one).
     :param protocol: a name of ``PROTOCOLS`` to calibrate under, replacing the checkpoint's
         frame set-up; default: the checkpoint's own.
+    :param model_config: the model's own constructor keywords over the checkpoint's (e.g.
+        ``fill="edge"`` for cv-warp), written into ``out``'s config.
     :return: the calibration record written into the checkpoint.
     """
     config = config or EvalConfig(split=CALIBRATION_SPLIT, stride=5, agent_metrics=False)
@@ -135,8 +139,10 @@ def calibrate(name: str, store: str | Path, out: str | Path, *,
     if not store_obj.scene_names(config.split):
         raise CalibrationError(f"{store}: no {config.split} scenes to calibrate on")
     path, _ = resolve_checkpoint(name, checkpoint)
-    model, ckpt = load_forecaster(name, grid=store_obj.grid, checkpoint=path)
-    own_config, declared = split_config(ckpt.config if ckpt else {})
+    model, ckpt = load_forecaster(name, grid=store_obj.grid, checkpoint=path,
+                                  **(model_config or {}))
+    own_config, declared = split_config({**(ckpt.config if ckpt else {}), **(model_config or {})},
+                                        constructor_keywords(forecaster_class(name)))
     base = declared if protocol is None else PROTOCOLS[protocol]
     base = dataclasses.replace(base, sharpness=1.0, sharpness_end=None)
     inner = model.model if isinstance(model, ProtocolForecaster) else model

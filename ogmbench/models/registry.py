@@ -123,7 +123,7 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
 
     cls = forecaster_class(name)
     try:
-        config, protocol = split_config(config, _keywords(cls))
+        config, protocol = split_config(config, constructor_keywords(cls))
     except (ProtocolError, TypeError) as exc:
         raise ForecasterError(f"model {name!r}: protocol {exc}") from None
     grid = config.get("grid")
@@ -141,7 +141,7 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
         raise ForecasterError(f"model {name!r}: {exc}") from None
 
 
-def _keywords(cls) -> tuple[str, ...]:
+def constructor_keywords(cls) -> tuple[str, ...]:
     """The named keywords of ``cls``'s constructor (none known: empty)."""
     try:
         return tuple(inspect.signature(cls).parameters)
@@ -194,6 +194,8 @@ class ForecasterInfo:
     learned: bool = False
     shipped_parameters: int | None = None  # tensor elements of the shipped checkpoint
     shipped_inputs: tuple[str, ...] | None = None  # what the shipped checkpoint's model reads
+    shipped_protocol: str | None = None  # the protocol the shipped default was trained under
+    other_protocols: tuple[str, ...] = ()  # protocols with a checkpoint of their own (--protocol)
 
 
 def describe_forecasters() -> list[ForecasterInfo]:
@@ -227,7 +229,12 @@ def _shipped_facts(name: str) -> dict:
     shipped = shipped_checkpoint(name)
     if shipped is None:
         return {}
-    facts = {"shipped": shipped.path.name}
+    facts = {"shipped": shipped.path.name,
+             "shipped_protocol": shipped.record.get("protocol", "paper"),
+             "other_protocols": tuple(
+                 p for p in ("paper", "compensated")
+                 if p != shipped.record.get("protocol", "paper")
+                 and shipped_checkpoint(name, p) is not None)}
     if shipped.path.is_file():
         from safetensors import safe_open
 
@@ -238,7 +245,10 @@ def _shipped_facts(name: str) -> dict:
         config = dict(header.get("config") or {})
         if "grid" in header:
             config["grid"] = GridSpec.from_dict(header["grid"])
-        facts["shipped_inputs"] = tuple(create_forecaster(name, **config).inputs)
+        from ogmbench.models.frames import describe_protocol
+        model = create_forecaster(name, **config)
+        facts["shipped_inputs"] = tuple(model.inputs)
+        facts["shipped_protocol"] = describe_protocol(model)["name"]
     return facts
 
 

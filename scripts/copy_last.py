@@ -1,6 +1,6 @@
 """The copy-last-latent reference: LOPR's own autoencoder, no dynamics.
 
-``python scripts/experiments/copy_last.py --store S --checkpoint C --write OUT.safetensors
+``python scripts/copy_last.py --store S --checkpoint C --write OUT.safetensors
 [--protocol compensated]``
 
 Writes a ``lopr-det`` checkpoint with the OGM autoencoder (and latent normalisation) of ``C``
