@@ -36,7 +36,7 @@ import dataclasses
 import json
 import math
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import cv2
@@ -45,6 +45,7 @@ import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
 
+from ogmbench.config_loader import to_dict
 from ogmbench.evaluation import metrics
 from ogmbench.evaluation.evaluate import EvalConfig
 from ogmbench.models.frames import (PROTOCOLS, LastPastFrameBatches, ProtocolForecaster,
@@ -54,7 +55,7 @@ from ogmbench.models.train_report import write_train_report
 from ogmbench.models.training import (TrainingError, TrainRequest, clock_summary, lightning_trainer,
                                       read_config_file, resume_path)
 from ogmbench.models.windows import WindowConfig, WindowDataset
-from baselines.configs import PRESETS, Preset, preset_from_fields
+from baselines.configs import PRESETS, Preset, TrainConfig, preset_from_fields
 
 RUN_CONFIG = "run_config.json"
 OCCUPIED_THRESHOLD = EvalConfig().occupied_threshold
@@ -311,10 +312,17 @@ def _check_resume(out_dir: Path, preset: Preset) -> int:
     """The step ``last.ckpt`` stopped at, after checking the recorded config is this one."""
     recorded = out_dir / RUN_CONFIG
     if recorded.is_file():
-        old = json.loads(recorded.read_text())
-        if old != preset.to_dict():
-            diff = sorted(f"{part}.{k}" for part in old for k in old[part]
-                          if old[part].get(k) != preset.to_dict().get(part, {}).get(k))
+        now = preset.to_dict()
+        recorded_parts = json.loads(recorded.read_text())
+        # a field added since the run started reads as its default (TrainConfig.protocol)
+        defaults = {"train": to_dict(TrainConfig(**{f: v for f, v in recorded_parts.get(
+            "train", {}).items() if f in {x.name for x in fields(TrainConfig)}}))}
+        old = {part: {**defaults.get(part, {}), **values}
+               for part, values in recorded_parts.items()}
+        if old != now:
+            diff = sorted(f"{part}.{k}" for part in set(old) | set(now)
+                          for k in set(old.get(part, {})) | set(now.get(part, {}))
+                          if old.get(part, {}).get(k) != now.get(part, {}).get(k))
             raise TrainingError(f"--resume: the config differs from the recorded "
                                 f"{recorded} ({', '.join(diff) or 'fields'}); resume with the "
                                 "same --config and --max-steps")

@@ -254,8 +254,8 @@ class LoprConfig:
     predictor_init: str | None = None
     # the frame the predictor forecasts in (ours; docs/lopr.md, "The last past frame"):
     # "ego" (the paper's: every frame in its own ego frame) or "last_past" (every frame of a
-    # window resampled into its last past ego frame, the forecast moved into each future ego
-    # frame by the ego's extrapolated motion; the forecasters then read ``ego_pose`` too)
+    # window resampled into its last past ego frame; the checkpoints declare the compensated
+    # protocol, ogmbench.models.frames, which moves the forecast into each future ego frame)
     frame: str = "ego"
     fill: str = "edge"                 # ogmbench.models.ego_motion.FILLS, for frame="last_past"
     ego_motion: str = "cv"             # ogmbench.models.ego_motion.MOTION_MODELS, for "last_past"

@@ -10,9 +10,9 @@ import numpy as np
 import torch
 
 from ogmbench.data.store import OgmStore
-from ogmbench.models.ego_motion import invert_poses, warp_frames
+from ogmbench.models.frames import frames_into_last_past
 from ogmbench.models.training import TrainingError, window_batch_loader
-from ogmbench.models.windows import WindowConfig, poses_in_last_frame, window_starts
+from ogmbench.models.windows import WindowConfig, window_starts
 from lopr.preprocess import as_images, encode_means
 
 
@@ -149,30 +149,25 @@ class LastPastFrameWindows(LatentWindows):
             self._scene = (scene, np.asarray(sc.ogm[:]), np.asarray(sc.ego_pose[:]))
         return self._scene[1], self._scene[2]
 
-    def _last_from_frames(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
-        """<float64: n, 3>: the poses of the last past frame in frames ``start + first ..
-        start + last - 1`` of a window, the ``source_from_target`` of warp_frames."""
-        pose = self._scene_arrays(scene)[1]
-        ref = start + self.past - 1
-        rel = poses_in_last_frame(np.concatenate([pose[start + first:start + last],
-                                                  pose[ref][None]]))[:-1]
-        # a frame at pose rel in the last past frame: that frame sits at inv(rel) in it
-        return invert_poses(rel)
+    def _in_last_past_frame(self, scene: str, start: int, first: int, last: int
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Frames ``start + first .. start + last - 1`` of a window in its last past frame by
+        their true poses, and the cells each sees (``ogmbench.models.frames
+        .frames_into_last_past``): (<float32: n, H, W>, <bool: n, H, W>)."""
+        ogm, pose = self._scene_arrays(scene)
+        frames = ogm[start + first:start + last].astype(np.float32) / 255.0
+        return frames_into_last_past(frames, pose[start + first:start + last],
+                                     pose[start + self.past - 1], self.store.grid, self.fill)
 
     def _resampled(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
         """Frames ``start + first .. start + last - 1`` of a window in its last past frame,
         <float32: n, H, W>."""
-        frames = self._scene_arrays(scene)[0][start + first:start + last].astype(np.float32) / 255.0
-        return warp_frames(frames, self._last_from_frames(scene, start, first, last),
-                           self.store.grid, np.empty_like(frames), self.fill)
+        return self._in_last_past_frame(scene, start, first, last)[0]
 
     def _seen_mask(self, scene: str, start: int, first: int, last: int) -> np.ndarray:
         """<bool: n, H, W>: the cells of the last past frame that each of those frames sees
         (all four interpolation neighbours inside the frame's grid)."""
-        poses = self._last_from_frames(scene, start, first, last)
-        ones = np.ones((len(poses), *self.store.grid.shape), np.float32)
-        # outside its grid the warp reads 0.5, so a cell with any neighbour outside is < 1
-        return warp_frames(ones, poses, self.store.grid, np.empty_like(ones), "unknown") > 0.999
+        return self._in_last_past_frame(scene, start, first, last)[1]
 
     def __getitem__(self, idx):
         p = self.past

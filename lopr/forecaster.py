@@ -136,3 +136,5 @@ class LoprAll(_LoprBase):
     name = "lopr-all"
     stochastic = True
     inputs = ("ogm", "camera", "map")
+    # trained with camera and map latents of each past frame's own (lopr.data.LastPastFrameWindows)
+    protocol_defaults = {"map_frame": "ego"}

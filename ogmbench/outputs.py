@@ -23,7 +23,8 @@ from ogmbench.errors import OgmbenchError
 #: ``ogmbench.evaluation.results.RESULTS_FORMAT``, not imported here since results imports this module).
 KINDS = {"results": ("an ogmbench results file", None),
          "leaderboard-csv": ("an ogmbench leaderboard CSV", b"model,inputs,"),
-         "leaderboard-md": ("an ogmbench leaderboard table", b"| model | inputs |")}
+         "leaderboard-md": ("an ogmbench leaderboard table", b"| model | inputs |"),
+         "checkpoint": ("an ogmbench checkpoint", None)}
 
 
 class OutputError(OgmbenchError, ValueError):
@@ -36,8 +37,11 @@ def _is_kind(path: Path, kind: str) -> bool:
         if prefix is not None:
             with open(path, "rb") as f:
                 return f.read(len(prefix)) == prefix
+        if kind == "checkpoint":   # a safetensors file whose metadata names ogmbench
+            from ogmbench.models.registry import load_checkpoint
+            return bool(load_checkpoint(path).model)
         data = json.loads(path.read_text())
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (OSError, ValueError, UnicodeDecodeError):   # CheckpointError is a ValueError
         return False
     return isinstance(data, dict) and data.get("format") == "ogmbench-results"
 

@@ -28,6 +28,11 @@ from lopr.forecaster import LoprDeterministic
 
 def copy_last_forecaster(checkpoint: str, grid) -> torch.nn.Module:
     """``lopr-det`` with ``checkpoint``'s OGM autoencoder and a fresh (copying) predictor."""
+    return _copy_last(checkpoint, grid)[0]
+
+
+def _copy_last(checkpoint: str, grid):
+    """(the copying forecaster, the source checkpoint)."""
     source, ckpt = load_forecaster("lopr-det", checkpoint=checkpoint, grid=grid)
     source = getattr(source, "model", source)   # the model itself, not its protocol wrapper
     model = LoprDeterministic(grid=grid, ogm_autoencoder=ckpt.config["ogm_autoencoder"],
@@ -37,14 +42,13 @@ def copy_last_forecaster(checkpoint: str, grid) -> torch.nn.Module:
     for name, buf in source.predictor.named_buffers():
         if name.startswith(("shift_", "scale_")):
             getattr(model.predictor, name).copy_(buf)
-    return model.eval()
+    return model.eval(), ckpt
 
 
 def write_copy_last(checkpoint: str, store: str, out: str, protocol: str = "compensated") -> str:
     """Write the copy-last reference of ``checkpoint`` under ``protocol``; return its sha256."""
     grid = OgmStore.open(store).grid
-    model = copy_last_forecaster(checkpoint, grid)
-    _, ckpt = load_forecaster("lopr-det", checkpoint=checkpoint, grid=grid)
+    model, ckpt = _copy_last(checkpoint, grid)
     config = {"ogm_autoencoder": ckpt.config["ogm_autoencoder"],
               "predictor": ckpt.config["predictor"], **PROTOCOLS[protocol].to_config()}
     return save_checkpoint(out, model, grid, config=config,

@@ -42,30 +42,35 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
     checkpoint = Path(checkpoint)
     if checkpoint.stat().st_size > MAX_BYTES:
         raise SystemExit(f"{checkpoint}: {checkpoint.stat().st_size} bytes, over the 15 MB limit")
-    _, loaded = load_forecaster(model, checkpoint=checkpoint)  # refuses a foreign file
+    forecaster, loaded = load_forecaster(model, checkpoint=checkpoint)  # refuses a foreign file
+    protocol = describe_protocol(forecaster)["name"]
+    if variant and protocol not in ("paper", "compensated"):
+        raise SystemExit(f"{checkpoint}: its protocol is {protocol!r}; only a paper or "
+                         "compensated checkpoint can ship as a --protocol variant")
+    # read everything the record needs before a file is moved or copied
+    run_dirs = [Path(d) for d in (run_dir if isinstance(run_dir, (list, tuple)) else [run_dir])]
+    summaries = [json.loads((d / "train_summary.json").read_text()) for d in run_dirs]
+    summary = summaries[-1]
+    stages = [_stage(d, sm) for d, sm in zip(run_dirs, summaries)]
     if package_dir is None:
         package = _entry_points()[model].module.split(".")[0]
         package_dir = Path(str(files(package)))
     weights = package_dir / SHIPPED_DIR
     weights.mkdir(parents=True, exist_ok=True)
-    protocol = describe_protocol(load_forecaster(model, checkpoint=checkpoint)[0])["name"]
     manifest_path = weights / MANIFEST
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     records = manifest.setdefault("checkpoints", {})
     key = f"{model}@{protocol}" if variant else model
     old = records.get(model)
-    if not variant and old and old.get("protocol", "paper") != protocol:
+    old_protocol = (old or {}).get("protocol", "paper")
+    if not variant and old and old_protocol != protocol and old_protocol in ("paper",
+                                                                              "compensated"):
         # the displaced default stays available under its protocol's key
-        kept = f"{model}-{old.get('protocol', 'paper')}.safetensors"
+        kept = f"{model}-{old_protocol}.safetensors"
         shutil.move(weights / old["file"], weights / kept)
-        records[f"{model}@{old.get('protocol', 'paper')}"] = {
-            **old, "file": kept, "protocol": old.get("protocol", "paper")}
+        records[f"{model}@{old_protocol}"] = {**old, "file": kept, "protocol": old_protocol}
     target = weights / (f"{model}-{protocol}.safetensors" if variant else f"{model}.safetensors")
     shutil.copyfile(checkpoint, target)
-    run_dirs = [Path(d) for d in (run_dir if isinstance(run_dir, (list, tuple)) else [run_dir])]
-    summaries = [json.loads((d / "train_summary.json").read_text()) for d in run_dirs]
-    summary = summaries[-1]
-    stages = [_stage(d, sm) for d, sm in zip(run_dirs, summaries)]
     record = {"file": target.name, "sha256": file_sha256(target), "protocol": protocol,
               "command": command,
               "store_recipe": store_recipe,
@@ -78,7 +83,7 @@ def ship(model: str, checkpoint: str | Path, run_dir: str | Path | list, command
     if len(stages) > 1:
         record["stages"] = stages
     calibration = (loaded.extra or {}).get("calibration")
-    if calibration:  # a post-training choice made on val (e.g. lopr.calibrate's sharpness)
+    if calibration:  # a post-training choice made on val (ogmbench calibrate's sharpness)
         record["calibration"] = {k: calibration.get(k) for k in
                                  ("split", "stride", "samples", "criterion", "chosen")}
     records[key] = record

@@ -359,3 +359,20 @@ def test_resume_continues_same_schedule_and_steps(tiny_store, tmp_path):
     # a resume asking for another schedule is refused with one line
     with pytest.raises(TrainingError, match="differs from the recorded"):
         train(TrainRequest(**common, out=str(part), resume=True, max_steps=6))
+
+
+def test_a_run_recorded_before_the_protocol_field_resumes_and_a_changed_one_is_named(tmp_path):
+    """A run_config.json without ``train.protocol`` (written before it existed) reads as the
+    paper protocol; another protocol is refused naming the field."""
+    from baselines.configs import PRESETS
+    from baselines.train import RUN_CONFIG, _check_resume
+
+    preset = PRESETS["simvp"]["cpu"]
+    recorded = preset.to_dict()
+    del recorded["train"]["protocol"]
+    (tmp_path / RUN_CONFIG).write_text(json.dumps(recorded))
+    (tmp_path / "checkpoints").mkdir()
+    torch.save({"global_step": 7}, tmp_path / "checkpoints" / "last.ckpt")
+    assert _check_resume(tmp_path, preset) == 7
+    with pytest.raises(TrainingError, match="train.protocol"):
+        _check_resume(tmp_path, PRESETS["simvp"]["cpu-compensated"])

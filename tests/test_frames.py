@@ -160,9 +160,23 @@ def test_protocol_fields_are_checked_and_described():
     assert lf.stochastic and describe_protocol(lf)["samples_vary"] == "ego speed"
     assert describe_protocol(create_forecaster("cv-warp"))["frame"] == "own"
     assert describe_protocol(create_forecaster("last-frame"))["name"] == "paper"
+    assert ForecastProtocol(fill="unknown", ego_motion="ctrv").name == "paper"   # ego frame
+    assert ForecastProtocol(frame="last_past", ego_motion="ctrv").name == "custom"
+    for bad in ({"speed_scales": "fast"}, {"speed_scales": [1, "a"]}, {"speed_scales": 1.2}):
+        with pytest.raises(ForecasterError, match="speed_scales"):
+            create_forecaster("last-frame", frame="last_past", **bad)
     with pytest.raises(ForecasterError, match="--checkpoint"):
         choose_protocol("last-frame", "compensated", checkpoint="x.safetensors")
     assert choose_protocol("last-frame", "compensated")[1]["frame"] == "last_past"
+
+
+def test_fewer_samples_than_speeds_spread_over_the_prior():
+    from ogmbench.models.frames import SPEED_PRIOR, sample_speeds
+    assert sample_speeds(SPEED_PRIOR, 10) == list(SPEED_PRIOR)
+    assert sample_speeds((0.8, 1.2), 3) == [0.8, 1.2, 0.8]
+    two = sample_speeds(SPEED_PRIOR, 2)
+    assert two[0] < 1.0 < two[1]                     # not the two slowest
+    assert 0.9 < sample_speeds(SPEED_PRIOR, 1)[0] < 1.0
 
 
 def test_calibration_reads_val_only(tmp_path, monkeypatch):
@@ -200,6 +214,8 @@ def test_calibrate_writes_the_val_choice_and_the_evaluator_scores_it(tmp_path):
     model, _ = evaluate_module.load_forecaster("last-frame", grid=GRID, checkpoint=out)
     res = evaluate(model, store, cfg, progress=False)
     assert res.metrics.best_of_k.IS[key].mean == pytest.approx(best[key], rel=1e-9)
+    with pytest.raises(Exception, match="is one of the run's inputs"):   # never over its input
+        calibrate("last-frame", store.path, out, checkpoint=out, config=cfg)
 
 
 def test_training_windows_in_the_last_past_frame_follow_the_true_poses(tmp_path):

@@ -21,6 +21,9 @@ from ogmbench.cli._user_errors import user_errors
 @click.option("--protocol", "protocol_name", type=click.Choice(["paper", "compensated"]),
               default=None, help="Calibrate under this protocol's frame set-up (default: the "
                                  "checkpoint's own; paper for a model without one).")
+@click.option("--model-option", "model_options", multiple=True, metavar="KEY=VALUE",
+              help="Constructor keyword of the model, repeatable (e.g. fill=edge for cv-warp); "
+                   "written into the calibrated checkpoint.")
 @click.option("--candidates", type=float, multiple=True,
               help="Sharpness values to try, repeatable (default 1 1.5 2 3 4 6 8); every "
                    "rising (start, end) line of them is tried too unless --constant.")
@@ -29,12 +32,13 @@ from ogmbench.cli._user_errors import user_errors
               help="Frames between val window starts.")
 @click.option("--samples", "-k", type=click.IntRange(min=1), default=10, show_default=True,
               help="Samples K (best-of-K, as the evaluator).")
-def calibrate(model_name, store, out, checkpoint, protocol_name, candidates, constant, stride,
-              samples):
+def calibrate(model_name, store, out, checkpoint, protocol_name, model_options, candidates,
+              constant, stride, samples):
     """Choose MODEL's per-frame sharpness on STORE's val split and write it into a checkpoint
     (the lowest val IS over the 30 future frames; test is never read)."""
     from ogmbench.evaluation.calibrate import (CANDIDATES, calibrate as run_calibration,
                                                schedule_candidates, setting)
+    from ogmbench.cli.evaluate import parse_model_options
     from ogmbench.evaluation.protocol import EvalConfig
 
     values = tuple(candidates) or CANDIDATES
@@ -44,6 +48,7 @@ def calibrate(model_name, store, out, checkpoint, protocol_name, candidates, con
     with user_errors():
         record = run_calibration(model_name, store, out, checkpoint=checkpoint,
                                  protocol=protocol_name, candidates=tried,
+                                 model_config=parse_model_options(model_options) or None,
                                  config=EvalConfig(split="val", stride=stride, samples=samples,
                                                    agent_metrics=False))
     key = record["criterion"]

@@ -75,7 +75,7 @@ def evaluate(model_name, store, split, checkpoint, samples, batch_size, max_wind
             from None
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise click.UsageError(f"--device {device}: this torch has no CUDA device")
-    model_config = _parse_options(model_options)
+    model_config = parse_model_options(model_options)
     if protocol_name is not None:
         from ogmbench.evaluation.evaluate import choose_protocol
         with user_errors():
@@ -173,7 +173,7 @@ def _note_unchecked(store, scenes: list[str]) -> None:
                    "them)")
 
 
-def _parse_options(options: tuple[str, ...]) -> dict:
+def parse_model_options(options: tuple[str, ...]) -> dict:
     """``KEY=VALUE`` pairs; a VALUE that parses as JSON (numbers, true, null) is taken as such."""
     parsed = {}
     for option in options:

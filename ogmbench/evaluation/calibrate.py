@@ -24,12 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ogmbench.data.store import OgmStore
+from ogmbench.data.store import OgmStore, open_for_reading
 from ogmbench.errors import OgmbenchError
 from ogmbench.evaluation.evaluate import best_of_k, frame_scores, make_loader
 from ogmbench.evaluation.protocol import EvalConfig
 from ogmbench.models.frames import (PROTOCOLS, ProtocolForecaster, sharpness_schedule,
                                     split_config)
+from ogmbench.outputs import check_output
 from ogmbench.models.registry import (constructor_keywords, forecaster_class, load_forecaster,
                                       resolve_checkpoint, save_checkpoint)
 
@@ -121,8 +122,9 @@ def calibrate(name: str, store: str | Path, out: str | Path, *,
     sharpness (lowest IS_P->F) in its config and the sweep in its metadata.
 
     :param checkpoint: default: the model's shipped one (a learned model needs one).
-    :param protocol: a name of ``PROTOCOLS`` to calibrate under, replacing the checkpoint's
-        frame set-up; default: the checkpoint's own.
+    :param protocol: a name of ``PROTOCOLS``: without ``checkpoint``, the model's checkpoint
+        shipped for it; a model without weights is calibrated under it. Trained weights are
+        calibrated under the protocol they declare (another is refused).
     :param model_config: the model's own constructor keywords over the checkpoint's (e.g.
         ``fill="edge"`` for cv-warp), written into ``out``'s config.
     :return: the calibration record written into the checkpoint.
@@ -133,22 +135,37 @@ def calibrate(name: str, store: str | Path, out: str | Path, *,
                                f"{config.split!r}")
     if protocol is not None and protocol not in PROTOCOLS:
         raise CalibrationError(f"--protocol: one of {', '.join(PROTOCOLS)}, got {protocol!r}")
-    if Path(out).is_dir():  # fail before the sweep, not after it
-        raise CalibrationError(f"--out {out}: is a folder; give the checkpoint file to write")
-    store_obj = OgmStore.open(store)
-    if not store_obj.scene_names(config.split):
-        raise CalibrationError(f"{store}: no {config.split} scenes to calibrate on")
-    path, _ = resolve_checkpoint(name, checkpoint)
-    model, ckpt = load_forecaster(name, grid=store_obj.grid, checkpoint=path,
-                                  **(model_config or {}))
-    own_config, declared = split_config({**(ckpt.config if ckpt else {}), **(model_config or {})},
-                                        constructor_keywords(forecaster_class(name)))
-    base = declared if protocol is None else PROTOCOLS[protocol]
-    base = dataclasses.replace(base, sharpness=1.0, sharpness_end=None)
-    inner = model.model if isinstance(model, ProtocolForecaster) else model
-    framed = ProtocolForecaster(inner, base, store_obj.grid)
+    path, _ = resolve_checkpoint(name, checkpoint, protocol if checkpoint is None else None)
+    # fail before the sweep, not after it: never over the store, the checkpoint or a shipped file
+    check_output(out, "checkpoint", inputs=(store, path))
+    with open_for_reading(store) as store_obj:
+        if not store_obj.scene_names(config.split):
+            raise CalibrationError(f"{store}: no {config.split} scenes to calibrate on")
+        model, ckpt = load_forecaster(name, grid=store_obj.grid, checkpoint=path,
+                                      **(model_config or {}))
+        own_config, declared = split_config(
+            {**(ckpt.config if ckpt else {}), **(model_config or {})},
+            constructor_keywords(forecaster_class(name)))
+        trained = ckpt is not None and bool(ckpt.state_dict)
+        if protocol is not None and trained and declared.name != protocol:
+            raise CalibrationError(f"--protocol {protocol}: {path} was trained under the "
+                                   f"{declared.name} protocol; calibrate it under its own (leave "
+                                   f"--protocol out)")
+        # weights keep the protocol they were trained under (its speeds and map frame too);
+        # a model without weights takes the asked one
+        base = declared if protocol is None or trained else PROTOCOLS[protocol]
+        base = dataclasses.replace(base, sharpness=1.0, sharpness_end=None)
+        inner = model.model if isinstance(model, ProtocolForecaster) else model
+        framed = ProtocolForecaster(inner, base, store_obj.grid)
+        return _sweep_and_write(framed, store_obj, out, own_config, ckpt, candidates, config)
+
+
+def _sweep_and_write(framed: ProtocolForecaster, store_obj: OgmStore, out, own_config: dict,
+                     ckpt, candidates, config: EvalConfig) -> dict:
+    """The sweep of ``framed`` (calibrated at 1) on val, and ``out`` written with its choice."""
     pairs = schedule_candidates() if candidates is None else candidates
     rows = sweep_sharpness(framed, store_obj, config, pairs)
+    base = framed.protocol
     key = f"IS_{config.past}->{config.future}"
     best = min(rows, key=lambda r: r[key])
     chosen = base.with_calibration(best["sharpness"], best["sharpness_end"], config.future)
@@ -158,7 +175,7 @@ def calibrate(name: str, store: str | Path, out: str | Path, *,
               "calibrated_from": None if ckpt is None else {"path": str(ckpt.path),
                                                             "sha256": ckpt.sha256},
               "sweep": rows}
-    save_checkpoint(out, inner, store_obj.grid, config={**own_config, **chosen.to_config()},
+    save_checkpoint(out, framed.model, store_obj.grid, config={**own_config, **chosen.to_config()},
                     extra={**(ckpt.extra if ckpt else {}), "calibration": record})
     return record
 

@@ -56,7 +56,7 @@ from ogmbench.evaluation.results import (RESULTS_FORMAT, RESULTS_FORMAT_VERSION,
                                          StoreInfo, Timing, WindowsInfo)
 from ogmbench.evaluation.summary import agent_window_values, scene_bootstrap_se, summarize
 from ogmbench.machine import cpu_model
-from ogmbench.models.frames import describe_protocol
+from ogmbench.models.frames import ProtocolForecaster, describe_protocol
 from ogmbench.models.motion import DisplacementErrors, window_motion
 from ogmbench.models.registry import (Checkpoint, Forecaster, ForecasterError, check_forecaster,
                                       count_parameters, load_forecaster, resolve_checkpoint)
@@ -473,8 +473,12 @@ def evaluate(model: Forecaster, store: OgmStore | str | Path, config: EvalConfig
             check_output(out, "results",
                          inputs=(store.path, checkpoint.path if checkpoint else None))
         dataset, loader = make_loader(model, store, config)
-        if isinstance(model, torch.nn.Module):
-            model.to(config.device).eval()
+        if isinstance(model, ProtocolForecaster) and model.grid is None:
+            model.grid = store.grid   # the frame path warps at the store's resolution
+        if hasattr(model, "to"):      # a torch module, or a protocol wrapper around one
+            model.to(config.device)
+        if hasattr(model, "eval"):
+            model.eval()
         torch.manual_seed(config.seed)
         np.random.seed(config.seed % 2**32)
         scored = score_batches(model, loader, len(dataset), store.grid.shape, config, progress)

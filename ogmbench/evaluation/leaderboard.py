@@ -295,9 +295,14 @@ def protocol_columns(run: Results) -> dict:
     model's recorded config)."""
     described = run.model.forecast_protocol
     if described is None:
-        from ogmbench.models.frames import split_config
+        from ogmbench.models.frames import ProtocolError, split_config
 
-        _, protocol = split_config(run.model.config)
+        try:
+            _, protocol = split_config(run.model.config, ("fill",) if "ego_pose" in
+                                       run.model.inputs else ())
+        except (ProtocolError, TypeError) as exc:
+            raise LeaderboardError(f"{run.model.name} (results of {run.label}): its recorded "
+                                   f"config has no valid protocol: {exc}") from None
         own = protocol.frame == "ego" and "ego_pose" in run.model.inputs
         moved = protocol.frame == "last_past"
         fill = protocol.fill if moved else run.model.config.get("fill") if own else None

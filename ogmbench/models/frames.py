@@ -11,7 +11,8 @@ Two named protocols (:data:`PROTOCOLS`):
   past only), and each returned frame t is resampled into the ego frame extrapolated to t by
   constant velocity (``ogmbench.models.ego_motion``); the cells that come into view take the
   grid's edge value. Sample k of K moves the ego ``speed_scales[k % n]`` times as far (a prior
-  over the ego's speed; a deterministic model then gives K samples and is scored best of K).
+  over the ego's speed, spread evenly when K < n: :func:`sample_speeds`; a deterministic model
+  then gives K samples and is scored best of K).
 
 Calibration (``sharpness``, ``sharpness_end``, ``sharpness_frames``): a per-frame logit
 temperature of the returned probabilities (:func:`sharpen`), chosen on val by
@@ -70,7 +71,18 @@ class ForecastProtocol:
     sharpness_frames: int = 30
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "speed_scales", tuple(float(v) for v in self.speed_scales))
+        try:
+            scales = tuple(float(v) for v in self.speed_scales)
+            for name in ("sharpness", "sharpness_frames"):
+                float(getattr(self, name))
+            if self.sharpness_end is not None:
+                float(self.sharpness_end)
+        except (TypeError, ValueError):
+            raise ProtocolError(f"speed_scales must be a list of numbers and sharpness, "
+                                f"sharpness_end, sharpness_frames numbers; got "
+                                f"{self.speed_scales!r}, {self.sharpness!r}, "
+                                f"{self.sharpness_end!r}, {self.sharpness_frames!r}") from None
+        object.__setattr__(self, "speed_scales", scales)
         if self.frame not in FRAMES or self.map_frame not in FRAMES:
             raise ProtocolError(f"frame and map_frame must be one of {FRAMES}, got "
                                 f"{self.frame!r}, {self.map_frame!r}")
@@ -98,13 +110,14 @@ class ForecastProtocol:
 
     @property
     def name(self) -> str:
-        """``"paper"`` or ``"compensated"`` by the frame set-up (frame, fill and motion model;
-        the speeds and the calibration are columns of their own), else ``"custom"``."""
-        for name, protocol in PROTOCOLS.items():
-            if dataclasses.replace(self, speed_scales=protocol.speed_scales, sharpness=1.0,
-                                   sharpness_end=None, sharpness_frames=30,
-                                   map_frame=protocol.map_frame) == protocol:
-                return name
+        """``"paper"`` (every frame in its own ego frame) or ``"compensated"`` (the last past
+        frame, constant velocity, edge fill) by the frame set-up, else ``"custom"``; the
+        speeds, the map frame and the calibration are columns of their own."""
+        if self.frame == "ego":
+            return "paper"
+        compensated = PROTOCOLS["compensated"]
+        if (self.fill, self.ego_motion) == (compensated.fill, compensated.ego_motion):
+            return "compensated"
         return "custom"
 
     def samples_vary(self, model_stochastic: bool) -> str:
@@ -126,6 +139,7 @@ class ForecastProtocol:
 
     def with_calibration(self, sharpness: float, sharpness_end: float | None,
                          sharpness_frames: int) -> "ForecastProtocol":
+        """This protocol with another sharpness line (``ogmbench calibrate``'s choice)."""
         return dataclasses.replace(self, sharpness=float(sharpness),
                                    sharpness_end=None if sharpness_end is None
                                    else float(sharpness_end),
@@ -214,10 +228,20 @@ def past_in_last_past_frame(ogm: np.ndarray, ego_pose: np.ndarray, grid: GridSpe
     return out
 
 
+def sample_speeds(speed_scales: tuple[float, ...], k: int) -> list[float]:
+    """The speed scale of each of ``k`` samples: ``speed_scales[j % n]`` when ``k >= n``; for
+    fewer samples than speeds, ``k`` of them spread evenly over the prior (centred), so that a
+    small K still spans it rather than taking its first speeds only."""
+    n = len(speed_scales)
+    if k >= n:
+        return [speed_scales[j % n] for j in range(k)]
+    return [speed_scales[int((j + 0.5) * n / k)] for j in range(k)]
+
+
 def future_from_last_past(frames: np.ndarray, ego_pose: np.ndarray, timestamp_us: np.ndarray,
                           grid: GridSpec, protocol: ForecastProtocol) -> np.ndarray:
     """Forecast frames in the last past frame, frame t moved into the ego frame extrapolated to
-    t; sample k by ``speed_scales[k % n]`` times as far.
+    t; sample k by its speed scale (:func:`sample_speeds`) times as far.
 
     :param frames: <np.float32: B, K, F, H, W>.
     :param ego_pose: <np.float: B, P, 3>; :param timestamp_us: <np.int64: B, P>.
@@ -228,11 +252,11 @@ def future_from_last_past(frames: np.ndarray, ego_pose: np.ndarray, timestamp_us
     out = np.empty_like(src)
     poses = np.asarray(ego_pose, np.float64)
     tau = FRAME_PERIOD_S * np.arange(1, f + 1)
-    scales = protocol.speed_scales
+    scales = sample_speeds(protocol.speed_scales, k)
     for i in range(b):
         for j in range(k):
             # tau scaled: the same arc travelled speed_scale times as fast
-            target = future_poses(poses[i], timestamp_us[i], tau * scales[j % len(scales)],
+            target = future_poses(poses[i], timestamp_us[i], tau * scales[j],
                                   protocol.ego_motion)
             warp_frames(src[i, j], target, grid, out[i, j], protocol.fill)
     return out
@@ -265,8 +289,10 @@ class ProtocolForecaster:
         return getattr(self.model, name)
 
     def num_parameters(self) -> int | None:
-        from ogmbench.models.registry import count_parameters
-        return count_parameters(self.model)
+        if isinstance(self.model, torch.nn.Module):
+            return int(sum(p.numel() for p in self.model.parameters()))
+        value = getattr(self.model, "num_parameters", None)
+        return value() if callable(value) else value
 
     def to(self, *args, **kwargs) -> "ProtocolForecaster":
         if hasattr(self.model, "to"):
@@ -396,7 +422,7 @@ class LastPastFrameBatches:
 
     def __init__(self, dataset, fill: str = "edge"):
         if not dataset.config.ego_pose:
-            raise ValueError("LastPastFrameBatches needs windows read with ego_pose")
+            raise ProtocolError("LastPastFrameBatches needs windows read with ego_pose")
         self.dataset, self.fill = dataset, fill
         self.grid = dataset.grid
 

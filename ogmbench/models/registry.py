@@ -117,11 +117,15 @@ def create_forecaster(name: str, **config: Any) -> Forecaster:
     The protocol fields (``ogmbench.models.frames.PROTOCOL_KEYS``: frame, fill, speed samples,
     calibration) are not the model's: they are taken out of ``config`` and applied around the
     model (``ogmbench.models.frames.ProtocolForecaster``), the same for every model; a field
-    whose name the constructor takes itself (cv-warp's ``fill``) stays the model's.
+    whose name the constructor takes itself (cv-warp's ``fill``) stays the model's. Under
+    ``frame="last_past"``, a class's ``protocol_defaults`` fill the fields a config leaves out
+    (``lopr-all`` was trained with each past frame's own map: ``map_frame="ego"``).
     """
     from ogmbench.models.frames import ProtocolError, apply_protocol, split_config
 
     cls = forecaster_class(name)
+    if config.get("frame") == "last_past":   # what the model needs in that frame, if unsaid
+        config = {**getattr(cls, "protocol_defaults", {}), **config}
     try:
         config, protocol = split_config(config, constructor_keywords(cls))
     except (ProtocolError, TypeError) as exc:

@@ -4,7 +4,7 @@
 [--seed 0]`` writes ``C2``: checkpoint ``C`` with z added to every decoder token
 (``z_to_tokens``) through the random projection a `cpu-mc-bom` run starts from
 (``LoprPredictor.init_z_tokens`` seeded as ``ogmbench train --seed``), every other weight
-unchanged. Calibrated and scored like any checkpoint (``python -m lopr.calibrate``), it says how
+unchanged. Calibrated and scored like any checkpoint (``ogmbench calibrate``), it says how
 much of what `cpu-mc-bom` gains on val is the variety of random z alone, before the best-of-many
 loss trained anything.
 """
