@@ -1,8 +1,9 @@
 """The ego's own motion: extrapolated from its past poses, and grids resampled into moved frames.
 
-Used by ``cv-warp`` (the last grid moved by the extrapolated motion) and by LOPR's
-``frame="last_past"`` data path (every frame of a window resampled into its last past ego
-frame). Poses are planar (x, y, yaw) in metres and radians, in the frame of the last past
+Used by the warping baselines (cv-warp: the last grid moved by the extrapolated motion;
+flow-warp, cv-agents, motionnet) and by the shared ``frame="last_past"`` protocol path of
+every model (``ogmbench.models.frames``). Poses are planar (x, y, yaw) in metres and radians,
+in the frame of the last past
 frame unless said otherwise.
 
 Motion models (``future_poses``), all moving along a circular arc of curvature ``w / v`` and

@@ -229,7 +229,7 @@ def _shipped_facts(name: str) -> dict:
     checkpoint shipped for ``name``, empty if none ships. The default config that
     ``count_parameters`` sees is often another size (``paper`` presets). ``shipped_inputs``:
     the inputs of the model the shipped config builds (it may read more than the default, e.g.
-    LOPR's ``frame="last_past"`` also reads ``ego_pose``)."""
+    a model under ``frame="last_past"`` also reads ``ego_pose``)."""
     shipped = shipped_checkpoint(name)
     if shipped is None:
         return {}

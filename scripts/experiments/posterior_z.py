@@ -6,7 +6,8 @@ prior draws, and with the posterior's mean (which sees the true future: an oracl
 
 Encodes the first ``--windows`` windows of 5 + ``horizon`` OGM frames of ``--split`` with the
 checkpoint's autoencoder, rolls out ``horizon`` frames from the first 5 under each z, decodes them with the
-checkpoint's own decoder and sharpness, and prints one JSON line per z: IS_5->15 and IS_5->H
+checkpoint's own decoder and calibration (its protocol's sharpness), in the frame the windows
+are stored in (an ego-frame checkpoint's own), and prints one JSON line per z: IS_5->15 and IS_5->H
 (mean over windows of the mean per-frame IS, as the evaluator's) and the latent rollout MSE
 (for best-of-K: the mean over the K draws).
 ``prior_best_of_K`` keeps, per window, the draw with the lowest mean IS, as best-of-K does.
@@ -26,14 +27,19 @@ from ogmbench.data.store import OgmStore
 from ogmbench.errors import OgmbenchError
 from ogmbench.evaluation import metrics
 from ogmbench.evaluation.evaluate import best_of_k
+from ogmbench.models.frames import protocol_of, sharpen, sharpness_schedule
 from ogmbench.models.registry import load_forecaster
 from ogmbench.models.windows import WindowConfig, WindowDataset
 
 
-def _scores(forecaster, latents_past, truth_latents, truth_frames, z) -> tuple[np.ndarray, float]:
+def _scores(forecaster, protocol, latents_past, truth_latents, truth_frames, z
+            ) -> tuple[np.ndarray, float]:
     """Per-window, per-frame IS <np.float64: B, F> and latent MSE of one rollout under z."""
     roll = forecaster.predictor.rollout({"ogm": latents_past}, truth_latents.shape[1], z)
-    probs = forecaster.decode_ogm(roll, truth_frames.shape[-2:]).numpy().astype(np.float32)
+    probs = forecaster.decode_ogm(roll, truth_frames.shape[-2:])
+    probs = sharpen(probs, sharpness_schedule(protocol.sharpness, protocol.sharpness_end,
+                                              protocol.sharpness_frames, probs.shape[1]))
+    probs = probs.numpy().astype(np.float32)
     b, f, h, w = probs.shape
     is_frames = np.asarray(metrics.image_similarity(
         probs.reshape(b * f, h, w), truth_frames.reshape(b * f, h, w)), dtype=np.float64)
@@ -46,8 +52,9 @@ def z_scores(store: str, checkpoint: str, model: str = "lopr", split: str = "val
              past: int = 5, seed: int = 0) -> list[dict]:
     """One row per z: ``zero``, ``prior_first`` (one draw), ``prior_best_of_K``,
     ``posterior_mean``; each with ``IS_5->15``, ``IS_5->H``, ``latent_mse``, ``windows``."""
-    forecaster, _ = load_forecaster(model, checkpoint=checkpoint, grid=OgmStore.open(store).grid)
-    forecaster.eval()
+    framed, _ = load_forecaster(model, checkpoint=checkpoint, grid=OgmStore.open(store).grid)
+    protocol = protocol_of(framed)
+    forecaster = getattr(framed, "model", framed).eval()   # LOPR itself, without its frame path
     if tuple(forecaster.inputs) != ("ogm",):
         raise OgmbenchError(f"{model} reads {forecaster.inputs}; use an OGM-only model")
     data = WindowDataset(store, split, WindowConfig(past=past, future=horizon, stride=stride))
@@ -59,9 +66,9 @@ def z_scores(store: str, checkpoint: str, model: str = "lopr", split: str = "val
     lat_past, lat_future = latents[:, :past], latents[:, past:]
     n, z_dim = len(idx), forecaster.predictor.cfg.z_stoch
     rows = {}
-    rows["zero"] = _scores(forecaster, lat_past, lat_future, truth, torch.zeros(n, z_dim))
+    rows["zero"] = _scores(forecaster, protocol, lat_past, lat_future, truth, torch.zeros(n, z_dim))
     g = torch.Generator().manual_seed(seed)
-    draws = [_scores(forecaster, lat_past, lat_future, truth, torch.randn(n, z_dim, generator=g))
+    draws = [_scores(forecaster, protocol, lat_past, lat_future, truth, torch.randn(n, z_dim, generator=g))
              for _ in range(samples)]
     rows["prior_first"] = draws[0]
     per_draw = np.stack([d[0] for d in draws], axis=1)                         # (B, K, F)
@@ -69,7 +76,7 @@ def z_scores(store: str, checkpoint: str, model: str = "lopr", split: str = "val
     rows[f"prior_best_of_{samples}"] = (per_draw[np.arange(n), best],
                                         float(np.mean([d[1] for d in draws])))
     mean, _ = forecaster.predictor.posterior_params(latents)
-    rows["posterior_mean"] = _scores(forecaster, lat_past, lat_future, truth, mean)
+    rows["posterior_mean"] = _scores(forecaster, protocol, lat_past, lat_future, truth, mean)
     short = min(15, horizon)
     return [{"z": name, f"IS_{past}->{short}": round(float(is_f[:, :short].mean()), 3),
              f"IS_{past}->{horizon}": round(float(is_f.mean()), 3),
