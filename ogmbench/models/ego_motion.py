@@ -3,8 +3,7 @@
 Used by the warping baselines (cv-warp: the last grid moved by the extrapolated motion;
 flow-warp, cv-agents, motionnet) and by the shared ``frame="last_past"`` protocol path of
 every model (``ogmbench.models.frames``). Poses are planar (x, y, yaw) in metres and radians,
-in the frame of the last past
-frame unless said otherwise.
+in the frame of the last past frame unless said otherwise.
 
 Motion models (``future_poses``), all moving along a circular arc of curvature ``w / v`` and
 differing in how far the ego gets by time ``tau`` after the last past frame (``g(tau)``: the
