@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -315,3 +316,21 @@ def test_leaderboard_run_scores_models_on_the_same_windows_and_skips_unweighted(
     rows = list(csv.DictReader(open(tmp_path / "lb" / "leaderboard.csv")))
     assert [r["model"] for r in rows] == ["last-frame", "cv-warp"]
     assert json.loads((tmp_path / "lb" / "runs.json").read_text())["stride"] == 5
+
+
+def test_leaderboard_run_plans_one_row_per_shipped_protocol(monkeypatch):
+    import leaderboard_run
+    from ogmbench.models.registry import ShippedCheckpoint
+
+    def shipped(name, protocol=None):   # simvp ships a compensated default and a paper variant
+        files = {"simvp": {None: "simvp.safetensors", "compensated": "simvp.safetensors",
+                           "paper": "simvp-paper.safetensors"},
+                 "prednet": {None: "prednet.safetensors", "paper": "prednet.safetensors"}}
+        path = files.get(name, {}).get(protocol)
+        return None if path is None else ShippedCheckpoint(name, Path(path), "0" * 64, {})
+
+    monkeypatch.setattr(leaderboard_run, "shipped_checkpoint", shipped)
+    rows = leaderboard_run.plan_rows(["simvp", "prednet", "last-frame"], {})
+    assert [(r.label, r.model, r.protocol) for r in rows] == [
+        ("last-frame", "last-frame", None), ("prednet", "prednet", None),
+        ("simvp", "simvp", None), ("simvp (paper)", "simvp", "paper")]
