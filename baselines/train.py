@@ -357,8 +357,8 @@ def train(request: TrainRequest) -> Path:
     grid = train_ds.grid
     if compensated:  # every frame in its window's last past ego frame, the loss on seen cells
         train_ds = LastPastFrameBatches(train_ds, PROTOCOLS[t.protocol].fill)
-        # OpenCV's own threads for these small warps contend with torch's: one measured e3dlstm
-        # step took 4.13 s with them and 3.27-3.53 s without (3.41-3.51 s for the paper frame)
+        # OpenCV's own threads for these small warps contend with torch's: one measured step
+        # took 4.13 s with them and 3.27-3.53 s without (3.41-3.51 s in the ego frame)
         cv2.setNumThreads(1)
     forecaster_ckpt = out_dir / f"{name}.safetensors"
     try:
