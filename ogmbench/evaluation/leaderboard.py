@@ -295,21 +295,16 @@ def protocol_columns(run: Results) -> dict:
     model's recorded config)."""
     described = run.model.forecast_protocol
     if described is None:
-        from ogmbench.models.frames import ProtocolError, split_config
+        from ogmbench.models.frames import ProtocolError, describe, split_config
 
+        own_model = "ego_pose" in run.model.inputs
         try:
-            _, protocol = split_config(run.model.config, ("fill",) if "ego_pose" in
-                                       run.model.inputs else ())
+            _, protocol = split_config(run.model.config, ("fill",) if own_model else ())
         except (ProtocolError, TypeError) as exc:
             raise LeaderboardError(f"{run.model.name} (results of {run.label}): its recorded "
                                    f"config has no valid protocol: {exc}") from None
-        own = protocol.frame == "ego" and "ego_pose" in run.model.inputs
-        moved = protocol.frame == "last_past"
-        fill = protocol.fill if moved else run.model.config.get("fill") if own else None
-        described = {"name": "own" if own else protocol.name,
-                     "frame": "own" if own else protocol.frame, "fill": fill,
-                     "calibration": protocol.calibration,
-                     "samples_vary": protocol.samples_vary(run.model.stochastic)}
+        described = describe(protocol, tuple(run.model.inputs), run.model.stochastic,
+                             run.model.config.get("fill"))
     return {"protocol": described["name"], "frame": described["frame"],
             "fill": described.get("fill") or "-", "calibration": described["calibration"],
             "samples_vary": described["samples_vary"] if run.protocol.K > 1 else "-"}

@@ -289,10 +289,8 @@ class ProtocolForecaster:
         return getattr(self.model, name)
 
     def num_parameters(self) -> int | None:
-        if isinstance(self.model, torch.nn.Module):
-            return int(sum(p.numel() for p in self.model.parameters()))
-        value = getattr(self.model, "num_parameters", None)
-        return value() if callable(value) else value
+        from ogmbench.models.registry import count_parameters  # the registry wraps models
+        return count_parameters(self.model)
 
     def to(self, *args, **kwargs) -> "ProtocolForecaster":
         if hasattr(self.model, "to"):
@@ -450,16 +448,22 @@ def describe_protocol(model: Any) -> dict:
     that reads the past poses and moves its forecast itself, such as cv-warp), ``fill``,
     ``calibration`` (none / constant / line) with its sharpness, ``speeds`` (how many ego
     speeds the samples take) and ``samples_vary`` (z, ego speed, both or -)."""
-    protocol = protocol_of(model)
     inner = model.model if isinstance(model, ProtocolForecaster) else model
-    own = protocol.frame == "ego" and "ego_pose" in inner.inputs
+    return describe(protocol_of(model), tuple(inner.inputs), bool(inner.stochastic),
+                    getattr(inner, "fill", None))
+
+
+def describe(protocol: ForecastProtocol, inputs: tuple[str, ...], stochastic: bool,
+             own_fill: str | None = None) -> dict:
+    """:func:`describe_protocol` of a model with these ``inputs`` and ``stochastic`` flag under
+    ``protocol`` (``own_fill``: the fill of a model that moves its forecast itself)."""
+    own = protocol.frame == "ego" and "ego_pose" in inputs
     moved = protocol.frame == "last_past"
-    out = {"name": "own" if own else protocol.name,
-           "frame": "own" if own else protocol.frame,
-           "fill": protocol.fill if moved else (getattr(inner, "fill", None) if own else None),
-           "ego_motion": protocol.ego_motion if moved else None,
-           "speeds": len(protocol.speed_scales) if moved else 1,
-           "samples_vary": protocol.samples_vary(bool(inner.stochastic)),
-           "calibration": protocol.calibration,
-           "sharpness": protocol.sharpness, "sharpness_end": protocol.sharpness_end}
-    return out
+    return {"name": "own" if own else protocol.name,
+            "frame": "own" if own else protocol.frame,
+            "fill": protocol.fill if moved else (own_fill if own else None),
+            "ego_motion": protocol.ego_motion if moved else None,
+            "speeds": len(protocol.speed_scales) if moved else 1,
+            "samples_vary": protocol.samples_vary(stochastic),
+            "calibration": protocol.calibration,
+            "sharpness": protocol.sharpness, "sharpness_end": protocol.sharpness_end}
