@@ -334,3 +334,26 @@ def test_leaderboard_run_plans_one_row_per_shipped_protocol(monkeypatch):
     assert [(r.label, r.model, r.protocol) for r in rows] == [
         ("last-frame", "last-frame", None), ("prednet", "prednet", None),
         ("simvp", "simvp", None), ("simvp (paper)", "simvp", "paper")]
+
+
+def test_runs_on_two_stores_make_one_section_per_store(runs, make_store, tmp_path):
+    """The same labels on another store are rows of its own section; a protocol difference
+    across stores is still refused."""
+    other = make_store({"c": SceneSpec(frames=50)})
+    last, stride2 = tmp_path / "other-last.json", tmp_path / "other-stride2.json"
+    evaluate(LastFrame(), other, EvalConfig(), out=last, progress=False)
+    evaluate(LastFrame(), other, EvalConfig(stride=2, label="s2"), out=stride2, progress=False)
+    rows = leaderboard_rows([runs["last-frame"], last, runs["all-unknown"]])
+    assert [(r["model"], r["store"]) for r in rows] == [
+        ("last-frame", "store0.zarr"), ("all-unknown", "store0.zarr"),
+        ("last-frame", "store1.zarr")]
+    md = markdown_table(rows)
+    first, second = md.index("## store0.zarr, test split"), md.index("## store1.zarr, test split")
+    assert first < second and md.count("| model | inputs |") == 2
+    assert "all-unknown" not in md[second:]
+    with pytest.raises(LeaderboardError, match="protocol.stride"):
+        leaderboard_rows([runs["last-frame"], stride2])
+    fewer = tmp_path / "other-fewer.json"
+    evaluate(LastFrame(), other, EvalConfig(max_windows=2), out=fewer, progress=False)
+    with pytest.raises(LeaderboardError, match="both name their row 'last-frame'"):
+        leaderboard_rows([runs["last-frame"], last, fewer], allow_mixed=True)

@@ -20,7 +20,8 @@ from ogmbench.cli._user_errors import user_errors
                    "comparable; each difference is printed as a note). Never allows the same "
                    "run twice or two rows of one label.")
 def leaderboard(results, out, markdown, sort_by, allow_mixed):
-    """Gather RESULTS (from `ogmbench evaluate`) into the paper's table."""
+    """Gather RESULTS (from `ogmbench evaluate`) into the paper's table (one section per
+    store when they come from several stores)."""
     from ogmbench.evaluation.leaderboard import write_leaderboard
 
     notes: list[str] = []

@@ -30,6 +30,12 @@ Runs are checked before they share a table: one protocol (split, windows, thresh
 grid) and stores built alike (the store's ``source`` and recorded ``build`` options, the scene
 list); ``allow_mixed`` tabulates anyway and reports every difference. Never allowed: the same
 file twice, two copies of one run, or two rows of one label.
+
+Runs on several stores (the benchmark store and the unseen-seed store, say) make one
+leaderboard with a section per store, in the order the stores first appear: rows of one store
+are checked as above; rows of different stores may differ in their scenes and windows only.
+The CSV holds every row (its ``store`` column tells them apart); the Markdown has one set of
+tables per store under a heading naming it.
 """
 from __future__ import annotations
 
@@ -63,6 +69,8 @@ _COMPARABLE: tuple[tuple[str, Callable[[Results], object]], ...] = (
     ("store.scenes", lambda r: r.store.scenes),
     ("windows.sha256", lambda r: r.windows.sha256),
 )
+# What rows of different stores may differ in (a store's own scenes, and so its windows).
+_PER_STORE = ("store.scenes", "windows.sha256")
 _HORIZONS = (15, 30)  # the paper's two IS columns
 
 
@@ -214,20 +222,31 @@ def leaderboard_rows(results_paths: Iterable[str | Path], *, allow_mixed: bool =
     if not paths:
         raise LeaderboardError("no results files given")
     runs = [(p, load_results(p)) for p in paths]
-    _refuse_duplicates(runs)
-    for other in runs[1:]:
-        found = differences(runs[0], other)
-        if found and not allow_mixed:
-            raise LeaderboardError(f"{found[0]}: not comparable; pass --allow-mixed to "
-                                   "tabulate anyway")
-        if notes is not None:
-            for difference in found:
-                notes(str(difference))
-    rows = [_row(path, run) for path, run in runs]
-    if sort_by is not None:
-        if sort_by not in rows[0]:
-            raise LeaderboardError(f"cannot sort by {sort_by!r}; columns: {', '.join(rows[0])}")
-        rows.sort(key=lambda r: (r[sort_by] is None, r[sort_by]))
+    by_store: dict[str, list[tuple[Path, Results]]] = {}
+    for path, run in runs:
+        by_store.setdefault(store_name(run), []).append((path, run))
+    groups = list(by_store.values())
+    for group in groups:
+        _refuse_duplicates(group)
+    # within a store everything must agree; across stores all but the scenes and windows
+    found = [d for group in groups for other in group[1:] for d in differences(group[0], other)]
+    found += [d for group in groups[1:] for d in differences(groups[0][0], group[0])
+              if d.field not in _PER_STORE]
+    if found and not allow_mixed:
+        raise LeaderboardError(f"{found[0]}: not comparable; pass --allow-mixed to "
+                               "tabulate anyway")
+    if notes is not None:
+        for difference in found:
+            notes(str(difference))
+    rows = []
+    for group in groups:
+        store_rows = [_row(path, run) for path, run in group]
+        if sort_by is not None:
+            if sort_by not in store_rows[0]:
+                raise LeaderboardError(f"cannot sort by {sort_by!r}; columns: "
+                                       f"{', '.join(store_rows[0])}")
+            store_rows.sort(key=lambda r: (r[sort_by] is None, r[sort_by]))
+        rows += store_rows
     return rows
 
 
@@ -353,7 +372,22 @@ def markdown_escape(text: str) -> str:
 
 def markdown_table(rows: list[dict]) -> str:
     """The paper's columns as a Markdown table (``mean ± se``), then a diagnostics table: per
-    horizon, the per-class IS parts and the share of predicted frames missing each class."""
+    horizon, the per-class IS parts and the share of predicted frames missing each class (and
+    the agent and motion-field tables where the rows have them). Rows of several stores get one
+    set of tables per store, each under a heading ``## <store>, <split> split (<n> windows)``."""
+    stores = list(dict.fromkeys(r["store"] for r in rows))
+    if len(stores) == 1:
+        return _store_tables(rows)
+    sections = []
+    for store in stores:
+        mine = [r for r in rows if r["store"] == store]
+        sections.append(f"## {markdown_escape(store)}, {markdown_escape(mine[0]['split'])} split "
+                        f"({mine[0]['windows']} windows)\n\n" + _store_tables(mine))
+    return "\n".join(sections)
+
+
+def _store_tables(rows: list[dict]) -> str:
+    """:func:`markdown_table`'s tables for the rows of one store."""
     keys = [k for k in rows[0] if re.fullmatch(r"IS_\d+->\d+", k)]
     head = ["model", "inputs", "protocol", "frame", "fill", "calibration", "K", "samples vary",
             *keys, "Acc", "params", "latency (ms/window)", "windows", "store"]
