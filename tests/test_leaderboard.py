@@ -357,3 +357,21 @@ def test_runs_on_two_stores_make_one_section_per_store(runs, make_store, tmp_pat
     evaluate(LastFrame(), other, EvalConfig(max_windows=2), out=fewer, progress=False)
     with pytest.raises(LeaderboardError, match="both name their row 'last-frame'"):
         leaderboard_rows([runs["last-frame"], last, fewer], allow_mixed=True)
+
+
+def test_learned_part_is_the_paired_difference_on_the_same_windows(runs):
+    """scripts/learned_part.py: model - reference per window, averaged; the bootstrap SE of a
+    run against itself is 0; runs on other windows are refused."""
+    import numpy as np
+    from learned_part import paired_difference
+
+    from ogmbench.evaluation.evaluate import load_results
+
+    last, unknown = load_results(runs["last-frame"]), load_results(runs["all-unknown"])
+    mean, se = paired_difference(unknown, last, "IS_5->30_best")
+    want = np.mean(np.subtract(unknown.per_window["IS_5->30_best"],
+                               last.per_window["IS_5->30_best"]))
+    assert mean == pytest.approx(want) and mean != 0 and se > 0
+    assert paired_difference(last, last, "IS_5->15_best") == (0.0, 0.0)
+    with pytest.raises(ValueError, match="other windows"):
+        paired_difference(load_results(runs["last-frame (4 windows)"]), last, "IS_5->30_best")
