@@ -567,3 +567,62 @@ def test_bad_input_device_is_one_line(make_store, tmp_path):
     assert r.exit_code == 2 and "Traceback" not in r.output
     assert "--device 'banana' is not a torch device" in r.output
     assert not (tmp_path / "r.json").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# Truth transforms made once per frame (TruthTransforms): the same numbers, bounded memory
+# --------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("config", [
+    EvalConfig(batch_size=4, bootstrap_resamples=50),
+    EvalConfig(batch_size=3, stride=2, samples=3, bootstrap_resamples=50,
+               empty_class_rule="zero_if_both_empty", occupied_threshold=0.7, free_threshold=0.3),
+], ids=["stride1", "stride2-rule-thresholds"])
+def test_reusing_truth_transforms_changes_no_number(make_store, monkeypatch, config):
+    """Every metric and per-window value of a run, bit for bit, with the truth transforms kept
+    across batches and without (each pair scored by image_similarity, as before); for a
+    deterministic model (one grid repeated over the frames) and a stochastic one."""
+    import functools
+
+    from ogmbench.evaluation import evaluate as evaluate_module
+
+    store = make_store({"a": SceneSpec(frames=44), "b": SceneSpec(frames=40),
+                        "empty": SceneSpec(frames=37, occupied=False)})
+    plain_scoring = functools.partial(evaluate_module.score_batches, reuse_transforms=False)
+    for model in (LastFrame(), OracleSampler(store)):
+        cached = evaluate(model, store, config, progress=False).to_dict()
+        with monkeypatch.context() as patched:
+            patched.setattr(evaluate_module, "score_batches", plain_scoring)
+            plain = evaluate(model, store, config, progress=False).to_dict()
+        for key in ("windows", "metrics", "per_window"):
+            assert json.dumps(cached[key], sort_keys=True) == json.dumps(plain[key], sort_keys=True)
+        assert cached["windows"]["count"] == (19 if config.stride == 1 else 10)
+
+
+def test_truth_transforms_hold_only_frames_later_windows_can_use(make_store):
+    from ogmbench.evaluation.evaluate import TruthTransforms
+    from ogmbench.models.windows import WindowConfig
+
+    store = make_store({"a": SceneSpec(frames=44, gaps_after=(20,)), "b": SceneSpec(frames=40)})
+    config = EvalConfig(stride=2, future=10, is_horizons=(10,), acc_frame=10,
+                        motion_horizon_s=0.5)
+    ds = WindowDataset(store, "test", WindowConfig(past=5, future=10, stride=2))
+    batches = [ds.read_batch(range(i, min(i + 3, len(ds)))) for i in range(0, len(ds), 3)]
+
+    def check(batches, bound):
+        cache = TruthTransforms(config)
+        for batch in batches:
+            truth = batch["future"]["ogm"]
+            got = cache.for_batch(truth, batch["scene"], batch["start"].tolist())
+            fresh = metrics.lane_transforms(truth.reshape(-1, *truth.shape[2:]))
+            np.testing.assert_array_equal(got.dist_t[got.index], fresh.dist_t)
+            frames = {(scene, start + 5 + t) for t in range(10)
+                      for scene, start in zip(batch["scene"], batch["start"].tolist())}
+            assert len(got.dist_t) == len(frames)   # one row per distinct truth frame
+            if bound:   # in order: only frames the next windows of the last scene can score
+                scene, start = batch["scene"][-1], int(batch["start"][-1])
+                assert all(s == scene and t >= start + 2 + 5 for s, t in cache.held)
+                assert len(cache.held) <= 10 - 2
+
+    check(batches, bound=True)
+    check(batches[::-1], bound=False)   # out of order: transformed again, never wrong

@@ -12,7 +12,9 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.ndimage import distance_transform_cdt
 
-from ogmbench.evaluation.metrics import CLASS_NAMES, image_similarity, occupied_accuracy
+from ogmbench.evaluation.metrics import (CLASS_NAMES, image_similarity,
+                                        image_similarity_of_transforms, lane_transforms,
+                                        occupied_accuracy)
 
 OCC, FREE = 0.85, 0.20
 RULES = ("reference", "zero_if_both_empty")
@@ -397,3 +399,129 @@ def test_pred_stats_count_classes_and_values_outside_the_range_in_the_is_pass():
     _, stats = image_similarity(nan, truth, pred_stats=True)       # counted, not raised
     assert stats.invalid[1] == ((nan[1] < 0) | (nan[1] > 1) | np.isnan(nan[1])).sum()
     assert stats.invalid[0] == ((pred[0] < 0) | (pred[0] > 1)).sum()
+
+
+# ---------------------------------------------------------------------------------------------
+# Precomputed transforms: lane_transforms + image_similarity_of_transforms
+# ---------------------------------------------------------------------------------------------
+
+# pred may hold values outside [0, 1] and NaN (counted by pred_stats); truth must be finite
+PRED_VALUES = CELL_VALUES + [-0.5, 1.5, np.nan]
+THRESHOLDS = [(OCC, FREE), (0.5, 0.5), (0.9, 0.1)]
+
+
+@st.composite
+def transform_stacks(draw):
+    """(pred, truth, repeats): stacks of N grids of one shape, each in a dtype of its own, and
+    pred with runs of repeated grids (what ``share_repeats`` shares)."""
+    n = draw(st.integers(1, 6))
+    h = draw(st.integers(1, 10))
+    w = draw(st.integers(1, 10))
+
+    def stack(values, dtype):
+        if dtype == np.uint8:
+            return draw(hnp.arrays(np.uint8, (n, h, w)))
+        cells = hnp.arrays(np.float64, (n, h, w), elements=st.sampled_from(values))
+        return draw(cells).astype(dtype)
+
+    dtypes = st.sampled_from([np.float64, np.float32, np.uint8])
+    pred = stack(PRED_VALUES, draw(dtypes))
+    truth = stack(CELL_VALUES, draw(dtypes))
+    for i in range(1, n):   # some grids repeat the one before them
+        if draw(st.booleans()):
+            pred[i] = pred[i - 1]
+    return pred, truth
+
+
+def assert_same_scores(got, want):
+    """Bit-identical totals, parts and PredStats of two ``(total, parts, stats)``."""
+    (total, parts, stats), (want_total, want_parts, want_stats) = got, want
+    np.testing.assert_array_equal(total, want_total, strict=True)
+    np.testing.assert_array_equal(parts, want_parts, strict=True)
+    np.testing.assert_array_equal(stats.class_counts, want_stats.class_counts)
+    np.testing.assert_array_equal(stats.invalid, want_stats.invalid)
+
+
+@settings(max_examples=150, deadline=None)
+@given(transform_stacks(), st.sampled_from(RULES), st.sampled_from(THRESHOLDS), st.booleans())
+def test_scores_from_transforms_equal_image_similarity_bit_for_bit(stacks, rule, thresholds, share):
+    pred, truth = stacks
+    occ, free = thresholds
+    opts = dict(occupied_threshold=occ, free_threshold=free)
+    valid_range = (0.0, 1.0)
+    want = image_similarity(pred, truth, per_class=True, pred_stats=True, valid_range=valid_range,
+                            empty_class_rule=rule, **opts)
+    pred_t = lane_transforms(pred, valid_range=valid_range, share_repeats=share, **opts)
+    truth_t = lane_transforms(truth, **opts)
+    got = image_similarity_of_transforms(pred_t, truth_t, per_class=True, pred_stats=True,
+                                         empty_class_rule=rule)
+    assert_same_scores(got, want)
+    if share:   # one row per run of bit-equal grids
+        runs = 1 + sum(pred[i].tobytes() != pred[i - 1].tobytes() for i in range(1, len(pred)))
+        assert len(pred_t.dist_t) == runs
+    np.testing.assert_array_equal(     # the plain total, without per_class and pred_stats
+        image_similarity_of_transforms(lane_transforms(truth, **opts), truth_t,
+                                       empty_class_rule=rule),
+        image_similarity(truth, truth, empty_class_rule=rule, **opts), strict=True)
+
+
+def test_transforms_rows_serve_many_pairs_as_the_evaluator_uses_them():
+    """Truth frames reused by overlapping windows (an index into distinct rows) and a forecast
+    that repeats one grid score exactly as the expanded stacks do, on both lane widths."""
+    from ogmbench.evaluation.metrics import LaneTransforms
+
+    rng = np.random.default_rng(21)
+    for shape in [(32, 24), (200, 70)]:   # uint8 lanes; H + W > 256: uint16 lanes
+        frames = np.stack([make_grid(rng, shape, "ogm") for _ in range(6)]).astype(np.float32)
+        index = np.array([0, 1, 2, 1, 2, 3, 2, 3, 4, 5, 5, 0], dtype=np.intp)
+        rows = lane_transforms(frames)
+        truth_t = LaneTransforms(rows.dist_t, index, rows.invalid, rows.thresholds)
+        pred = np.repeat(frames[[3, 0]], 6, axis=0)        # two "windows", one grid each
+        pred_t = lane_transforms(pred, valid_range=(0, 1), share_repeats=True)
+        assert pred_t.index.tolist() == [0] * 6 + [1] * 6 and len(pred_t.dist_t) == 2
+        for rule in RULES:
+            want = image_similarity(pred, frames[index], per_class=True, pred_stats=True,
+                                    empty_class_rule=rule)
+            assert_same_scores(image_similarity_of_transforms(
+                pred_t, truth_t, per_class=True, pred_stats=True, empty_class_rule=rule), want)
+            np.testing.assert_allclose(want[0], [oracle_parts(p, t, rule=rule).sum()
+                                                 for p, t in zip(pred, frames[index])],
+                                       rtol=0, atol=1e-9)
+        # a row is the kernel's transform: lane c is the taxicab transform of class c
+        dist = rows.dist_t[0].reshape(shape[1], shape[0], 4)
+        p = frames[0]
+        for c, mask in enumerate((p >= OCC, (p >= FREE) & (p < OCC), p < FREE)):
+            if mask.any():
+                np.testing.assert_array_equal(dist[:, :, c].T,
+                                              distance_transform_cdt(~mask, metric="taxicab"))
+
+
+def test_transforms_refuse_bad_input_as_image_similarity_does():
+    from ogmbench.evaluation.metrics import LaneTransforms
+
+    good = lane_transforms(np.full((3, 4, 4), 0.5))
+    nan = np.full((3, 4, 4), 0.5)
+    nan[2, 1, 1] = np.nan
+    with pytest.raises(ValueError, match=r"truth contains NaN or infinite values.*index 2"):
+        image_similarity_of_transforms(good, lane_transforms(nan))
+    with pytest.raises(ValueError, match=r"pred contains NaN.*index 2"):
+        image_similarity_of_transforms(lane_transforms(nan), good)
+    _, stats = image_similarity_of_transforms(lane_transforms(nan), good, pred_stats=True)
+    assert stats.invalid.tolist() == [0, 0, 1]                    # counted, not raised
+    with pytest.raises(ValueError, match="thresholds"):
+        image_similarity_of_transforms(lane_transforms(np.full((3, 4, 4), 0.5), free_threshold=0.3),
+                                       good)
+    with pytest.raises(ValueError, match="as many grids"):
+        image_similarity_of_transforms(lane_transforms(np.full((2, 4, 4), 0.5)), good)
+    with pytest.raises(ValueError, match="LaneTransforms"):
+        image_similarity_of_transforms(np.full((3, 4, 4), 0.5), good)
+    with pytest.raises(ValueError, match="empty_class_rule"):
+        image_similarity_of_transforms(good, good, empty_class_rule="both")
+    with pytest.raises(ValueError, match="index must lie"):
+        LaneTransforms(good.dist_t, np.array([0, 3], np.intp), good.invalid, good.thresholds)
+    with pytest.raises(ValueError, match="lane dtype"):
+        LaneTransforms(good.dist_t.astype(np.uint16), good.index, good.invalid, good.thresholds)
+    with pytest.raises(ValueError, match="dtype"):
+        lane_transforms(np.zeros((4, 4), np.int64))
+    with pytest.raises(ValueError, match="free_threshold"):
+        lane_transforms(GOOD, free_threshold=0.9)

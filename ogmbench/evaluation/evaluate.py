@@ -66,7 +66,7 @@ from ogmbench.outputs import check_output
 # EvalConfig, is_key, summarize and scene_bootstrap_se are defined in protocol.py and
 # summary.py; they are named here too, as the evaluator's public names.
 __all__ = ["EvalConfig", "FrameScores", "evaluate", "evaluate_model", "best_of_k", "frame_scores",
-           "score_frames", "missing_classes",
+           "score_frames", "missing_classes", "TruthTransforms",
            "scene_bootstrap_se", "summarize", "is_key", "load_results", "read_results",
            "write_results", "Results", "ResultsFormatError", "RESULTS_FORMAT",
            "RESULTS_FORMAT_VERSION"]
@@ -101,8 +101,8 @@ class FrameScores:
 
 
 def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
-                 valid_range: tuple[float, float] = (-PRED_TOLERANCE, 1.0 + PRED_TOLERANCE)
-                 ) -> FrameScores:
+                 valid_range: tuple[float, float] = (-PRED_TOLERANCE, 1.0 + PRED_TOLERANCE),
+                 truth_transforms: metrics.LaneTransforms | None = None) -> FrameScores:
     """IS per frame and class, and Acc at ``config.acc_frame``, for every sample; the missing
     classes and the range of the prediction come from the IS pass itself (its classification
     visits every predicted cell), so the prediction is read once.
@@ -110,6 +110,11 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
     :param pred: <np.float32: B, K, F, H, W> predicted probabilities.
     :param truth: <np.float32: B, F, H, W> ground truth.
     :param valid_range: predicted values outside it (or NaN) count in ``pred_invalid``.
+    :param truth_transforms: the lane transforms of ``truth.reshape(B * F, H, W)`` made with
+        ``config``'s thresholds (:class:`TruthTransforms`, which keeps them across batches);
+        the prediction's are then made once per distinct grid too (a deterministic model
+        repeats one grid over the frames). None: every pair is scored by ``image_similarity``
+        afresh. Both give the same numbers bit for bit.
     """
     b, k, f, h, w = pred.shape
     opts = config.metric_options()
@@ -119,9 +124,19 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
     missing = np.empty((b, k, f, len(IS_CLASSES)), bool)
     invalid = 0
     for s in range(k):  # one sample at a time keeps memory at one (B*F, H, W) stack
-        total, by_class, stats = metrics.image_similarity(
-            np.ascontiguousarray(pred[:, s].reshape(b * f, h, w)), truth_frames, per_class=True,
-            pred_stats=True, valid_range=valid_range, **opts)
+        sample = np.ascontiguousarray(pred[:, s].reshape(b * f, h, w))
+        if truth_transforms is None:
+            total, by_class, stats = metrics.image_similarity(
+                sample, truth_frames, per_class=True, pred_stats=True, valid_range=valid_range,
+                **opts)
+        else:
+            pred_transforms = metrics.lane_transforms(
+                sample, occupied_threshold=config.occupied_threshold,
+                free_threshold=config.free_threshold, valid_range=valid_range,
+                share_repeats=True)
+            total, by_class, stats = metrics.image_similarity_of_transforms(
+                pred_transforms, truth_transforms, per_class=True, pred_stats=True,
+                empty_class_rule=config.empty_class_rule)
         totals[:, s] = np.asarray(total, dtype=np.float64).reshape(b, f)
         parts[:, s] = np.asarray(by_class, dtype=np.float64).reshape(b, f, len(IS_CLASSES))
         missing[:, s] = (stats.class_counts == 0).reshape(b, f, len(IS_CLASSES))
@@ -168,6 +183,61 @@ def missing_classes(pred: np.ndarray, config: EvalConfig) -> np.ndarray:
     has_free = (flat < free).any(axis=-1)
     has_occluded = ((flat >= free) & (flat < occ)).any(axis=-1)
     return ~np.stack([has_occupied, has_occluded, has_free], axis=-1)
+
+
+class TruthTransforms:
+    """The lane transforms of the truth frames (``metrics.lane_transforms``), each made once and
+    kept while a later window can still score against it.
+
+    A truth frame is (scene, store frame index): window (scene, start) scores frames
+    ``start + P .. start + P + F - 1``, so at stride s < F a frame is in the future of up to
+    F / s windows. Windows come ordered by scene, then start (``WindowDataset``): after a batch
+    whose last window is (scene, start), the next window's first future frame is at least
+    ``start + s + P`` of that scene or in a later scene, so every other frame is dropped and
+    at most F - s frames are held between batches. Windows in another order would only be
+    transformed again, never scored wrong: a frame's transform depends on its values alone,
+    and the store is unchanged through a run (``OgmStore.check_unchanged``).
+    """
+
+    def __init__(self, config: EvalConfig):
+        self.past, self.stride = config.past, config.stride
+        self.thresholds = (float(config.occupied_threshold), float(config.free_threshold))
+        # (scene, frame) -> (<lane: W, H*4> transform, values not finite)
+        self.held: dict[tuple[str, int], tuple[np.ndarray, int]] = {}
+
+    def for_batch(self, truth: np.ndarray, scenes: list, starts: list) -> metrics.LaneTransforms:
+        """The transforms of a batch's truth frames, made for the frames not held yet.
+
+        :param truth: <np.float32: B, F, H, W> the batch's ``future["ogm"]``.
+        :param scenes: B scene names; ``starts``: B start frames, of the batch's windows.
+        :return: ``LaneTransforms`` of ``truth.reshape(B * F, H, W)``, one row per distinct frame.
+        """
+        b, f, h, w = truth.shape
+        keys = [(scene, int(start) + self.past + t) for scene, start in zip(scenes, starts)
+                for t in range(f)]
+        first_at: dict[tuple[str, int], int] = {}   # each distinct frame, in order, at its first
+        for n, key in enumerate(keys):              # position in the batch
+            first_at.setdefault(key, n)
+        new = [key for key in first_at if key not in self.held]
+        if new:
+            occupied, free = self.thresholds
+            grids = truth.reshape(b * f, h, w)[[first_at[key] for key in new]]
+            made = metrics.lane_transforms(grids, occupied_threshold=occupied, free_threshold=free)
+            for key, dist_t, bad in zip(new, made.dist_t, made.invalid.tolist()):
+                self.held[key] = (dist_t.copy(), bad)   # its own memory, freed when dropped
+        row = {key: m for m, key in enumerate(first_at)}
+        batch = metrics.LaneTransforms(
+            dist_t=np.stack([self.held[key][0] for key in first_at]),
+            index=np.array([row[key] for key in keys], dtype=np.intp),
+            invalid=np.array([self.held[key][1] for key in first_at], dtype=np.int64),
+            thresholds=self.thresholds)
+        self._drop_unreachable(scenes[-1], int(starts[-1]))
+        return batch
+
+    def _drop_unreachable(self, scene: str, start: int) -> None:
+        first = start + self.stride + self.past   # the next window's first future frame
+        for key in [key for key in self.held if key[0] != scene or key[1] < first]:
+            del self.held[key]
 
 
 @dataclass
@@ -302,10 +372,17 @@ def make_loader(model: Forecaster, store: OgmStore, config: EvalConfig
 
 
 def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tuple,
-                  config: EvalConfig, progress: bool = True) -> _Scored:
-    """Predict every batch (past frames only) and score it against its future."""
+                  config: EvalConfig, progress: bool = True, reuse_transforms: bool = True
+                  ) -> _Scored:
+    """Predict every batch (past frames only) and score it against its future.
+
+    :param reuse_transforms: make each truth frame's distance transforms once for all the
+        windows that score it (:class:`TruthTransforms`); False: every pair afresh, as before.
+        The scores are the same bit for bit.
+    """
     k = config.samples if model.stochastic else 1
     gathered = _Accumulator()
+    truth_cache = TruthTransforms(config) if reuse_transforms else None
     dataset = loader.dataset
     scorer = (agent_metrics.AgentScorer(dataset, config.occupied_threshold) if config.agent_metrics
               and getattr(dataset, "has_boxes", False) else None)
@@ -335,7 +412,9 @@ def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tup
             pred = _check_prediction(pred, model, b, k, config.future, hw)
             t0 = time.perf_counter()
             truth = batch["future"]["ogm"].numpy()
-            scores = score_frames(pred, truth, config)
+            truth_t = (None if truth_cache is None else
+                       truth_cache.for_batch(truth, batch["scene"], batch["start"].tolist()))
+            scores = score_frames(pred, truth, config, truth_transforms=truth_t)
             _check_range(scores, pred, model)
             is_total, is_parts, acc, missing = (scores.is_total, scores.is_parts, scores.acc,
                                                 scores.missing)

@@ -22,6 +22,12 @@ contiguous vectors. A sweep along axis 0 then updates whole rows with SIMD min/a
 along the other axis runs on the cell-wise transpose (one 4-byte move per cell), so both sweeps
 vectorize. The transform is 0 exactly on class cells, so the sums ``d`` needs come from one
 final pass over the two transposed transforms, each masked by the other grid's zeros.
+
+A grid's transforms depend on that grid alone, so a grid scored in many pairs needs them once:
+:func:`lane_transforms` makes them (:class:`LaneTransforms`) and
+:func:`image_similarity_of_transforms` runs only that final pass, with the same kernels as
+:func:`image_similarity`, so the numbers are the same bit for bit. The evaluator uses this for
+truth frames, each in the future of up to F windows, and for forecasts that repeat one grid.
 """
 from __future__ import annotations
 
@@ -37,8 +43,11 @@ from numba import njit, prange, uintp
 __all__ = [
     "CLASS_NAMES",
     "EMPTY_CLASS_RULES",
+    "LaneTransforms",
     "PredStats",
     "image_similarity",
+    "image_similarity_of_transforms",
+    "lane_transforms",
     "occupied_accuracy",
 ]
 
@@ -64,6 +73,55 @@ class PredStats:
 
     class_counts: np.ndarray
     invalid: np.ndarray
+
+
+@dataclass(frozen=True)
+class LaneTransforms:
+    """N grids as the IS kernels see them, made once by :func:`lane_transforms` and scored in
+    any number of pairs by :func:`image_similarity_of_transforms`.
+
+    Grid n is row ``index[n]`` of ``dist_t``, so a grid that recurs (a truth frame in the
+    future of several windows, a forecast repeated over its frames) is held once.
+
+    :param dist_t: <np.uint8 | np.uint16: M, W, H*4> per distinct grid its transposed lane
+        transforms: ``dist_t[m, j, 4 * i + c]`` is the Manhattan distance from cell (i, j) to the
+        nearest class-c cell (``CLASS_NAMES`` order; lane 3 is padding), the lane maximum where
+        the grid has no class-c cell. The lane dtype is the one of ``_lane_types(H, W)``.
+    :param index: <np.intp: N> grid n's row of ``dist_t``.
+    :param invalid: <np.int64: M> per row, values outside ``valid_range`` or NaN.
+    :param thresholds: (occupied_threshold, free_threshold) the cells were classed with.
+    :param valid_range: (low, high) probabilities ``invalid`` counts values outside of;
+        None: it counts the values that are not finite.
+    """
+
+    dist_t: np.ndarray
+    index: np.ndarray
+    invalid: np.ndarray
+    thresholds: tuple[float, float]
+    valid_range: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        # the kernels index without bounds checks: refuse a malformed record here
+        d = self.dist_t
+        if (d.ndim != 3 or d.shape[2] % _N_LANES or not d.flags.c_contiguous
+                or d.dtype != _lane_types(d.shape[2] // _N_LANES, d.shape[1])[0]):
+            raise ValueError(f"dist_t must be a C-contiguous (M, W, H*{_N_LANES}) array of the "
+                             f"grid's lane dtype, got {d.dtype} {d.shape}")
+        if self.index.dtype != np.intp or self.index.ndim != 1:
+            raise ValueError(f"index must be a 1-D np.intp array, got {self.index.dtype} "
+                             f"{self.index.shape}")
+        if self.index.size and not 0 <= self.index.min() <= self.index.max() < len(d):
+            raise ValueError(f"index must lie in 0..{len(d) - 1}")
+        if self.invalid.shape != (len(d),):
+            raise ValueError(f"invalid must have shape ({len(d)},), got {self.invalid.shape}")
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the grids."""
+        return self.dist_t.shape[2] // _N_LANES, self.dist_t.shape[1]
+
+    def __len__(self) -> int:
+        return len(self.index)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,6 +266,58 @@ def _direction_score(cell_sum, n_from, n_to, far, rule):
 
 
 @njit(cache=True)
+def _transform_grid(p, occupied_from, free_below, low, high, cell_codes, seeds, cells, dist_t,
+                    cells_t):
+    """The transposed lane transform of one grid: class its cells into seeds, sweep along
+    axis 0, transpose cell-wise, sweep along the new axis 0.
+
+    :param p: <number: H, W> grid; thresholds and [low, high] as in ``_classify_to_lanes``.
+    :param cell_codes: <np.uint32 or np.uint64: 3> packed seeds of occupied, occluded, free.
+    :param seeds: <lane: H, W*4> scratch, ``cells`` its <cell: H, W> view.
+    :param dist_t: <lane: W, H*4> output, ``cells_t`` its <cell: W, H> view.
+    :return: values of p outside [low, high] or NaN.
+    """
+    bad = _classify_to_lanes(p, occupied_from, free_below, low, high, cells, cell_codes[0],
+                             cell_codes[1], cell_codes[2])
+    _sweep_axis0(seeds)
+    _transpose_cells(cells, cells_t)
+    _sweep_axis0(dist_t)
+    return bad
+
+
+@njit(cache=True)
+def _parts_of_transforms(dist1_t, dist2_t, rule, sum12, sum21, zeros1, zeros2, out_parts,
+                         out_counts):
+    """Per-class IS parts of two grids from their transposed lane transforms,
+    ``out_parts[c] = d(m1, m2, c) + d(m2, m1, c)``.
+
+    :param dist1_t: <lane: W, H*4> of grid 1 (``_transform_grid``); ``dist2_t`` of grid 2.
+    :param sum12, sum21, zeros1, zeros2: <sum: H*4> scratch (see ``_cross_sums``).
+    :param out_parts: <np.float64: 3> output.
+    :param out_counts: <np.int64: 3+> output, grid 1's cells occupied, occluded, free in its
+        first 3 entries (the others are left as they are).
+    """
+    n_cols = dist1_t.shape[0]
+    n_rows = dist1_t.shape[1] // _N_LANES
+    # sum21[k]: transform of grid 1 summed over grid 2's cells -> numerator of d(m2, m1, c)
+    _cross_sums(dist1_t, dist2_t, sum21, sum12, zeros1, zeros2)
+    far = float(n_rows + n_cols)
+    for c in range(3):
+        s12 = 0
+        s21 = 0
+        count1 = 0
+        count2 = 0
+        for k in range(c, sum12.shape[0], _N_LANES):
+            s12 += sum12[k]
+            s21 += sum21[k]
+            count1 += zeros1[k]
+            count2 += zeros2[k]
+        out_parts[c] = (_direction_score(s12, count1, count2, far, rule)
+                        + _direction_score(s21, count2, count1, far, rule))
+        out_counts[c] = count1
+
+
+@njit(cache=True)
 def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts, out_stats):
     """Per-class IS parts of one pair, ``out_parts[c] = d(m1, m2, c) + d(m2, m1, c)``.
 
@@ -227,35 +337,13 @@ def _pair_parts(p1, p2, thresholds, cell_codes, rule, work, out_parts, out_stats
     """
     (seeds1, seeds2, cells1, cells2, dist1_t, dist2_t, cells1_t, cells2_t, sum12, sum21,
      zeros1, zeros2) = work
-    n_rows, n_cols = p1.shape
     occupied_from, free_below, low, high, low2, high2 = thresholds
-    bad1 = _classify_to_lanes(p1, occupied_from, free_below, low, high, cells1,
-                              cell_codes[0], cell_codes[1], cell_codes[2])
-    bad2 = _classify_to_lanes(p2, occupied_from, free_below, low2, high2, cells2,
-                              cell_codes[0], cell_codes[1], cell_codes[2])
-    _sweep_axis0(seeds1)
-    _sweep_axis0(seeds2)
-    _transpose_cells(cells1, cells1_t)
-    _transpose_cells(cells2, cells2_t)
-    _sweep_axis0(dist1_t)
-    _sweep_axis0(dist2_t)
-    # sum21[k]: transform of grid 1 summed over grid 2's cells -> numerator of d(m2, m1, c)
-    _cross_sums(dist1_t, dist2_t, sum21, sum12, zeros1, zeros2)
-    far = float(n_rows + n_cols)
-    for c in range(3):
-        s12 = 0
-        s21 = 0
-        count1 = 0
-        count2 = 0
-        for k in range(c, sum12.shape[0], _N_LANES):
-            s12 += sum12[k]
-            s21 += sum21[k]
-            count1 += zeros1[k]
-            count2 += zeros2[k]
-        out_parts[c] = (_direction_score(s12, count1, count2, far, rule)
-                        + _direction_score(s21, count2, count1, far, rule))
-        out_stats[c] = count1
-    out_stats[3] = bad1
+    out_stats[3] = _transform_grid(p1, occupied_from, free_below, low, high, cell_codes, seeds1,
+                                   cells1, dist1_t, cells1_t)
+    bad2 = _transform_grid(p2, occupied_from, free_below, low2, high2, cell_codes, seeds2, cells2,
+                           dist2_t, cells2_t)
+    _parts_of_transforms(dist1_t, dist2_t, rule, sum12, sum21, zeros1, zeros2, out_parts,
+                         out_stats)
     return bad2
 
 
@@ -311,6 +399,87 @@ def _is_parts_parallel(p1, p2, thresholds, cell_codes, rule, lane_dtype, cell_dt
             for n in range(start, stop):
                 bad2[n] = _pair_parts(p1[n], p2[n], thresholds, cell_codes, rule, work,
                                       out_parts[n], out_stats[n])
+
+
+@njit(cache=True, parallel=True)
+def _transform_stack(p, occupied_from, free_below, low, high, cell_codes, lane_dtype, cell_dtype,
+                     out_dist_t, out_bad, n_chunks):
+    """``_transform_grid`` of every grid of a stack, in ``n_chunks`` contiguous chunks on
+    numba's threads; each chunk allocates its seed scratch once.
+
+    :param p: <number: N, H, W>; thresholds and [low, high] as in ``_classify_to_lanes``.
+    :param out_dist_t: <lane: N, W, H*4> output, the transposed lane transforms.
+    :param out_bad: <np.int64: N> output, each grid's values outside [low, high] or NaN.
+    """
+    n_grids, n_rows, n_cols = p.shape
+    chunk = (n_grids + n_chunks - 1) // n_chunks
+    for t in prange(n_chunks):
+        start = t * chunk
+        stop = min(start + chunk, n_grids)
+        if start < stop:
+            seeds = np.empty((n_rows, n_cols * _N_LANES), lane_dtype)
+            cells = seeds.view(cell_dtype)
+            for n in range(start, stop):
+                dist_t = out_dist_t[n]
+                out_bad[n] = _transform_grid(p[n], occupied_from, free_below, low, high,
+                                             cell_codes, seeds, cells, dist_t,
+                                             dist_t.view(cell_dtype))
+
+
+@njit(cache=True)
+def _repeats_previous(words, out):
+    """``out[n] = (words[n] == words[n - 1]).all()`` for n >= 1, ``out[0] = False``.
+
+    Compares in blocks of 256 words: the XOR-OR inside a block vectorizes, and the test after
+    each block stops at a grid's first difference, so a model whose frames all differ pays
+    little for the check.
+
+    :param words: <np.uint64 or np.uint8: N, m> the raw bytes of each grid.
+    :param out: <np.bool_: N> output.
+    """
+    n_grids, m = words.shape
+    if n_grids:
+        out[0] = False
+    for n in range(1, n_grids):
+        a = words[n]
+        b = words[n - 1]
+        same = True
+        for k0 in range(0, m, 256):
+            diff = 0
+            for k in range(k0, min(k0 + 256, m)):
+                diff |= a[k] ^ b[k]
+            if diff != 0:
+                same = False
+                break
+        out[n] = same
+
+
+@njit(cache=True, parallel=True)
+def _transform_pair_parts(dist1_t, index1, dist2_t, index2, rule, sum_dtype, out_parts,
+                          out_counts, n_chunks):
+    """``_parts_of_transforms`` of the pairs ``(dist1_t[index1[n]], dist2_t[index2[n]])``, in
+    ``n_chunks`` contiguous chunks on numba's threads.
+
+    :param dist1_t: <lane: M1, W, H*4>; ``dist2_t`` <lane: M2, W, H*4>.
+    :param index1: <np.intp: N> rows of dist1_t, within 0..M1-1 (unchecked here);
+        ``index2`` likewise.
+    :param out_parts: <np.float64: N, 3> output.
+    :param out_counts: <np.int64: N, 3> output, grid 1's class-cell counts.
+    """
+    n_pairs = index1.shape[0]
+    m = dist1_t.shape[2]
+    chunk = (n_pairs + n_chunks - 1) // n_chunks
+    for t in prange(n_chunks):
+        start = t * chunk
+        stop = min(start + chunk, n_pairs)
+        if start < stop:
+            sum12 = np.empty(m, sum_dtype)
+            sum21 = np.empty(m, sum_dtype)
+            zeros1 = np.empty(m, sum_dtype)
+            zeros2 = np.empty(m, sum_dtype)
+            for n in range(start, stop):
+                _parts_of_transforms(dist1_t[index1[n]], dist2_t[index2[n]], rule, sum12, sum21,
+                                     zeros1, zeros2, out_parts[n], out_counts[n])
 
 
 @njit(cache=True)
@@ -599,6 +768,128 @@ def image_similarity(pred, truth, *, occupied_threshold: float = 0.85, free_thre
     out = (total, parts) if per_class else (total,)
     if pred_stats:
         out += (PredStats(class_counts=stats[:, :3], invalid=stats[:, 3]),)
+    return out if len(out) > 1 else out[0]
+
+
+def lane_transforms(grids, *, occupied_threshold: float = 0.85, free_threshold: float = 0.20,
+                    valid_range: tuple[float, float] | None = None, share_repeats: bool = False,
+                    parallel: bool | None = None) -> LaneTransforms:
+    """The classes of grids and their distance transforms, the part of IS that depends on one
+    grid only, made once for scoring a grid in many pairs.
+
+    ``image_similarity_of_transforms(lane_transforms(a, valid_range=r), lane_transforms(b))``
+    equals ``image_similarity(a, b, pred_stats=True, valid_range=r)`` bit for bit, and
+    likewise with ``per_class`` and either empty-class rule: both run the same kernels.
+
+    :param grids: <np.float32 | np.float64 | np.uint8: H, W> or <...: N, H, W>, as the
+        arguments of :func:`image_similarity` (uint8 read as ``float32(q) / 255``). Each grid is
+        classed in its own dtype: the thresholds compare exactly as probabilities in every
+        dtype, so a grid classes as it would after ``image_similarity``'s widening.
+    :param occupied_threshold: class occupied from this probability up.
+    :param free_threshold: class free below this probability.
+    :param valid_range: (low, high) probabilities to count values outside of (or NaN) in
+        ``invalid``; None counts the values that are not finite.
+    :param share_repeats: a grid bit for bit equal to the one before it shares that grid's row
+        (a deterministic forecast repeats one grid over all its frames; the check costs a
+        read of the grids, far less than a transform).
+    :param parallel: run on numba's threads; default: more than one grid does.
+    :return: :class:`LaneTransforms` of the N grids (N = 1 for one (H, W) grid).
+    :raises ValueError: as ``image_similarity`` (ndim, dtype, empty grid, bad options).
+    """
+    occupied_threshold = _check_threshold(occupied_threshold, "occupied_threshold")
+    free_threshold = _check_threshold(free_threshold, "free_threshold")
+    if free_threshold > occupied_threshold:
+        raise ValueError(f"free_threshold ({free_threshold}) must not exceed occupied_threshold "
+                         f"({occupied_threshold})")
+    stack, _ = _as_stack(grids, "grids")
+    n_grids, n_rows, n_cols = stack.shape
+    index = np.arange(n_grids, dtype=np.intp)
+    if share_repeats and n_grids > 1:
+        words = stack.reshape(n_grids, -1).view(np.uint8)
+        if words.shape[1] % 8 == 0:
+            words = words.view(np.uint64)   # 8 bytes a comparison
+        repeat = np.empty(n_grids, np.bool_)
+        _repeats_previous(words, repeat)
+        if repeat.any():
+            index = np.cumsum(~repeat, dtype=np.intp) - 1
+            stack = stack[~repeat]
+    dtype = stack.dtype
+    low, high = (_finite_range(dtype) if valid_range is None
+                 else _cached_range(tuple(valid_range), dtype))
+    lane_dtype, cell_dtype, _ = _lane_types(n_rows, n_cols)
+    n_distinct = len(stack)
+    dist_t = np.empty((n_distinct, n_cols, n_rows * _N_LANES), lane_dtype)
+    invalid = np.zeros(n_distinct, np.int64)
+    if n_distinct:
+        if parallel is None:
+            parallel = n_distinct > 1
+        n_chunks = min(n_distinct, 4 * numba.get_num_threads()) if parallel else 1
+        _transform_stack(stack, _cached_threshold(occupied_threshold, dtype),
+                         _cached_threshold(free_threshold, dtype), low, high,
+                         _cell_codes(n_rows, n_cols), lane_dtype, cell_dtype, dist_t, invalid,
+                         n_chunks)
+    return LaneTransforms(dist_t, index, invalid, (occupied_threshold, free_threshold),
+                          None if valid_range is None else tuple(float(v) for v in valid_range))
+
+
+def _raise_invalid(bad: np.ndarray, transforms: LaneTransforms, name: str) -> None:
+    where = np.flatnonzero(bad)
+    if where.size:
+        what = ("NaN or infinite values" if transforms.valid_range is None
+                else f"NaN or values outside {transforms.valid_range}")
+        raise ValueError(f"{name} contains {what} (first at index {int(where[0])} of the stack)")
+
+
+def image_similarity_of_transforms(pred: LaneTransforms, truth: LaneTransforms, *,
+                                   empty_class_rule: str = "reference", per_class: bool = False,
+                                   pred_stats: bool = False, parallel: bool | None = None):
+    """:func:`image_similarity` of grid n of ``pred`` against grid n of ``truth``, from their
+    :func:`lane_transforms`: only the final pass over each pair's two transforms runs here.
+
+    :param pred: :class:`LaneTransforms` of N grids; ``truth`` likewise, same N and (H, W), and
+        classed with the same thresholds.
+    :param empty_class_rule: as in :func:`image_similarity`.
+    :param per_class: also return the per-class parts.
+    :param pred_stats: also return :class:`PredStats` of ``pred``; its ``invalid`` counts what
+        ``pred.invalid`` does (the ``valid_range`` given to ``lane_transforms``). Without it,
+        such values of ``pred`` raise.
+    :param parallel: run on numba's threads; default: more than one pair does.
+    :return: as :func:`image_similarity` for two stacks: <np.float64: N>, with ``per_class``
+        ``(total, parts <np.float64: N, 3>)``, with ``pred_stats`` the :class:`PredStats` last.
+    :raises ValueError: mismatched transforms, a bad rule, NaN or infinite truth values (or
+        outside ``truth.valid_range``), or such pred values without ``pred_stats``.
+    """
+    for transforms, name in ((pred, "pred"), (truth, "truth")):
+        if not isinstance(transforms, LaneTransforms):
+            raise ValueError(f"{name} must be LaneTransforms (from lane_transforms), got "
+                             f"{type(transforms).__name__}")
+    if len(pred) != len(truth) or pred.shape != truth.shape:
+        raise ValueError(f"pred and truth must hold as many grids of one shape, got "
+                         f"{len(pred)} of {pred.shape} and {len(truth)} of {truth.shape}")
+    if pred.thresholds != truth.thresholds:
+        raise ValueError(f"pred and truth were classed with other thresholds: {pred.thresholds} "
+                         f"and {truth.thresholds}")
+    if empty_class_rule not in _RULE_CODES:
+        raise ValueError(f"empty_class_rule must be one of {EMPTY_CLASS_RULES}, "
+                         f"got {empty_class_rule!r}")
+    pred_bad = pred.invalid[pred.index]
+    if not pred_stats:
+        _raise_invalid(pred_bad, pred, "pred")
+    _raise_invalid(truth.invalid[truth.index], truth, "truth")
+    n_pairs = len(pred)
+    parts = np.empty((n_pairs, 3), np.float64)
+    counts = np.zeros((n_pairs, 3), np.int64)   # of pred: occupied, occluded, free
+    if n_pairs:
+        if parallel is None:
+            parallel = n_pairs > 1
+        n_chunks = min(n_pairs, 4 * numba.get_num_threads()) if parallel else 1
+        _transform_pair_parts(pred.dist_t, pred.index, truth.dist_t, truth.index,
+                              _RULE_CODES[empty_class_rule], _lane_types(*pred.shape)[2], parts,
+                              counts, n_chunks)
+    total = parts[:, 0] + parts[:, 1] + parts[:, 2]  # the order of image_similarity's additions
+    out = (total, parts) if per_class else (total,)
+    if pred_stats:
+        out += (PredStats(class_counts=counts, invalid=pred_bad),)
     return out if len(out) > 1 else out[0]
 
 
