@@ -26,7 +26,7 @@ import torch
 
 from ogmbench.data.store import OgmStore, open_for_reading
 from ogmbench.errors import OgmbenchError
-from ogmbench.evaluation.evaluate import best_of_k, frame_scores, make_loader
+from ogmbench.evaluation.evaluate import TruthTransforms, best_of_k, frame_scores, make_loader
 from ogmbench.evaluation.protocol import EvalConfig
 from ogmbench.models.frames import (PROTOCOLS, ProtocolForecaster, sharpness_schedule,
                                     split_config)
@@ -83,6 +83,7 @@ def sweep_sharpness(model: ProtocolForecaster, store: OgmStore, config: EvalConf
     np.random.seed(config.seed % 2**32)
     rows = {c: {"is_short": [], "is_long": [], "acc": []} for c in pairs}
     short = min(15, config.future)
+    truth_cache = TruthTransforms(config)   # the truth side is the same for every candidate
     for batch in loader:
         outside = sorted(set(batch["scene"]) - allowed)
         if outside:  # never score a choice on a window that is not val
@@ -91,9 +92,11 @@ def sweep_sharpness(model: ProtocolForecaster, store: OgmStore, config: EvalConf
         past = {key: value.to(config.device) for key, value in batch["past"].items()}
         raw = model.predict_in_model_frame(past, config.future, k).cpu()
         truth = batch["future"]["ogm"].numpy()
+        truth_t = truth_cache.for_batch(truth, batch["scene"], batch["start"].tolist())
         for start, end in pairs:
             a = sharpness_schedule(start, end, config.future, config.future)
-            total, _, acc = frame_scores(model.finish(raw, past, k, a).numpy(), truth, config)
+            total, _, acc = frame_scores(model.finish(raw, past, k, a).numpy(), truth, config,
+                                         truth_transforms=truth_t)
             best = best_of_k(total)                                   # (B,)
             pick = np.arange(len(best))
             row = rows[(start, end)]

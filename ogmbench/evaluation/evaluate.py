@@ -152,12 +152,15 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
     return FrameScores(totals, parts, acc, missing, invalid)
 
 
-def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig
+def frame_scores(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
+                 truth_transforms: metrics.LaneTransforms | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(is_total, is_parts, acc) of :func:`score_frames`; values out of [0, 1] are scored by
-    their class, NaN or infinite ones raise ``ValueError`` (as the metrics do)."""
+    their class, NaN or infinite ones raise ``ValueError`` (as the metrics do).
+    ``truth_transforms`` as in :func:`score_frames`."""
     finite = float(np.finfo(np.float64).max)
-    scores = score_frames(pred, truth, config, valid_range=(-finite, finite))
+    scores = score_frames(pred, truth, config, valid_range=(-finite, finite),
+                          truth_transforms=truth_transforms)
     if scores.pred_invalid:
         raise ValueError("pred contains NaN or infinite values")
     return scores.is_total, scores.is_parts, scores.acc
