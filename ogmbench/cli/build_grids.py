@@ -69,10 +69,13 @@ def _names(value: str) -> tuple[str, ...]:
               help="x_min,x_max,y_min,y_max of the ego vehicle in its frame (returns inside "
                    "are dropped), or 'none'.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@click.option("--profile", is_flag=True, help="At the end, print the built scenes' time per "
+              "stage (open, read, plausibility, select, ground, ray cast, fusion, camera, map, "
+              "boxes, write), summed over the workers.")
 def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_height, sequences,
                 split, lasers, returns, out, workers, executor, address, overwrite, strict, scenes,
                 cameras, map_layers, grid_size, resolution, fusion, decay, conflict_reset, ego_body,
-                progress):
+                progress, profile):
     """Turn raw driving logs into a Zarr store of L-OGMs, camera frames and map rasters.
 
     Exit status: 0 built (per-frame faults are skipped and counted), 1 a fatal error (bad
@@ -148,6 +151,9 @@ def build_grids(dataset, dataroot, version, poses_csv, sensor_extrinsic, sensor_
     for reason, count in sorted(summary.dropped_points().items()):
         if count:
             click.echo(f"dropped points: {count} x {reason}")
+    if profile:
+        click.echo("time per stage of the built scenes:")
+        click.echo(summary.profile().table())
     for report in summary.failed:
         click.echo(f"failed scene {report.name}: {report.error}", err=True)
     if summary.failed:

@@ -16,6 +16,7 @@ from numba import njit
 from ogmbench.data.sources.base import AgentBoxes
 from ogmbench.data.store import BOX_COLUMNS, SceneBoxes
 from ogmbench.grid import GridSpec
+from ogmbench.libm import fused_multiply_add
 
 # Speed groups of MotionNet's BEV benchmark (static, <= 5 m/s, > 5 m/s), with "static" meaning
 # not faster than MOVING_SPEED (the issue's moving-agent threshold).
@@ -62,6 +63,56 @@ def points_in_boxes(points_ego: np.ndarray, boxes: AgentBoxes) -> np.ndarray:
     return count_points_in_boxes(xyz, np.ascontiguousarray(boxes.center, dtype=np.float64),
                                  np.ascontiguousarray(boxes.size, dtype=np.float64) / 2,
                                  np.ascontiguousarray(boxes.yaw, dtype=np.float64))
+
+
+def points_in_boxes_sensor(points_sensor: np.ndarray, ego_from_sensor: np.ndarray,
+                           boxes: AgentBoxes) -> np.ndarray:
+    """:func:`points_in_boxes` of a sweep given in the sensor frame: the same counts as
+    ``points_in_boxes(apply_transform(ego_from_sensor, points_sensor[:3]), boxes)`` (each point
+    moved with the same arithmetic, :func:`ego_points_finite`), without that route's five
+    full-size copies.
+
+    :param points_sensor: <np.float: 3+, n>. :param ego_from_sensor: <np.float64: 4, 4>.
+    :return: <np.int32: n_boxes>.
+    """
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=np.int32)
+    points = np.asarray(points_sensor)
+    if points.dtype not in (np.float32, np.float64) or not points.dtype.isnative:
+        points = points.astype(np.float64)
+    xyz = ego_points_finite(points, np.ascontiguousarray(ego_from_sensor, dtype=np.float64))
+    return count_points_in_boxes(xyz, np.ascontiguousarray(boxes.center, dtype=np.float64),
+                                 np.ascontiguousarray(boxes.size, dtype=np.float64) / 2,
+                                 np.ascontiguousarray(boxes.yaw, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def ego_points_finite(points, ego_from_sensor):  # pragma: no cover - numba
+    """The points moved into the ego frame, the non-finite ones dropped, as
+    ``apply_transform(ego_from_sensor, points[:3].astype(float64))`` computes each coordinate:
+    ``fma(m[i, 2], z, fma(m[i, 1], y, m[i, 0] * x)) + m[i, 3]`` (``libm.matmul``'s chain, then
+    the translation added).
+
+    :param points: <np.float: 3+, n> in the sensor frame. :param ego_from_sensor: <np.float64:
+        4, 4>. :return: <np.float64: 3, m> finite points in the ego frame, in their order.
+    """
+    n = points.shape[1]
+    m = ego_from_sensor
+    out = np.empty((3, n))
+    k = 0
+    for j in range(n):
+        x = np.float64(points[0, j])
+        y = np.float64(points[1, j])
+        z = np.float64(points[2, j])
+        ex = fused_multiply_add(m[0, 2], z, fused_multiply_add(m[0, 1], y, m[0, 0] * x)) + m[0, 3]
+        ey = fused_multiply_add(m[1, 2], z, fused_multiply_add(m[1, 1], y, m[1, 0] * x)) + m[1, 3]
+        ez = fused_multiply_add(m[2, 2], z, fused_multiply_add(m[2, 1], y, m[2, 0] * x)) + m[2, 3]
+        if np.isfinite(ex) and np.isfinite(ey) and np.isfinite(ez):
+            out[0, k] = ex
+            out[1, k] = ey
+            out[2, k] = ez
+            k += 1
+    return out[:, :k].copy()
 
 
 def boxes_in_grid(boxes: AgentBoxes, grid: GridSpec) -> np.ndarray:

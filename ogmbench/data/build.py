@@ -13,6 +13,10 @@ Per scene (:func:`build_scene`, run in a worker process or a Ray task):
 
 A sweep that cannot be read is skipped and counted (fatal with ``strict``); a frame whose sweep is
 missing is dropped, which leaves a timestamp gap that window datasets do not cross.
+
+Each scene runs under a :class:`~ogmbench.data.stages.StageClock`: its report carries the wall
+seconds of every stage (open, read, plausibility, select, ground, ray cast, fusion, camera, map,
+boxes, write), which ``build-grids --profile`` prints summed over the run.
 """
 from __future__ import annotations
 
@@ -24,13 +28,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ogmbench.config_loader import jsonable as _jsonable
-from ogmbench.data.agent_boxes import boxes_in_grid, points_in_boxes, scene_boxes
+from ogmbench.data.agent_boxes import boxes_in_grid, points_in_boxes_sensor, scene_boxes
 from ogmbench.data.fusion import FusionParams, OccupancyFilter
 from ogmbench.data.occupancy import OccupancyParams, sweep_measurement
 from ogmbench.data.sources.base import AgentBoxes, SceneInfo, Source
+from ogmbench.data.stages import StageClock
 from ogmbench.data.store import OgmStore, probability_to_uint8
 from ogmbench.errors import BuildError, FrameError, StoreError
-from ogmbench.grid import GridSpec, apply_transform
+from ogmbench.grid import GridSpec
 from ogmbench.hooks import pause_point
 
 DEFAULT_MAP_LAYERS = ("drivable_area", "ped_crossing", "stop_line")
@@ -74,6 +79,7 @@ class SceneReport:
     dropped_points: Counter = field(default_factory=Counter)
     faults: list = field(default_factory=list)          # first messages, naming their files
     error: str = ""
+    stage_seconds: dict = field(default_factory=dict)   # stage -> wall seconds (ogmbench.data.stages)
 
     def fault(self, reason: str, message: str) -> None:
         self.skipped[reason] += 1
@@ -99,20 +105,38 @@ def frame_schedule(timestamps_us: np.ndarray, interval_us: int) -> np.ndarray:
 
 
 def _resize_rgb(image: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """<np.uint8: 3, H, W> of an <np.uint8: h, w, 3> image, resized by area averaging (a view:
+    the caller copies it into the scene's camera array)."""
     import cv2
 
     small = cv2.resize(image, (grid.width, grid.height), interpolation=cv2.INTER_AREA)
-    return np.ascontiguousarray(small.transpose(2, 0, 1))
+    return small.transpose(2, 0, 1)
 
 
 def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildConfig
                 ) -> SceneReport:
-    """Build one scene into an existing store. Safe to run in another process."""
+    """Build one scene into an existing store. Safe to run in another process.
+
+    The report's ``stage_seconds`` says where the scene's wall time went
+    (:mod:`ogmbench.data.stages`)."""
     start = time.perf_counter()
     report = SceneReport(info.name, info.split)
+    clock = StageClock()
+    with clock.active():
+        t = _build_scene(source, info, store_path, config, report, clock)
+    report.frames = t
+    report.seconds = time.perf_counter() - start
+    report.stage_seconds = dict(clock.seconds)
+    return report
+
+
+def _build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildConfig,
+                 report: SceneReport, clock: StageClock) -> int:
+    """:func:`build_scene`'s work, each stage on ``clock``; returns the frames written."""
     grid = config.grid
-    reader = source.open_scene(info)
-    sweeps = reader.sweeps()
+    with clock.stage("open"):
+        reader = source.open_scene(info)
+        sweeps = reader.sweeps()
     report.sweeps = len(sweeps)
     emit = set(frame_schedule(np.array([s.timestamp_us for s in sweeps]),
                               config.frame_interval_us).tolist())
@@ -122,7 +146,9 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
     heights = set()  # the ground segmenter's origin heights, as they ran
     for i, sweep in enumerate(sweeps):
         try:
-            points = sweep.load_points()
+            with clock.stage("read"):   # the source's plausibility checks count for their own stage
+                points = sweep.load_points()
+            # select, ground and ray cast: stages inside sweep_measurement
             state, stats = sweep_measurement(points, sweep.ego_from_sensor, grid, config.occupancy)
             heights.add(round(float(sweep.ego_from_sensor[2, 3]) if config.occupancy.ground_origin_height is None
                               else float(config.occupancy.ground_origin_height), 4))
@@ -137,14 +163,17 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
         report.dropped_points["non-finite"] += stats.n_nonfinite
         report.dropped_points["within min_range of the sensor"] += stats.n_close
         report.dropped_points["on the ego body"] += stats.n_ego_body
-        filt.update(state, sweep.global_from_ego)
+        with clock.stage("fusion"):
+            filt.update(state, sweep.global_from_ego)
+            if i in emit:
+                ogm.append(probability_to_uint8(filt.probability()))
         if i in emit:
-            ogm.append(probability_to_uint8(filt.probability()))
             stamps.append(sweep.timestamp_us)
             poses.append(sweep.global_from_ego)
             frame_sweeps.append(i)
             if with_boxes:
-                frame_boxes.append(_sweep_boxes(sweep, points, grid, report, config.strict))
+                with clock.stage("boxes"):
+                    frame_boxes.append(_sweep_boxes(sweep, points, grid, report, config.strict))
     t = len(ogm)
     need = t * frame_bytes(config)
     available = available_memory()
@@ -152,50 +181,71 @@ def build_scene(source: Source, info: SceneInfo, store_path: str, config: BuildC
         raise BuildError(f"scene {info.name}: {t} frames of {grid.height}x{grid.width} cells "
                          f"need {need / 2**30:.1f} GiB, {available / 2**30:.1f} GiB available; "
                          "use a smaller --grid-size or fewer --cameras/--map-layers")
-    camera = None
-    if config.cameras:
-        camera = np.zeros((t, len(config.cameras), 3, grid.height, grid.width), dtype=np.uint8)
-        for c, channel in enumerate(config.cameras):
-            images = reader.camera_images(channel, min_size=grid.shape)
-            if not images:
-                report.skipped[f"no {channel} images (frames left black)"] += t
-                continue
-            image_ts = np.array([im.timestamp_us for im in images])
-            for k, stamp in enumerate(stamps):
-                j = int(np.argmin(np.abs(image_ts - stamp)))
-                try:
-                    camera[k, c] = _resize_rgb(images[j].load(), grid)
-                except FrameError as exc:
-                    if config.strict:
-                        raise BuildError(str(exc)) from None
-                    report.fault(f"unreadable {channel} image (frame left black)", str(exc))
-    maps = None
-    if config.map_layers:
-        rasterize = reader.map_rasterizer(grid, config.map_layers)
-        if rasterize is None:
-            report.skipped["no map for this source (map left empty)"] += t
-            maps = np.zeros((t, len(config.map_layers), grid.height, grid.width), dtype=np.uint8)
-        else:
-            maps = np.stack([rasterize(p) for p in poses]) if t else np.zeros(
-                (0, len(config.map_layers), grid.height, grid.width), dtype=np.uint8)
-    store = OgmStore.open(store_path, mode="r+")
-    try:
-        store.write_scene(
-            info.name,
-            ogm=np.stack(ogm) if t else np.zeros((0, *grid.shape), np.uint8),
-            timestamp_us=np.array(stamps, dtype=np.int64),
-            ego_pose=np.stack(poses) if t else np.zeros((0, 4, 4)),
-            split=info.split, location=info.location, camera=camera, map=maps,
-            boxes=scene_boxes(frame_boxes) if with_boxes else None,
-            sweeps=len(sweeps), skipped=dict(report.skipped), ground_origin_height_m=sorted(heights))
-    except OSError as exc:  # a full disk, a read-only file system: fatal for the whole run
-        raise StoreError(f"{store_path}: cannot write scene {info.name}: "
-                         f"{exc.strerror or exc} (the scene stays incomplete; complete scenes "
-                         "are kept and a rerun resumes)") from None
+    with clock.stage("camera"):
+        camera = _scene_camera(reader, stamps, config, report)
+    with clock.stage("map"):
+        maps = _scene_map(reader, poses, config, report)
+    with clock.stage("boxes"):
+        boxes = scene_boxes(frame_boxes) if with_boxes else None
+    with clock.stage("write"):
+        store = OgmStore.open(store_path, mode="r+")
+        try:
+            store.write_scene(
+                info.name,
+                ogm=np.stack(ogm) if t else np.zeros((0, *grid.shape), np.uint8),
+                timestamp_us=np.array(stamps, dtype=np.int64),
+                ego_pose=np.stack(poses) if t else np.zeros((0, 4, 4)),
+                split=info.split, location=info.location, camera=camera, map=maps,
+                boxes=boxes, sweeps=len(sweeps), skipped=dict(report.skipped),
+                ground_origin_height_m=sorted(heights))
+        except OSError as exc:  # a full disk, a read-only file system: fatal for the whole run
+            raise StoreError(f"{store_path}: cannot write scene {info.name}: "
+                             f"{exc.strerror or exc} (the scene stays incomplete; complete scenes "
+                             "are kept and a rerun resumes)") from None
     pause_point("build-scene-written")   # a test's stop: a scene complete, the lock held
-    report.frames = t
-    report.seconds = time.perf_counter() - start
-    return report
+    return t
+
+
+def _scene_camera(reader, stamps: list[int], config: BuildConfig, report: SceneReport
+                  ) -> np.ndarray | None:
+    """<np.uint8: T, n_cam, 3, H, W>: for each frame time and camera channel the nearest image,
+    resized to the grid (black where a channel has no image or one is unreadable); None
+    without cameras."""
+    if not config.cameras:
+        return None
+    grid, t = config.grid, len(stamps)
+    camera = np.zeros((t, len(config.cameras), 3, grid.height, grid.width), dtype=np.uint8)
+    for c, channel in enumerate(config.cameras):
+        images = reader.camera_images(channel, min_size=grid.shape)
+        if not images:
+            report.skipped[f"no {channel} images (frames left black)"] += t
+            continue
+        image_ts = np.array([im.timestamp_us for im in images])
+        for k, stamp in enumerate(stamps):
+            j = int(np.argmin(np.abs(image_ts - stamp)))
+            try:
+                camera[k, c] = _resize_rgb(images[j].load(), grid)
+            except FrameError as exc:
+                if config.strict:
+                    raise BuildError(str(exc)) from None
+                report.fault(f"unreadable {channel} image (frame left black)", str(exc))
+    return camera
+
+
+def _scene_map(reader, poses: list[np.ndarray], config: BuildConfig, report: SceneReport
+               ) -> np.ndarray | None:
+    """<np.uint8: T, n_layers, H, W>: the map layers around each frame's ego pose (zeros for a
+    source without maps); None without map layers."""
+    if not config.map_layers:
+        return None
+    grid, t = config.grid, len(poses)
+    rasterize = reader.map_rasterizer(grid, config.map_layers)
+    if rasterize is None:
+        report.skipped["no map for this source (map left empty)"] += t
+        return np.zeros((t, len(config.map_layers), grid.height, grid.width), dtype=np.uint8)
+    if not t:
+        return np.zeros((0, len(config.map_layers), grid.height, grid.width), dtype=np.uint8)
+    return np.stack([rasterize(p) for p in poses])
 
 
 def _sweep_boxes(sweep, points: np.ndarray, grid: GridSpec, report: SceneReport,
@@ -217,8 +267,7 @@ def _sweep_boxes(sweep, points: np.ndarray, grid: GridSpec, report: SceneReport,
     boxes = AgentBoxes(boxes.center[keep], boxes.size[keep], boxes.yaw[keep],
                        boxes.velocity[keep], tuple(boxes.category[i] for i in keep),
                        tuple(boxes.instance[i] for i in keep))
-    ego_points = apply_transform(sweep.ego_from_sensor, np.asarray(points, np.float64)[:3])
-    return boxes, points_in_boxes(ego_points, boxes)
+    return boxes, points_in_boxes_sensor(points, sweep.ego_from_sensor, boxes)
 
 
 def frame_bytes(config: BuildConfig) -> int:

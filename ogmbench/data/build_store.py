@@ -19,6 +19,7 @@ from ogmbench.config_loader import jsonable as _jsonable
 from ogmbench.data.build import (BuildConfig, SceneReport, available_memory, build_scene,
                                  frame_bytes)
 from ogmbench.data.sources.base import SceneInfo, Source
+from ogmbench.data.stages import StageProfile, stage_profile
 from ogmbench.data.store import OgmStore, StoreLock, is_store, remove_store
 from ogmbench.errors import BuildError, SourceError, StoreError
 
@@ -55,6 +56,13 @@ class BuildSummary:
         for r in self.built:
             total.update(r.dropped_points)
         return total
+
+    def profile(self) -> StageProfile:
+        """Where the built scenes' time went, per stage (:mod:`ogmbench.data.stages`), summed
+        over the worker processes; ``build-grids --profile`` prints its table."""
+        return stage_profile([r.stage_seconds for r in self.built], [r.seconds for r in self.built],
+                             self.seconds, frames=self.frames,
+                             sweeps=sum(r.sweeps for r in self.built))
 
 
 # A fused grid keeps a few float64 planes per cell (masses or log odds, the warped copy, ...).

@@ -13,6 +13,7 @@ import numpy as np
 
 from ogmbench.data.ground import GroundParams, segment_ground
 from ogmbench.data.raycast import RayCastParams, ray_cast_sweep
+from ogmbench.data.stages import stage
 from ogmbench.grid import GridSpec
 from ogmbench.validation import as_points, as_transform
 
@@ -106,22 +107,24 @@ def sweep_measurement(points_sensor: np.ndarray, ego_from_sensor: np.ndarray,
 
     NaN/Inf returns, returns within ``min_range`` of the sensor and returns on the ego body are
     dropped and counted; the rest are segmented (ground or not) in the sensor frame and ray cast
-    in the ego frame.
+    in the ego frame. Under a build's clock the three parts count as the stages ``select``,
+    ``ground`` and ``ray cast`` (:mod:`ogmbench.data.stages`).
 
     :param points_sensor: <np.float: 3+, n> returns in the sensor frame (x, y, z, ...).
     :param ego_from_sensor: <np.float64: 4, 4> the sensor's calibration.
     :return: (state <np.uint8: H, W> with UNKNOWN/FREE/OCCUPIED, stats).
     """
-    ego_from_sensor = as_transform(ego_from_sensor, "ego_from_sensor")
-    points = np.asarray(points_sensor)
-    if points.dtype not in (np.float32, np.float64):
-        points = as_points(points, "points_sensor")
-    elif points.ndim != 2 or points.shape[0] < 3:
-        raise ValueError(f"points_sensor must have shape (3+, n), got {points.shape}")
-    body = np.asarray(params.ego_body if params.ego_body is not None else (0.0, 0.0, 0.0, 0.0),
-                      dtype=np.float64)
-    sensor, ego, _, n_nonfinite, n_close, n_body = select_returns(
-        points, ego_from_sensor, float(params.min_range), body, params.ego_body is not None)
+    with stage("select"):
+        ego_from_sensor = as_transform(ego_from_sensor, "ego_from_sensor")
+        points = np.asarray(points_sensor)
+        if points.dtype not in (np.float32, np.float64):
+            points = as_points(points, "points_sensor")
+        elif points.ndim != 2 or points.shape[0] < 3:
+            raise ValueError(f"points_sensor must have shape (3+, n), got {points.shape}")
+        body = np.asarray(params.ego_body if params.ego_body is not None else (0.0, 0.0, 0.0, 0.0),
+                          dtype=np.float64)
+        sensor, ego, _, n_nonfinite, n_close, n_body = select_returns(
+            points, ego_from_sensor, float(params.min_range), body, params.ego_body is not None)
     stats = SweepStats(n_points=points.shape[1], n_nonfinite=n_nonfinite, n_close=n_close,
                        n_ego_body=n_body)
     height = params.ground_origin_height
@@ -129,7 +132,9 @@ def sweep_measurement(points_sensor: np.ndarray, ego_from_sensor: np.ndarray,
         height = float(ego_from_sensor[2, 3])
     ground_params = params.ground if params.ground.origin_height == height else replace(
         params.ground, origin_height=height)
-    is_ground = segment_ground(sensor, ground_params)
+    with stage("ground"):
+        is_ground = segment_ground(sensor, ground_params)
     stats.n_ground = int(np.count_nonzero(is_ground))
-    state = ray_cast_sweep(ego, is_ground, ego_from_sensor[:2, 3], grid, params.raycast)
+    with stage("ray cast"):
+        state = ray_cast_sweep(ego, is_ground, ego_from_sensor[:2, 3], grid, params.raycast)
     return state, stats

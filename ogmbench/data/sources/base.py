@@ -13,8 +13,10 @@ import hashlib
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
+import numba as nb
 import numpy as np
 
+from ogmbench.data.stages import stage
 from ogmbench.grid import GridSpec
 
 from ogmbench.errors import FrameError, SourceError  # noqa: F401  (re-exported: the sources raise them)
@@ -194,7 +196,8 @@ def decode_rgb(image: str | bytes, reduce: int, where: str) -> np.ndarray:
         bgr = cv2.imdecode(np.frombuffer(image, np.uint8), flag)
     if bgr is None:
         raise FrameError(f"{where}: image is missing or cannot be decoded")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
+    # the channel swap as OpenCV's copy, the same bytes as ``bgr[:, :, ::-1]`` copied, ~40x faster
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def hash_split(scene_name: str, fractions: tuple[float, float] = (0.7, 0.85)) -> str:
@@ -239,7 +242,64 @@ def check_sweep(points: np.ndarray, path: str, limits: SweepLimits) -> None:
     damaged); every finite |x|, |y|, |z| <= ``max_range_m``; intensity within the format's range;
     the ring index a whole number in [0, rings). A file of random bytes fails them with
     overwhelming probability (half of all random float32 values exceed 1e19).
+
+    Under a build's clock its time is the stage ``plausibility`` (:mod:`ogmbench.data.stages`).
     """
+    with stage("plausibility"):
+        pts = np.asarray(points)
+        # One compiled pass over the values says "plausible" for almost every sweep; the NumPy
+        # checks, which name the first failed check, run only where it does not.
+        if not _surely_plausible(pts, limits):
+            _check_sweep(pts, path, limits)
+
+
+def _surely_plausible(pts: np.ndarray, limits: SweepLimits) -> bool:
+    """True only where :func:`_check_sweep` passes ``pts`` (False may still pass: then it
+    decides). Each limit is compared at its float32 and its float64 value, the stricter
+    of the two, so the answer holds whichever precision NumPy compares in."""
+    if pts.ndim != 2 or pts.shape[0] < 4 or pts.dtype not in (np.float32, np.float64) \
+            or not pts.dtype.isnative:
+        return False
+    if pts.shape[1] == 0:
+        return True
+
+    def both(value: float, pick) -> float:
+        return float(pick(float(value), float(np.float32(value))))
+
+    rings = limits.rings if limits.rings is not None and pts.shape[0] > limits.ring_row else -1
+    return bool(_plausible_kernel(pts, both(limits.max_range_m, min), both(limits.intensity[0], max),
+                                  both(limits.intensity[1], min), rings, limits.ring_row))
+
+
+@nb.njit(cache=True, nogil=True)
+def _plausible_kernel(pts, max_range, lo, hi, rings, ring_row):  # pragma: no cover - numba
+    """The checks of :func:`_check_sweep` in one pass: some coordinate finite, every finite
+    ``|x|, |y|, |z| <= max_range``; intensity finite in ``[lo, hi]``; where ``rings >= 0``
+    the ring row finite, whole and in ``[0, rings)``.
+
+    :param pts: <np.float: k >= 4, n>. :return: whether every check holds.
+    """
+    n = pts.shape[1]
+    any_finite = False
+    for j in range(n):
+        for r in range(3):
+            v = np.float64(pts[r, j])
+            if np.isfinite(v):
+                any_finite = True
+                if abs(v) > max_range:
+                    return False
+        q = np.float64(pts[3, j])
+        if not np.isfinite(q) or q < lo or q > hi:
+            return False
+        if rings >= 0:
+            g = np.float64(pts[ring_row, j])
+            if not np.isfinite(g) or g < 0.0 or g >= rings or g != np.floor(g):
+                return False
+    return any_finite
+
+
+def _check_sweep(points: np.ndarray, path: str, limits: SweepLimits) -> None:
+    """:func:`check_sweep`'s checks in NumPy, raising for the first that fails."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[0] < 4:
         raise FrameError(f"{path}: implausible sweep: expected rows x, y, z, intensity, got "

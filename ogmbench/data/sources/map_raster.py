@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
 
 from ogmbench.grid import GridSpec
@@ -40,7 +41,7 @@ class MapRaster:
         self.y0 = float(y0)
         self.grid = grid
         xs, ys = grid.cell_centres()
-        self._cells_x, self._cells_y = xs.ravel(), ys.ravel()
+        self._cells_x, self._cells_y = np.ascontiguousarray(xs.ravel()), np.ascontiguousarray(ys.ravel())
 
     @staticmethod
     def bounds(positions_xy: np.ndarray, grid: GridSpec) -> tuple[float, float, int, int]:
@@ -58,15 +59,11 @@ class MapRaster:
         """<np.uint8: n_layers, H, W>: the raster at the grid's cell centres ``c`` taken to
         ``rotation @ c + translation`` (<2, 2>, <2>) in the raster's frame; 0 outside it."""
         r, t = rotation, translation
-        gx = r[0, 0] * self._cells_x + r[0, 1] * self._cells_y + t[0]
-        gy = r[1, 0] * self._cells_x + r[1, 1] * self._cells_y + t[1]
-        col = np.floor((gx - self.x0) / self.grid.resolution).astype(np.int64)
-        row = np.floor((gy - self.y0) / self.grid.resolution).astype(np.int64)
-        n, rows, cols = self.layers.shape
-        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        out = np.zeros((n, row.size), dtype=np.uint8)
-        out[:, inside] = self.layers[:, row[inside], col[inside]]
-        return out.reshape(n, *self.grid.shape)
+        out = np.zeros((self.layers.shape[0], self._cells_x.size), dtype=np.uint8)
+        _sample_cells(self.layers, self._cells_x, self._cells_y, float(r[0, 0]), float(r[0, 1]),
+                      float(r[1, 0]), float(r[1, 1]), float(t[0]), float(t[1]), self.x0, self.y0,
+                      float(self.grid.resolution), out)
+        return out.reshape(out.shape[0], *self.grid.shape)
 
     def __call__(self, global_from_ego: np.ndarray) -> np.ndarray:
         """:meth:`sample` at one ego pose <4, 4> when the raster is in the global frame: the
@@ -74,3 +71,27 @@ class MapRaster:
         ``m[:2, :2] @ (x, y) + m[:2, 3]``)."""
         m = global_from_ego
         return self.sample(m[:2, :2], m[:2, 3])
+
+
+@nb.njit(cache=True, nogil=True)
+def _sample_cells(layers, cells_x, cells_y, r00, r01, r10, r11, t0, t1, x0, y0, res, out):  # pragma: no cover - numba
+    """Nearest-cell lookup of every grid cell in one pass (the arithmetic of NumPy's
+    ``r00 * x + r01 * y + t0`` and ``floor((gx - x0) / res)`` per element, the same bits)::
+
+        gx = r00 * cells_x + r01 * cells_y + t0;  gy = r10 * cells_x + r11 * cells_y + t1
+        col, row = floor((gx - x0) / res), floor((gy - y0) / res)
+        out[:, k] = layers[:, row, col] where (row, col) lies in the raster, else left as is
+
+    :param layers: <np.uint8: n_layers, rows, cols>; :param cells_x, cells_y: <np.float64: m>
+        cell centres; :param out: <np.uint8: n_layers, m>, zeros, filled in place.
+    """
+    n, rows, cols = layers.shape
+    for k in range(cells_x.shape[0]):
+        gx = r00 * cells_x[k] + r01 * cells_y[k] + t0
+        gy = r10 * cells_x[k] + r11 * cells_y[k] + t1
+        col = np.floor((gx - x0) / res)
+        row = np.floor((gy - y0) / res)
+        if row >= 0 and row < rows and col >= 0 and col < cols:
+            i, j = int(row), int(col)
+            for layer in range(n):
+                out[layer, k] = layers[layer, i, j]
