@@ -72,6 +72,7 @@ def test_demo_writes_everything_into_one_folder(tmp_path):
     for path in (out / "figures").iterdir():
         assert path.stat().st_size > 1000
     assert "leaderboard:" in r.output and "done in" in r.output
+    assert "one-time compilation (numba, cached for later runs): " in r.output
     # learned models without a shipped or given checkpoint are skipped and said so, never
     # scored on random weights
     for name in available_forecasters():

@@ -41,4 +41,6 @@ def demo(out, scenes, seconds, seed, workers, checkpoints, max_windows, progress
     for path in result.figures:
         click.echo(f"figure: {path}")
     steps = ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items())
-    click.echo(f"done in {time.perf_counter() - start:.0f} s ({steps})")
+    wall = time.perf_counter() - start
+    click.echo(f"done in {wall:.0f} s ({steps})")
+    click.echo(result.compile_line(wall))

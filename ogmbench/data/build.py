@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from ogmbench.compile_time import CompileStats
 from ogmbench.config_loader import jsonable as _jsonable
 from ogmbench.data.agent_boxes import boxes_in_grid, points_in_boxes_sensor, scene_boxes
 from ogmbench.data.fusion import FusionParams, OccupancyFilter
@@ -80,6 +81,8 @@ class SceneReport:
     faults: list = field(default_factory=list)          # first messages, naming their files
     error: str = ""
     stage_seconds: dict = field(default_factory=dict)   # stage -> wall seconds (ogmbench.data.stages)
+    # numba compiles of the process that built the scene, while it did (build_store sets it)
+    compiles: CompileStats | None = None
 
     def fault(self, reason: str, message: str) -> None:
         self.skipped[reason] += 1

@@ -15,6 +15,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from ogmbench.compile_time import CompileStats, record_compiles
 from ogmbench.config_loader import jsonable as _jsonable
 from ogmbench.data.build import (BuildConfig, SceneReport, available_memory, build_scene,
                                  frame_bytes)
@@ -56,6 +57,11 @@ class BuildSummary:
         for r in self.built:
             total.update(r.dropped_points)
         return total
+
+    def compiles(self) -> list[CompileStats]:
+        """The numba compiles of every scene's process while it built the scene (built and
+        failed scenes), for :func:`ogmbench.compile_time.total_over_processes`."""
+        return [r.compiles for r in (*self.built, *self.failed) if r.compiles is not None]
 
     def profile(self) -> StageProfile:
         """Where the built scenes' time went, per stage (:mod:`ogmbench.data.stages`), summed
@@ -207,10 +213,13 @@ def select_scenes(infos: list[SceneInfo], scenes: list[str] | None
 
 def _run_scene(args):
     source, info, store_path, config = args
-    try:
-        return build_scene(source, info, store_path, config)
-    except BuildError as exc:
-        return SceneReport(info.name, info.split, error=str(exc))
+    with record_compiles() as compiles:
+        try:
+            report = build_scene(source, info, store_path, config)
+        except BuildError as exc:
+            report = SceneReport(info.name, info.split, error=str(exc))
+    report.compiles = compiles
+    return report
 
 
 def build_store(source: Source, out: str | Path, config: BuildConfig = BuildConfig(), *,

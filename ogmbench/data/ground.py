@@ -339,7 +339,11 @@ def fit_planes(x, y, z, cell, start, n_cells, column_height, column_spread, n_se
     tall = np.empty(n_cells, np.bool_)
     fill = np.empty(n_sectors, np.int64)
     planes = np.empty((n_bins, 6))   # every entry is written below
-    planes[:, :2] = centres
+    # element by element, not ``planes[:, :2] = centres``: an array-to-slice assignment makes
+    # numba compile its shape-mismatch message (string formatting, about 2 s on a cold cache)
+    for b in range(n_bins):
+        planes[b, 0] = centres[b, 0]
+        planes[b, 1] = centres[b, 1]
     # the walk's state per sector: the previous plane (origin, height, slope) and the centre of
     # the last bin whose own plane was accepted
     px = np.zeros(n_sectors)

@@ -153,6 +153,7 @@ def sector_of(p, n_sectors):
 
 @nb.njit(cache=True)
 def _mark_span(depth, lo, hi, dmin):
+    # callers pass lo as an int64 (np.int64(0), not the literal 0: one specialisation to compile)
     for s in range(lo, hi + 1):
         if dmin < depth[s]:
             depth[s] = dmin
@@ -189,7 +190,7 @@ def free_depth_per_sector(state, su, sv, n_sectors):
             dy = max(v_lo - sv, 0.0, sv - v_hi)
             dmin = np.sqrt(dx * dx + dy * dy)
             if u_lo <= su <= u_hi and v_lo <= sv <= v_hi:  # the sensor is on this cell's edge
-                _mark_span(depth, 0, n_sectors - 1, dmin)
+                _mark_span(depth, np.int64(0), n_sectors - 1, dmin)
                 continue
             p_min, p_max = 4.0, -4.0
             up_min, lo_max = 4.0, -4.0  # for a cell straddling the cut
@@ -204,7 +205,8 @@ def free_depth_per_sector(state, su, sv, n_sectors):
                         lo_max = max(lo_max, p)
             if u_hi <= su and v_lo < sv < v_hi:  # straddles the -u direction: two intervals
                 _mark_span(depth, max(sector_of(up_min, n_sectors) - 1, 0), n_sectors - 1, dmin)
-                _mark_span(depth, 0, min(sector_of(lo_max, n_sectors) + 1, n_sectors - 1), dmin)
+                _mark_span(depth, np.int64(0), min(sector_of(lo_max, n_sectors) + 1, n_sectors - 1),
+                           dmin)
             else:
                 _mark_span(depth, max(sector_of(p_min, n_sectors) - 1, 0),
                            min(sector_of(p_max, n_sectors) + 1, n_sectors - 1), dmin)

@@ -319,6 +319,17 @@ def face_normals(cos_y: np.ndarray, sin_y: np.ndarray) -> np.ndarray:
 _NO_ROTATION = np.zeros((0, 0))
 
 
+def _read_only(dirs) -> np.ndarray:
+    """<np.float64: n, 3> C-contiguous and read-only, whatever the caller passed: the cameras' rays
+    are read-only (cached), the lidar's fresh, and numba compiles ``cast_rays`` (seconds, once
+    per install) again for each; a read-only view costs nothing and gives one specialisation."""
+    dirs = np.ascontiguousarray(dirs, dtype=np.float64)
+    if dirs.flags.writeable:
+        dirs = dirs.view()
+        dirs.flags.writeable = False
+    return dirs
+
+
 class BoxScene:
     """The boxes of one instant (statics + agents present) in the arrays the kernels want.
 
@@ -351,7 +362,7 @@ class BoxScene:
         origin = np.asarray(origin, dtype=np.float64)
         start, items, dmin = build_bins(origin[0], origin[1], self.centre, self.half, self.cos, self.sin,
                                         max_range, N_BINS)
-        return cast_rays(origin, np.ascontiguousarray(dirs, dtype=np.float64), self.centre, self.half,
+        return cast_rays(origin, _read_only(dirs), self.centre, self.half,
                          self.cos, self.sin, start, items, dmin, N_BINS, world.ground,
                          world.ground_origin[0], world.ground_origin[1], world.ground_res,
                          max_range, exclude, world.height_raster(), world.height_bounds_raster(), normals,

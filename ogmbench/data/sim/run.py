@@ -113,10 +113,24 @@ def _scene_job(args):
     return waymo_writer.write_scene(sc, cfg.out, cfg.seconds, size, lasers=cfg.lasers)
 
 
-def simulate(cfg: SimConfig, progress: bool = True) -> dict:
+def _recorded_scene_job(args):
+    """:func:`_scene_job` and the numba compiles it took in the process that ran it."""
+    from ogmbench.compile_time import record_compiles
+
+    with record_compiles() as compiles:
+        result = _scene_job(args)
+    return result, compiles
+
+
+def simulate(cfg: SimConfig, progress: bool = True, compiles: list | None = None) -> dict:
     """Simulate ``cfg.scenes`` scenes into ``cfg.out``; returns a summary dict.
 
     Deterministic: the same config gives byte-identical files, whatever ``workers`` is.
+
+    :param compiles: when given a list, one :class:`ogmbench.compile_time.CompileStats` per
+        scene is appended to it: the numba compiles of the process that simulated the scene (a
+        worker's, or this process's with one worker; see
+        :func:`ogmbench.compile_time.total_over_processes`).
     """
     cfg.validate()
     prepare_out(cfg)
@@ -125,16 +139,23 @@ def simulate(cfg: SimConfig, progress: bool = True) -> dict:
     jobs = [(cfg, i) for i in range(cfg.scenes)]
     workers = cfg.workers or min(os.cpu_count() or 1, cfg.scenes)
     results = []
+    job = _scene_job if compiles is None else _recorded_scene_job
     bar = tqdm(total=cfg.scenes, desc=f"simulate {cfg.format}", unit="scene", disable=not progress)
+
+    def record(r) -> None:
+        if compiles is not None:
+            r, stats = r
+            compiles.append(stats)
+        results.append(r)
+        bar.update()
+
     if workers == 1:
         for j in jobs:
-            results.append(_scene_job(j))
-            bar.update()
+            record(job(j))
     else:
         with ProcessPoolExecutor(max_workers=workers) as ex:
-            for r in ex.map(_scene_job, jobs):
-                results.append(r)
-                bar.update()
+            for r in ex.map(job, jobs):
+                record(r)
     bar.close()
     # what made the files (lasers only for Waymo: nuScenes has the one LIDAR_TOP)
     # (terrain only when varied, so flat output stays byte-identical to the pre-terrain simulator)
