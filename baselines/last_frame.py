@@ -23,6 +23,8 @@ class LastFrame(torch.nn.Module):
     def predict(self, batch: dict[str, torch.Tensor], horizon: int,
                 num_samples: int = 1) -> torch.Tensor:
         """:param batch: ``ogm`` <torch.float32: B, P, H, W>.
-        :return: <torch.float32: B, 1, horizon, H, W>, each frame a copy of ``ogm[:, -1]``."""
+        :return: <torch.float32: B, 1, horizon, H, W>, every frame ``ogm[:, -1]``: a broadcast
+            view (stride 0 over the frames), which the evaluator scores as one grid per window
+            instead of ``horizon`` copies; ``.contiguous()`` it before writing into it."""
         last = batch["ogm"][:, -1].to(torch.float32)
-        return last[:, None, None].expand(-1, 1, horizon, -1, -1).contiguous()
+        return last[:, None, None].expand(-1, 1, horizon, -1, -1)

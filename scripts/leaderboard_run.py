@@ -2,7 +2,8 @@
 store's split, one row at a time, and tabulate.
 
 ``python scripts/leaderboard_run.py --store S --out DIR [--stride 5] [--samples 10]
-[--checkpoints CKPT_DIR] [--model NAME ...] [--references] [--calibrate-on VAL_STORE]``
+[--checkpoints CKPT_DIR] [--model NAME ...] [--references] [--calibrate-on VAL_STORE]
+[--references-dir DIR] [--resume]``
 
 Rows (:func:`plan_rows`), all on the same windows (the split's windows at ``--stride``), each
 through ``ogmbench.evaluation.evaluate.evaluate_model``:
@@ -16,7 +17,11 @@ through ``ogmbench.evaluation.evaluate.evaluate_model``:
   ``cv-warp-edge`` (the same at the extrapolated speed alone), ``copy-last`` (LOPR's own
   autoencoder with a predictor that copies the last latent, ``scripts/copy_last.py``), each also
   ``... calibrated``: its sharpness chosen by ``ogmbench calibrate`` on the val split of
-  ``--calibrate-on`` (default: ``--store``). The calibrated checkpoints go to ``DIR/references/``.
+  ``--calibrate-on`` (default: ``--store``). The calibrated checkpoints go to
+  ``--references-dir`` (default ``DIR/references/``); ones already there are reused, so a second
+  store's run can share the first's calibrations.
+
+With ``--resume``, a row whose ``DIR/<label>.json`` exists is not evaluated again.
 
 Writes ``DIR/<label>.json`` (results), ``DIR/leaderboard.csv`` / ``.md`` and ``DIR/runs.json``:
 per row the wall seconds and the machine's 1-minute load average before and after, so a table
@@ -75,15 +80,17 @@ def reference_rows(calibrate_store: str, folder: Path, config: EvalConfig) -> li
     compensated = PROTOCOLS["compensated"].to_config()
     edge = {"fill": "edge", "motion": "cv"}
     copy_last = folder / "copy-last.safetensors"
-    write_copy_last(str(shipped_checkpoint("lopr-det").path), calibrate_store, str(copy_last))
+    if not copy_last.exists():
+        write_copy_last(str(shipped_checkpoint("lopr-det").path), calibrate_store, str(copy_last))
     rows = [Row("last-frame (compensated)", "last-frame", options=compensated),
             Row("cv-warp-edge", "cv-warp", options=edge),
             Row("copy-last", "lopr-det", checkpoint=copy_last)]
     out = []
     for row in rows:
         calibrated = folder / f"{_slug(row.label)}-calibrated.safetensors"
-        calibrate(row.model, calibrate_store, calibrated, checkpoint=row.checkpoint,
-                  config=val, model_config=row.options)
+        if not calibrated.exists():
+            calibrate(row.model, calibrate_store, calibrated, checkpoint=row.checkpoint,
+                      config=val, model_config=row.options)
         out += [row, Row(f"{row.label} calibrated", row.model, checkpoint=calibrated)]
     return out
 
@@ -95,7 +102,8 @@ def _slug(label: str) -> str:
 def run_leaderboard(store: str, out: str | Path, *, split: str = "test", stride: int = 5,
                     samples: int = 10, checkpoints: str | None = None,
                     models: list[str] | None = None, references: bool = False,
-                    calibrate_on: str | None = None, progress: bool = True) -> dict:
+                    calibrate_on: str | None = None, references_dir: str | None = None,
+                    resume: bool = False, progress: bool = True) -> dict:
     """Evaluate the rows (:func:`plan_rows`, and the references if asked) and write the
     leaderboard."""
     out = Path(out)
@@ -104,9 +112,18 @@ def run_leaderboard(store: str, out: str | Path, *, split: str = "test", stride:
     command = ["python", "scripts/leaderboard_run.py", *sys.argv[1:]]
     rows = plan_rows(models or available_forecasters(), find_checkpoints(checkpoints))
     if references:
-        rows += reference_rows(calibrate_on or store, out / "references", config)
+        rows += reference_rows(calibrate_on or store,
+                               Path(references_dir) if references_dir else out / "references",
+                               config)
     runs, results = {}, []
+    previous = json.loads((out / "runs.json").read_text())["runs"] \
+        if resume and (out / "runs.json").exists() else {}
     for row in rows:
+        done = out / f"{_slug(row.label)}.json"
+        if resume and done.exists() and "results" in previous.get(row.label, {}):
+            runs[row.label] = previous[row.label]
+            results.append(done)
+            continue
         load_before = os.getloadavg()[0]
         started = time.perf_counter()
         try:
@@ -115,7 +132,7 @@ def run_leaderboard(store: str, out: str | Path, *, split: str = "test", stride:
                 checkpoint, options = choose_protocol(row.model, row.protocol, None, options)
             path = evaluate_model(row.model, store, replace(config, label=row.label),
                                   checkpoint=checkpoint, model_config=options or None,
-                                  out=out / f"{_slug(row.label)}.json", progress=progress,
+                                  out=done, progress=progress,
                                   command=command)
         except ForecasterError as exc:
             runs[row.label] = {"skipped": str(exc)}
@@ -127,7 +144,13 @@ def run_leaderboard(store: str, out: str | Path, *, split: str = "test", stride:
                            "load_1min_before": round(load_before, 2),
                            "load_1min_after": round(os.getloadavg()[0], 2)}
         print(json.dumps({row.label: runs[row.label]}, default=str), flush=True)
+        _write_runs(out, store, split, stride, samples, command, runs, None)
     csv, md = write_leaderboard(results, out / "leaderboard.csv") if results else (None, None)
+    return _write_runs(out, store, split, stride, samples, command, runs, csv)
+
+
+def _write_runs(out: Path, store, split, stride, samples, command, runs, csv) -> dict:
+    """``DIR/runs.json``, rewritten after every row so that ``--resume`` can pick up."""
     summary = {"store": str(store), "split": split, "stride": stride, "samples": samples,
                "command": command, "runs": runs,
                "leaderboard": None if csv is None else str(csv)}
@@ -149,11 +172,16 @@ def main(argv: list[str] | None = None) -> None:
                         help="add the reference rows (calibrated on --calibrate-on's val split)")
     parser.add_argument("--calibrate-on", default=None,
                         help="store whose val split calibrates the references (default: --store)")
+    parser.add_argument("--references-dir", default=None,
+                        help="where the references' checkpoints go and are reused from")
+    parser.add_argument("--resume", action="store_true",
+                        help="skip rows whose results JSON is already in --out")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     run_leaderboard(args.store, args.out, split=args.split, stride=args.stride,
                     samples=args.samples, checkpoints=args.checkpoints, models=args.model,
                     references=args.references, calibrate_on=args.calibrate_on,
+                    references_dir=args.references_dir, resume=args.resume,
                     progress=not args.no_progress)
 
 

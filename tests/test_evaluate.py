@@ -580,19 +580,28 @@ def test_bad_input_device_is_one_line(make_store, tmp_path):
 ], ids=["stride1", "stride2-rule-thresholds"])
 def test_reusing_truth_transforms_changes_no_number(make_store, monkeypatch, config):
     """Every metric and per-window value of a run, bit for bit, with the truth transforms kept
-    across batches and without (each pair scored by image_similarity, as before); for a
-    deterministic model (one grid repeated over the frames) and a stochastic one."""
+    across batches and the truth read in the store's uint8 encoding, and without either (every
+    pair scored by image_similarity on float32 truth, as before); for a deterministic model
+    whose forecast is a broadcast view (last-frame), the same forecast copied into memory, and
+    a stochastic one."""
     import functools
 
     from ogmbench.evaluation import evaluate as evaluate_module
 
+    class CopiedLastFrame(LastFrame):
+        def predict(self, batch, horizon, num_samples=1):
+            return super().predict(batch, horizon, num_samples).contiguous()
+
     store = make_store({"a": SceneSpec(frames=44), "b": SceneSpec(frames=40),
                         "empty": SceneSpec(frames=37, occupied=False)})
     plain_scoring = functools.partial(evaluate_module.score_batches, reuse_transforms=False)
-    for model in (LastFrame(), OracleSampler(store)):
+    float_truth = functools.partial(evaluate_module.make_loader, future_uint8=False)
+    assert LastFrame().predict({"ogm": torch.zeros(1, 5, 4, 4)}, 3).stride(2) == 0
+    for model in (LastFrame(), CopiedLastFrame(), OracleSampler(store)):
         cached = evaluate(model, store, config, progress=False).to_dict()
         with monkeypatch.context() as patched:
             patched.setattr(evaluate_module, "score_batches", plain_scoring)
+            patched.setattr(evaluate_module, "make_loader", float_truth)
             plain = evaluate(model, store, config, progress=False).to_dict()
         for key in ("windows", "metrics", "per_window"):
             assert json.dumps(cached[key], sort_keys=True) == json.dumps(plain[key], sort_keys=True)

@@ -207,3 +207,16 @@ def test_uint8_round_trip_of_window_values(make_store):
     item = WindowDataset(store, "test", WindowConfig())[0]
     np.testing.assert_array_equal(probability_to_uint8(item["past"]["ogm"]),
                                   np.asarray(store.scene("a").ogm[0:5]))
+
+
+def test_future_in_the_store_encoding_is_the_stored_bytes_and_decodes_to_the_float_future(
+        make_store):
+    store = make_store({"a": SceneSpec(frames=45)})
+    as_float = WindowDataset(store, "test", WindowConfig()).read_batch([0, 3])
+    as_uint8 = WindowDataset(store, "test", WindowConfig(future_uint8=True)).read_batch([0, 3])
+    raw = as_uint8["future"]["ogm"]
+    assert raw.dtype == np.uint8 and as_float["future"]["ogm"].dtype == np.float32
+    np.testing.assert_array_equal(raw[1], np.asarray(store.scene("a").ogm[8:38]))
+    np.testing.assert_array_equal(raw.astype(np.float32) / np.float32(255),
+                                  as_float["future"]["ogm"])
+    np.testing.assert_array_equal(as_uint8["past"]["ogm"], as_float["past"]["ogm"])

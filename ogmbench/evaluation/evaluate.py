@@ -108,7 +108,8 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
     visits every predicted cell), so the prediction is read once.
 
     :param pred: <np.float32: B, K, F, H, W> predicted probabilities.
-    :param truth: <np.float32: B, F, H, W> ground truth.
+    :param truth: <np.float32 | np.uint8: B, F, H, W> ground truth (uint8: the store's
+        encoding, p = q / 255, classed exactly as those probabilities).
     :param valid_range: predicted values outside it (or NaN) count in ``pred_invalid``.
     :param truth_transforms: the lane transforms of ``truth.reshape(B * F, H, W)`` made with
         ``config``'s thresholds (:class:`TruthTransforms`, which keeps them across batches);
@@ -124,16 +125,25 @@ def score_frames(pred: np.ndarray, truth: np.ndarray, config: EvalConfig,
     missing = np.empty((b, k, f, len(IS_CLASSES)), bool)
     invalid = 0
     for s in range(k):  # one sample at a time keeps memory at one (B*F, H, W) stack
-        sample = np.ascontiguousarray(pred[:, s].reshape(b * f, h, w))
+        frames = pred[:, s]
         if truth_transforms is None:
+            sample = np.ascontiguousarray(frames.reshape(b * f, h, w))
             total, by_class, stats = metrics.image_similarity(
                 sample, truth_frames, per_class=True, pred_stats=True, valid_range=valid_range,
                 **opts)
         else:
+            # A forecast broadcast over its frames (stride 0, e.g. last-frame's expand) is one
+            # grid per window: transform that grid, without copying or comparing the repeats.
+            broadcast = f > 1 and frames.strides[1] == 0
+            sample = (frames[:, 0] if broadcast
+                      else np.ascontiguousarray(frames.reshape(b * f, h, w)))
             pred_transforms = metrics.lane_transforms(
                 sample, occupied_threshold=config.occupied_threshold,
                 free_threshold=config.free_threshold, valid_range=valid_range,
                 share_repeats=True)
+            if broadcast:
+                pred_transforms = replace(pred_transforms,
+                                          index=np.repeat(pred_transforms.index, f))
             total, by_class, stats = metrics.image_similarity_of_transforms(
                 pred_transforms, truth_transforms, per_class=True, pred_stats=True,
                 empty_class_rule=config.empty_class_rule)
@@ -211,7 +221,7 @@ class TruthTransforms:
     def for_batch(self, truth: np.ndarray, scenes: list, starts: list) -> metrics.LaneTransforms:
         """The transforms of a batch's truth frames, made for the frames not held yet.
 
-        :param truth: <np.float32: B, F, H, W> the batch's ``future["ogm"]``.
+        :param truth: <np.float32 | np.uint8: B, F, H, W> the batch's ``future["ogm"]``.
         :param scenes: B scene names; ``starts``: B start frames, of the batch's windows.
         :return: ``LaneTransforms`` of ``truth.reshape(B * F, H, W)``, one row per distinct frame.
         """
@@ -315,7 +325,9 @@ def _check_prediction(pred: Any, model: Forecaster, b: int, k: int, f: int,
                               f"expected (B, K, horizon, H, W) = {want}")
     if pred.dtype != torch.float32:
         raise ForecasterError(f"{model.name}.predict returned {pred.dtype}, expected float32")
-    return pred.detach().cpu().numpy()
+    out = pred.detach().cpu().numpy()
+    out.flags.writeable = False   # the model's memory (and maybe a broadcast view): never written
+    return out
 
 
 def _check_range(scores: FrameScores, pred: np.ndarray, model: Forecaster) -> None:
@@ -353,15 +365,17 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def make_loader(model: Forecaster, store: OgmStore, config: EvalConfig
-                ) -> tuple[WindowDataset, DataLoader]:
+def make_loader(model: Forecaster, store: OgmStore, config: EvalConfig,
+                future_uint8: bool = True) -> tuple[WindowDataset, DataLoader]:
     """The protocol's windows of ``config.split``, reading only the modalities ``model`` asks for.
 
     Batches are built whole by the dataset (numpy, zero-copy to torch): see
-    ``WindowDataset.__getitem__`` for why not torch's collate.
+    ``WindowDataset.__getitem__`` for why not torch's collate. The future grids come in the
+    store's uint8 encoding (``future_uint8``, the same scores as float32 bit for bit): only the
+    frames not scored before are transformed, so decoding all of them would be wasted work.
     """
     wcfg = WindowConfig.for_inputs(model.inputs, past=config.past, future=config.future,
-                                   stride=config.stride)
+                                   stride=config.stride, future_uint8=future_uint8)
     scenes = None
     if config.shard is not None:
         from ogmbench.evaluation.shards import shard_scenes
@@ -400,8 +414,9 @@ def score_batches(model: Forecaster, loader: DataLoader, n_windows: int, hw: tup
             past = batch["past"]
             future_ts = batch["future"]["timestamp_us"]
             # The model gets past frames only; a window whose past reaches its future is a bug.
-            past_end = past["timestamp_us"].max(dim=1).values
-            if not bool((past_end < future_ts.min(dim=1).values).all()):
+            # (numpy: a torch reduction here wakes torch's thread pool against numba's.)
+            past_end = past["timestamp_us"].numpy().max(axis=1)
+            if not bool((past_end < future_ts.numpy().min(axis=1)).all()):
                 raise RuntimeError("window past overlaps its future; refusing to evaluate")
             model_input = {key: value.to(config.device) for key, value in past.items()}
             b = past["ogm"].shape[0]

@@ -75,6 +75,9 @@ class WindowConfig:
     :param past_boxes: Read the ground-truth boxes of past frames (a perception oracle's input).
     :param gap_tolerance_us: A step between consecutive frames that differs from 100 ms by more
         than this is a gap; no window spans a gap.
+    :param future_uint8: Give the future grids in the store's encoding, <np.uint8> with
+        p = q / 255, not as float32 probabilities. The evaluator scores them so (the metrics class
+        uint8 exactly as the probabilities it encodes) and skips decoding frames it has scored.
     """
 
     past: int = 5
@@ -85,6 +88,7 @@ class WindowConfig:
     ego_pose: bool = False
     past_boxes: bool = False
     gap_tolerance_us: int = 25_000
+    future_uint8: bool = False
 
     def __post_init__(self) -> None:
         for name in ("past", "future", "stride"):
@@ -329,7 +333,7 @@ class WindowDataset(Dataset):
 
     def read_batch(self, indices) -> dict:
         """Windows ``indices`` stacked: past ``ogm`` <np.float32: B, P, H, W>, future ``ogm``
-        <np.float32: B, F, H, W>, timestamps <np.int64: B, P> / <B, F>, camera/map <B, P, ...>
+        <np.float32: B, F, H, W> (<np.uint8> with ``future_uint8``), timestamps <np.int64: B, P> / <B, F>, camera/map <B, P, ...>
         and ego_pose <np.float32: B, P, 3> when asked, ``scene`` list of B names, ``start`` and ``index`` <np.int64: B>."""
         indices = [int(i) for i in indices]
         for i in indices:
@@ -339,7 +343,7 @@ class WindowDataset(Dataset):
         h, w = self.grid.shape
         b = len(indices)
         past_ogm = np.empty((b, p, h, w), np.float32)
-        future_ogm = np.empty((b, f, h, w), np.float32)
+        future_ogm = np.empty((b, f, h, w), np.uint8 if self.config.future_uint8 else np.float32)
         past_ts = np.empty((b, p), np.int64)
         future_ts = np.empty((b, f), np.int64)
         extra = {key: None for key in ("camera", "map") if getattr(self.config, key)}
@@ -353,8 +357,11 @@ class WindowDataset(Dataset):
             # float32(q) / float32(255), exactly as uint8_to_probability
             np.divide(self._frames(scene, "ogm", start, first), np.float32(255.0),
                       out=past_ogm[j], dtype=np.float32)
-            np.divide(self._frames(scene, "ogm", first, first + f), np.float32(255.0),
-                      out=future_ogm[j], dtype=np.float32)
+            if self.config.future_uint8:
+                future_ogm[j] = self._frames(scene, "ogm", first, first + f)
+            else:
+                np.divide(self._frames(scene, "ogm", first, first + f), np.float32(255.0),
+                          out=future_ogm[j], dtype=np.float32)
             past_ts[j] = self._frames(scene, "timestamp_us", start, first)
             future_ts[j] = self._frames(scene, "timestamp_us", first, first + f)
             for key in extra:
