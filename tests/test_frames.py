@@ -218,6 +218,35 @@ def test_calibrate_writes_the_val_choice_and_the_evaluator_scores_it(tmp_path):
         calibrate("last-frame", store.path, out, checkpoint=out, config=cfg)
 
 
+def test_a_calibration_that_chose_no_sharpening_is_named_so_in_results_and_leaderboard(tmp_path):
+    from ogmbench.evaluation.leaderboard import protocol_columns
+
+    store = _curving_store(tmp_path / "s.zarr")
+    cfg = EvalConfig(split="val", stride=10, future=10, samples=2, agent_metrics=False,
+                     is_horizons=(5, 10), acc_frame=10)
+    calibrated = tmp_path / "lf.safetensors"
+    record = calibrate("last-frame", store.path, calibrated, protocol="compensated",
+                       candidates=[1.0], config=cfg)
+    runs = {}
+    for name, checkpoint in (("calibrated", calibrated), ("plain", None)):
+        model, ckpt = evaluate_module.load_forecaster(
+            "last-frame", grid=GRID, checkpoint=checkpoint,
+            **({} if checkpoint else {"frame": "last_past"}))
+        runs[name] = evaluate_module.build_results(
+            model, store, *_scored_run(model, store, cfg), cfg, checkpoint=ckpt)
+    on = runs["calibrated"].model.forecast_protocol["calibrated_on"]
+    assert on["split"] == "val" and on["criterion"] == record["criterion"] == "IS_5->10"
+    assert protocol_columns(runs["calibrated"])["calibration"] == "none (chosen on val)"
+    assert "calibrated_on" not in runs["plain"].model.forecast_protocol
+    assert protocol_columns(runs["plain"])["calibration"] == "none"
+
+
+def _scored_run(model, store, cfg):
+    dataset, loader = evaluate_module.make_loader(model, store, cfg)
+    return dataset, evaluate_module.score_batches(model, loader, len(dataset), store.grid.shape,
+                                                  cfg, progress=False)
+
+
 def test_training_windows_in_the_last_past_frame_follow_the_true_poses(tmp_path):
     store = _curving_store(tmp_path / "s.zarr", splits=("train",))
     ds = WindowDataset(store, "train", WindowConfig(past=5, future=8, stride=9, ego_pose=True))

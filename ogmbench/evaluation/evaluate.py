@@ -468,7 +468,7 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
             config={k_: _jsonable(v) for k_, v in (model_config or {}).items()},
             checkpoint=str(Path(checkpoint.path).resolve()) if checkpoint else None,
             checkpoint_sha256=checkpoint.sha256 if checkpoint else None,
-            forecast_protocol=describe_protocol(model)),
+            forecast_protocol=_forecast_protocol(model, checkpoint)),
         store=StoreInfo(path=str(Path(store.path).resolve()), attrs=_jsonable(store.attrs),
                         grid=store.grid.to_dict(), scenes=list(dataset.scene_order)),
         split=config.split,
@@ -477,6 +477,18 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
         ogmbench_version=ogmbench.__version__,
         machine=_machine(config.device),
         command=list(command) if command is not None else None)
+
+
+def _forecast_protocol(model: Forecaster, checkpoint: Checkpoint | None) -> dict:
+    """``describe_protocol(model)``, with ``calibrated_on`` (where and by what the sharpness was
+    chosen) when the checkpoint was written by ``ogmbench calibrate``: a calibration that chose
+    no sharpening reads ``none`` otherwise, as if none had been tried."""
+    described = describe_protocol(model)
+    calibration = checkpoint.extra.get("calibration") if checkpoint is not None else None
+    if isinstance(calibration, dict):
+        described["calibrated_on"] = {key: calibration.get(key) for key in
+                                      ("split", "stride", "samples", "store", "criterion")}
+    return described
 
 
 def run_protocol(config: EvalConfig, k: int, agents_computed: bool) -> Protocol:

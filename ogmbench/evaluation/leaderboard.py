@@ -23,7 +23,7 @@ the model reads (``ego_pose`` marks rows that use the ego's own motion). The pro
 say how the forecast was framed (``ogmbench.models.frames``): ``protocol`` paper / compensated
 / own (a model that moves its forecast itself), ``frame`` ego / last_past / own, ``fill`` of
 the cells that come into view, ``calibration`` none / constant / line (the sharpness chosen on
-val), and ``samples_vary``: what the K samples of a best-of-K row differ in (z, ego speed,
+val; ``none (chosen on val)``: calibrated, and no sharpening scored best), and ``samples_vary``: what the K samples of a best-of-K row differ in (z, ego speed,
 both, or - for one sample).
 
 Runs are checked before they share a table: one protocol (split, windows, thresholds, rule,
@@ -324,8 +324,11 @@ def protocol_columns(run: Results) -> dict:
                                    f"config has no valid protocol: {exc}") from None
         described = describe(protocol, tuple(run.model.inputs), run.model.stochastic,
                              run.model.config.get("fill"))
+    calibration = described["calibration"]
+    if described.get("calibrated_on") and calibration == "none":
+        calibration = "none (chosen on val)"   # calibrated, and no sharpening scored best
     return {"protocol": described["name"], "frame": described["frame"],
-            "fill": described.get("fill") or "-", "calibration": described["calibration"],
+            "fill": described.get("fill") or "-", "calibration": calibration,
             "samples_vary": described["samples_vary"] if run.protocol.K > 1 else "-"}
 
 
