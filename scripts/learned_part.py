@@ -13,6 +13,9 @@ the windows both score, with its scene-bootstrap SE (the evaluator's bootstrap, 
 - IS_5->15 and IS_5->30 (best-of-K; negative: the model is closer to the truth);
 - MAR 5->30, the moving-agent recall, and the agent recall by speed group over the same frames:
   static (<= 0.5 m/s), slow (<= 5 m/s), fast (positive: the model keeps more agents).
+
+``--wide COLUMN`` (repeatable, e.g. ``--wide "ΔIS_5->30" --wide "ΔMAR 5->30"``) prints one row
+per store and model instead, with those columns for each reference side by side.
 """
 from __future__ import annotations
 
@@ -58,11 +61,35 @@ def table(runs: dict[str, Path], references: list[str], models: list[str]) -> st
             for i, name in enumerate(models):
                 model = load_results(folder / f"{name}.json")
                 cells = [store if i == 0 else "", reference.label if i == 0 else "", model.label]
-                for _, key in COLUMNS:
-                    digits = 2 if key.startswith("IS") else 3
-                    mean, se = paired_difference(model, reference, key)
-                    cells.append(f"{mean:+.{digits}f}" + ("" if se is None else f" ± {se:.{digits}f}"))
+                cells += [_cell(model, reference, key) for _, key in COLUMNS]
                 lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _cell(model: Results, reference: Results, key: str) -> str:
+    digits = 2 if key.startswith("IS") else 3
+    mean, se = paired_difference(model, reference, key)
+    return f"{mean:+.{digits}f}" + ("" if se is None else f" ± {se:.{digits}f}")
+
+
+def wide_table(runs: dict[str, Path], references: list[str], models: list[str],
+               columns: list[str]) -> str:
+    """One row per store and model; per reference, the named ``COLUMNS`` side by side."""
+    keys = dict(COLUMNS)
+    unknown = [c for c in columns if c not in keys]
+    if unknown:
+        raise SystemExit(f"--wide: unknown column {unknown[0]!r} (one of {', '.join(keys)})")
+    first = next(iter(runs.values()))
+    labels = [load_results(first / f"{name}.json").label for name in references]
+    head = ["store", "model", *(f"{c} vs {label}" for label in labels for c in columns)]
+    lines = ["| " + " | ".join(head) + " |", "|---|---|" + "---:|" * (len(head) - 2)]
+    for store, folder in runs.items():
+        refs = [load_results(folder / f"{name}.json") for name in references]
+        for i, name in enumerate(models):
+            model = load_results(folder / f"{name}.json")
+            cells = [store if i == 0 else "", model.label]
+            cells += [_cell(model, ref, keys[c]) for ref in refs for c in columns]
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -74,12 +101,15 @@ def main() -> None:
                     help="results file DIR/<name>.json subtracted, repeatable")
     ap.add_argument("--model", action="append", required=True,
                     help="results file DIR/<name>.json, a row, repeatable")
+    ap.add_argument("--wide", action="append", metavar="COLUMN",
+                    help="one row per store and model, these columns per reference")
     args = ap.parse_args()
     runs = {}
     for spec in args.run:
         name, _, folder = spec.partition("=")
         runs[name] = Path(folder)
-    print(table(runs, args.reference, args.model))
+    print(wide_table(runs, args.reference, args.model, args.wide) if args.wide
+          else table(runs, args.reference, args.model))
 
 
 if __name__ == "__main__":

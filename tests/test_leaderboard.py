@@ -375,3 +375,19 @@ def test_learned_part_is_the_paired_difference_on_the_same_windows(runs):
     assert paired_difference(last, last, "IS_5->15_best") == (0.0, 0.0)
     with pytest.raises(ValueError, match="other windows"):
         paired_difference(load_results(runs["last-frame (4 windows)"]), last, "IS_5->30_best")
+
+
+def test_learned_part_wide_table_puts_each_reference_side_by_side(runs):
+    from learned_part import paired_difference, wide_table
+
+    from ogmbench.evaluation.evaluate import load_results
+
+    folder = Path(runs["last-frame"]).parent
+    last, unknown = Path(runs["last-frame"]).stem, Path(runs["all-unknown"]).stem
+    md = wide_table({"s": folder}, [last, unknown], [unknown], ["ΔIS_5->30"]).splitlines()
+    assert md[0] == "| store | model | ΔIS_5->30 vs last-frame | ΔIS_5->30 vs all-unknown |"
+    mean, se = paired_difference(load_results(runs["all-unknown"]),
+                                 load_results(runs["last-frame"]), "IS_5->30_best")
+    assert md[2] == f"| s | all-unknown | {mean:+.2f} ± {se:.2f} | +0.00 ± 0.00 |"
+    with pytest.raises(SystemExit, match="unknown column"):
+        wide_table({"s": folder}, [last], [unknown], ["IS"])
