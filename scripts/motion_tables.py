@@ -4,8 +4,9 @@
         --model last-frame --model cv-warp --model cv-warp-ca-edge --model flow-warp \\
         --model motionnet --model cv-agents
 
-prints, as Markdown, per store and model: IS_5->15, IS_5->30, Acc, MAR 5->30 (± scene-bootstrap
-SE) and MAR fast 5->30; then the displacement errors at +1 s of every model with a motion field,
+prints, as Markdown, per store and model: its protocol (paper / compensated / own, and the
+calibration where there is one: docs/evaluation.md), K, IS_5->15, IS_5->30, Acc, MAR 5->30
+(IS_5->30 and MAR 5->30 ± scene-bootstrap SE) and MAR fast 5->30; then the displacement errors at +1 s of every model with a motion field,
 by speed group, with zero motion's.
 """
 from __future__ import annotations
@@ -14,6 +15,7 @@ import argparse
 from pathlib import Path
 
 from ogmbench.evaluation.evaluate import load_results
+from ogmbench.evaluation.leaderboard import protocol_columns
 
 
 def main() -> None:
@@ -23,8 +25,8 @@ def main() -> None:
     ap.add_argument("--model", action="append", required=True,
                     help="a row: the results file DIR/<model>.json (its label), in order")
     args = ap.parse_args()
-    scores = ["| store | forecaster | IS_5->15 | IS_5->30 | Acc | MAR 5->30 | MAR fast 5->30 |",
-              "|---|---|---:|---:|---:|---:|---:|"]
+    scores = ["| store | forecaster | protocol | K | IS_5->15 | IS_5->30 | Acc | MAR 5->30 | "
+              "MAR fast 5->30 |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     fields = ["| store | forecaster | cells static / slow / fast | static mean / median | "
               "slow mean / median | fast mean / median |", "|---|---|---|---:|---:|---:|"]
     for spec in args.run:
@@ -37,9 +39,13 @@ def main() -> None:
             mar = m.agents.horizons["moving_recall"]["5->30"]
             fast = m.agents.horizons["recall_fast"]["5->30"]
             store = f"{name} ({run.windows.count} windows)" if first else ""
-            scores.append(f"| {store} | {run.label} | {m.IS['IS_5->15'].mean:.2f} | "
-                          f"{m.IS['IS_5->30'].mean:.2f} | {m.Acc.mean:.3f} | "
-                          f"{mar.mean:.3f} ± {mar.se:.3f} | {fast.mean:.3f} |")
+            columns = protocol_columns(run)
+            protocol = columns["protocol"] + ("" if columns["calibration"] == "none"
+                                              else f", {columns['calibration']}")
+            long = m.IS["IS_5->30"]
+            scores.append(f"| {store} | {run.label} | {protocol} | {run.protocol.K} | "
+                          f"{m.IS['IS_5->15'].mean:.2f} | {long.mean:.2f} ± {long.se:.2f} | "
+                          f"{m.Acc.mean:.3f} | {mar.mean:.3f} ± {mar.se:.3f} | {fast.mean:.3f} |")
             if run.motion is not None:
                 fields.append(_field_row("" if zero is not None else name, run.label, run.motion,
                                          "model"))
