@@ -47,29 +47,45 @@ _F1 = ["float32(float32)", "float64(float64)"]
 _F2 = ["float32(float32, float32)", "float64(float64, float64)"]
 
 
-@numba.vectorize(_F1, cache=True)
-def sin(x):
+def _sin(x):
     return math.sin(x)
 
 
-@numba.vectorize(_F1, cache=True)
-def cos(x):
+def _cos(x):
     return math.cos(x)
 
 
-@numba.vectorize(_F2, cache=True)
-def arctan2(y, x):
+def _arctan2(y, x):
     return math.atan2(y, x)
 
 
-@numba.vectorize(_F1, cache=True)
-def exp(x):
+def _exp(x):
     return math.exp(x)
 
 
-@numba.vectorize(_F2, cache=True)
-def power(x, y):
+def _power(x, y):
     return math.pow(x, y)
+
+
+# The ufuncs ``sin``, ``cos``, ``arctan2``, ``exp`` and ``power`` are made on first use
+# (module ``__getattr__``): loading a vectorized ufunc's two loops from numba's cache costs tens
+# of milliseconds, paid at import by every process before, though a build worker uses arctan2 only.
+_UFUNCS = {"sin": (_sin, _F1), "cos": (_cos, _F1), "arctan2": (_arctan2, _F2),
+           "exp": (_exp, _F1), "power": (_power, _F2)}
+
+
+def __getattr__(name: str):
+    if name in _UFUNCS:
+        function, signatures = _UFUNCS[name]
+        function.__name__ = function.__qualname__ = name   # the ufunc's name in messages
+        ufunc = numba.vectorize(signatures, cache=True)(function)
+        globals()[name] = ufunc   # later lookups find it without coming here
+        return ufunc
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted({*globals(), *_UFUNCS})
 
 
 @intrinsic

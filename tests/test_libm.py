@@ -11,6 +11,22 @@ from hypothesis.extra.numpy import arrays
 from ogmbench import libm
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+# The ufuncs are made on first use (compiled, or loaded from numba's cache): make them here, so
+# that no hypothesis example pays for it against its deadline.
+UFUNCS = {name: getattr(libm, name) for name in ("sin", "cos", "arctan2", "exp", "power")}
+
+
+def test_ufuncs_are_made_on_first_use_with_the_float32_loop_first():
+    import subprocess
+    import sys
+
+    probe = ("import ogmbench.libm as m; made = sorted(n for n in ('sin', 'cos', 'arctan2', 'exp', "
+             "'power') if n in vars(m)); m.cos; print(made, 'cos' in vars(m), m.cos.__name__)")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["[]", "True", "cos"]
+    assert [UFUNCS[n].types for n in ("sin", "arctan2")] == [["f->f", "d->d"], ["ff->f", "dd->d"]]
+    with pytest.raises(AttributeError, match="no attribute 'tan'"):
+        libm.tan
 
 
 def fma_exact(a: float, b: float, c: float) -> float:
