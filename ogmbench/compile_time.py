@@ -20,9 +20,9 @@ once per process inside the first kernel that needs them). Numba holds one globa
 around every compile, so the events of one process never interleave between threads.
 
 Not counted: loading a specialisation from the cache (no compile happens), writing it to the
-cache afterwards (``save_overload``, outside the event), and the ``@numba.vectorize`` ufuncs of
-:mod:`ogmbench.libm`, which numba compiles at import without raising the event (about 0.3 s,
-once, when the cache is cold).
+cache afterwards (``save_overload``, outside the event), and the ``numba.vectorize`` ufuncs of
+:mod:`ogmbench.libm`, which numba compiles when each is first used without raising the event
+(about 0.3 s for all five, once, when the cache is cold).
 
 Work done in other processes (worker pools, Ray tasks) is measured there and sent back as a
 :class:`CompileStats`, whose ``process`` names the process that measured it;
