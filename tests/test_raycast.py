@@ -150,6 +150,25 @@ def test_pruned_walk_equals_full_walk_on_street_sweeps(seed):
         assert (fast == FREE).sum() > 1000 and (fast == OCCUPIED).sum() > 50
 
 
+def test_pruned_walk_equals_full_walk_with_the_sensor_on_a_grid_line():
+    """nuScenes' LIDAR_TOP sits at y = 0, so the sensor lies on a grid line (v a whole number).
+    Rays just below the -u direction (where the pseudo-angle is cut) then meet cells whose top
+    edge lies on the cut; such a cell must bound its sectors below the cut, else the pruned walk
+    starts past it and frees cells behind an obstacle. Clouds behind the sensor, around -u."""
+    for seed in range(300):
+        rng = np.random.default_rng(seed)
+        su, sv = rng.uniform(40, 90), float(rng.integers(40, 90))
+        r, a = rng.uniform(3, 60, 400), np.pi + rng.normal(0, 0.08, 400)
+        u, v = su + r * np.cos(a), sv + r * np.sin(a)
+        ground = rng.random(400) < 0.5
+        fast = np.zeros((128, 128), np.uint8)
+        mark_hits(u, v, ground, fast)
+        naive = fast.copy()
+        trace_rays(u, v, ground, su, sv, fast)
+        trace_rays_naive(u, v, ground, su, sv, naive)
+        np.testing.assert_array_equal(fast, naive, err_msg=f"seed {seed}")
+
+
 def test_empty_cloud_is_unknown_except_options():
     empty = np.zeros((3, 0))
     none = np.zeros(0, bool)

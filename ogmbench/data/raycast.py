@@ -203,7 +203,9 @@ def free_depth_per_sector(state, su, sv, n_sectors):
                         up_min = min(up_min, p)
                     else:
                         lo_max = max(lo_max, p)
-            if u_hi <= su and v_lo < sv < v_hi:  # straddles the -u direction: two intervals
+            # Straddles the -u direction (the pseudo-angle's cut): two intervals. A cell whose top
+            # edge lies on the cut (sv == v_hi) is below it: its corners there are at -2, not +2.
+            if u_hi <= su and v_lo < sv <= v_hi:
                 _mark_span(depth, max(sector_of(up_min, n_sectors) - 1, 0), n_sectors - 1, dmin)
                 _mark_span(depth, np.int64(0), min(sector_of(lo_max, n_sectors) + 1, n_sectors - 1),
                            dmin)
