@@ -241,6 +241,32 @@ def test_a_calibration_that_chose_no_sharpening_is_named_so_in_results_and_leade
     assert protocol_columns(runs["plain"])["calibration"] == "none"
 
 
+def test_a_calibration_record_whose_choice_is_not_applied_says_nothing_of_the_run(tmp_path):
+    """A checkpoint can carry a calibration record from before its protocol changed (LOPR's
+    paper-protocol checkpoints: sharpness 8 chosen, none applied): the run then reads ``none``."""
+    from ogmbench.evaluation.leaderboard import protocol_columns
+    from ogmbench.models.registry import load_checkpoint, save_checkpoint
+
+    store = _curving_store(tmp_path / "s.zarr")
+    cfg = EvalConfig(split="val", stride=10, future=10, samples=2, agent_metrics=False,
+                     is_horizons=(5, 10), acc_frame=10)
+    calibrated = tmp_path / "lf.safetensors"
+    calibrate("last-frame", store.path, calibrated, protocol="compensated", candidates=[1.0],
+              config=cfg)
+    ckpt = load_checkpoint(calibrated)
+    stale = tmp_path / "stale.safetensors"
+    model, _ = evaluate_module.load_forecaster("last-frame", grid=GRID, checkpoint=calibrated)
+    record = {**ckpt.extra["calibration"], "chosen": 8.0}   # not what its config applies
+    save_checkpoint(stale, getattr(model, "model", model), store.grid, config=ckpt.config,
+                    extra={**ckpt.extra, "calibration": record})
+    for path, on in ((calibrated, True), (stale, False)):
+        model, ck = evaluate_module.load_forecaster("last-frame", grid=GRID, checkpoint=path)
+        run = evaluate_module.build_results(model, store, *_scored_run(model, store, cfg), cfg,
+                                            checkpoint=ck)
+        assert ("calibrated_on" in run.model.forecast_protocol) is on
+        assert protocol_columns(run)["calibration"] == ("none (chosen on val)" if on else "none")
+
+
 def _scored_run(model, store, cfg):
     dataset, loader = evaluate_module.make_loader(model, store, cfg)
     return dataset, evaluate_module.score_batches(model, loader, len(dataset), store.grid.shape,

@@ -481,14 +481,35 @@ def build_results(model: Forecaster, store: OgmStore, dataset: WindowDataset, sc
 
 def _forecast_protocol(model: Forecaster, checkpoint: Checkpoint | None) -> dict:
     """``describe_protocol(model)``, with ``calibrated_on`` (where and by what the sharpness was
-    chosen) when the checkpoint was written by ``ogmbench calibrate``: a calibration that chose
-    no sharpening reads ``none`` otherwise, as if none had been tried."""
+    chosen) when the checkpoint records a calibration whose choice is the sharpness this run
+    applies: a calibration that chose no sharpening reads ``none`` otherwise, as if none had
+    been tried. A record whose choice is not applied (one left from before the checkpoint's
+    protocol changed) says nothing of this run."""
     described = describe_protocol(model)
     calibration = checkpoint.extra.get("calibration") if checkpoint is not None else None
-    if isinstance(calibration, dict):
+    if isinstance(calibration, dict) and _choice_applied(calibration.get("chosen"), described):
         described["calibrated_on"] = {key: calibration.get(key) for key in
                                       ("split", "stride", "samples", "store", "criterion")}
     return described
+
+
+def _choice_applied(chosen, described: dict) -> bool:
+    """Whether a calibration record's ``chosen`` (a constant sharpness, or [start, end] of a
+    line) is the sharpness ``described`` (:func:`describe_protocol`) applies."""
+    if isinstance(chosen, (list, tuple)):
+        if len(chosen) != 2:
+            return False
+        start, end = chosen
+    else:
+        start, end = chosen, None
+    try:
+        same_start = math.isclose(float(start), float(described["sharpness"]))
+    except (TypeError, ValueError):
+        return False
+    applied_end = described.get("sharpness_end")
+    if end is None or applied_end is None:
+        return same_start and end is None and applied_end is None
+    return same_start and math.isclose(float(end), float(applied_end))
 
 
 def run_protocol(config: EvalConfig, k: int, agents_computed: bool) -> Protocol:
