@@ -36,7 +36,12 @@ def _is_kind(path: Path, kind: str) -> bool:
     try:
         if prefix is not None:
             with open(path, "rb") as f:
-                return f.read(len(prefix)) == prefix
+                head = f.read(4096)
+            if kind == "leaderboard-md" and head.startswith(b"## "):
+                # several stores: one "## <store>, <split> split (<n> windows)" section each
+                lines = [line for line in head.split(b"\n")[1:4] if line.strip()]
+                return bool(lines) and lines[0].startswith(prefix)
+            return head.startswith(prefix)
         if kind == "checkpoint":   # a safetensors file whose metadata names ogmbench
             from ogmbench.models.registry import load_checkpoint
             return bool(load_checkpoint(path).model)

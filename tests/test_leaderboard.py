@@ -11,6 +11,7 @@ from click.testing import CliRunner
 from conftest import SceneSpec
 
 from ogmbench.evaluation.evaluate import EvalConfig, ResultsFormatError, evaluate
+from ogmbench.outputs import OutputError
 from ogmbench.evaluation.leaderboard import (LeaderboardError, leaderboard_rows, markdown_table,
                                              write_leaderboard)
 from baselines.last_frame import LastFrame
@@ -353,6 +354,15 @@ def test_runs_on_two_stores_make_one_section_per_store(runs, make_store, tmp_pat
     assert "all-unknown" not in md[second:]
     with pytest.raises(LeaderboardError, match="protocol.stride"):
         leaderboard_rows([runs["last-frame"], stride2])
+    # the two-store table is the leaderboard's own: written again over itself, not refused
+    out = tmp_path / "lb" / "leaderboard.csv"
+    for _ in range(2):
+        write_leaderboard([runs["last-frame"], last], out)
+    assert out.with_suffix(".md").read_text().startswith("## store0.zarr, test split")
+    notes = tmp_path / "notes.md"
+    notes.write_text("## my notes\n\nnot a table\n")
+    with pytest.raises(OutputError, match="left alone"):
+        write_leaderboard([runs["last-frame"], last], tmp_path / "lb2.csv", notes)
     fewer = tmp_path / "other-fewer.json"
     evaluate(LastFrame(), other, EvalConfig(max_windows=2), out=fewer, progress=False)
     with pytest.raises(LeaderboardError, match="both name their row 'last-frame'"):
