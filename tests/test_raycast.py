@@ -132,8 +132,12 @@ def test_ground_ray_frees_its_end_cell():
     assert state[row[0], col[0]] == FREE
 
 
+SECTOR_SPLITS = [(1024, 1024), (512, 4096), (64, 16384)]   # (longest-ray sectors, depth sectors)
+
+
+@pytest.mark.parametrize("sectors", SECTOR_SPLITS)
 @pytest.mark.parametrize("seed", range(4))
-def test_pruned_walk_equals_full_walk_on_street_sweeps(seed):
+def test_pruned_walk_equals_full_walk_on_street_sweeps(seed, sectors):
     grid = GridSpec()
     sweep = synthetic_sweep(n_points=20_000, seed=seed)
     pts = apply_transform(sweep.ego_from_sensor, sweep.points[:3].astype(np.float64))
@@ -144,13 +148,14 @@ def test_pruned_walk_equals_full_walk_on_street_sweeps(seed):
         fast = np.zeros(grid.shape, np.uint8)
         mark_hits(u, v, sweep.is_ground, fast)
         naive = fast.copy()
-        trace_rays(u, v, sweep.is_ground, su, sv, fast)
+        trace_rays(u, v, sweep.is_ground, su, sv, fast, *sectors)
         trace_rays_naive(u, v, sweep.is_ground, su, sv, naive)
         np.testing.assert_array_equal(fast, naive)
         assert (fast == FREE).sum() > 1000 and (fast == OCCUPIED).sum() > 50
 
 
-def test_pruned_walk_equals_full_walk_with_the_sensor_on_a_grid_line():
+@pytest.mark.parametrize("sectors", SECTOR_SPLITS)
+def test_pruned_walk_equals_full_walk_with_the_sensor_on_a_grid_line(sectors):
     """nuScenes' LIDAR_TOP sits at y = 0, so the sensor lies on a grid line (v a whole number).
     Rays just below the -u direction (where the pseudo-angle is cut) then meet cells whose top
     edge lies on the cut; such a cell must bound its sectors below the cut, else the pruned walk
@@ -164,7 +169,7 @@ def test_pruned_walk_equals_full_walk_with_the_sensor_on_a_grid_line():
         fast = np.zeros((128, 128), np.uint8)
         mark_hits(u, v, ground, fast)
         naive = fast.copy()
-        trace_rays(u, v, ground, su, sv, fast)
+        trace_rays(u, v, ground, su, sv, fast, *sectors)
         trace_rays_naive(u, v, ground, su, sv, naive)
         np.testing.assert_array_equal(fast, naive, err_msg=f"seed {seed}")
 

@@ -216,28 +216,32 @@ def free_depth_per_sector(state, su, sv, n_sectors):
 
 
 @nb.njit(cache=True)
-def trace_rays(u, v, is_ground, su, sv, state, n_sectors=1024):
+def trace_rays(u, v, is_ground, su, sv, state, n_sectors=512, n_depth_sectors=4096):
     """Trace a free ray from the sensor (su, sv) to every return (ground rays keep their end).
 
     The same cells as calling ``trace_free(su, sv, u[i], v[i], is_ground[i], state)`` for every
     i, but most of the work is skipped: all rays leave one point, so near the sensor they cross
-    the same cells thousands of times. First the longest ray of each azimuth sector is traced;
-    then :func:`free_depth_per_sector` bounds, per sector, the distance inside which every cell
-    is already FREE; every other ray starts its walk at that distance along its own segment (a
-    sub-segment visits the same cells as the tail of the full walk), and rays that end inside
-    it change nothing and are skipped.
+    the same cells thousands of times. First the longest ray of each of ``n_sectors`` azimuth
+    sectors is traced; then :func:`free_depth_per_sector` bounds, per sector of a finer split
+    (``n_depth_sectors``; any split gives a valid bound, a finer one a tighter bound but more
+    sectors to mark per cell), the distance inside which every cell is already FREE; every other
+    ray starts its walk at that distance along its own segment (a sub-segment visits the same
+    cells as the tail of the full walk), and rays that end inside it are skipped.
     """
     n = u.shape[0]
     if n == 0:
         return
     sector = np.empty(n, dtype=np.int32)
+    depth_sector = np.empty(n, dtype=np.int32)
     length2 = np.empty(n, dtype=np.float64)
     longest = np.full(n_sectors, -1, dtype=np.int64)
     for i in range(n):
         du = u[i] - su
         dv = v[i] - sv
-        s = sector_of(pseudo_angle(du, dv), n_sectors)
+        p = pseudo_angle(du, dv)
+        s = sector_of(p, n_sectors)
         sector[i] = s
+        depth_sector[i] = sector_of(p, n_depth_sectors)
         length2[i] = du * du + dv * dv
         j = longest[s]
         if j < 0 or length2[i] > length2[j]:
@@ -246,12 +250,11 @@ def trace_rays(u, v, is_ground, su, sv, state, n_sectors=1024):
         if longest[s] >= 0:
             i = longest[s]
             trace_free(su, sv, u[i], v[i], is_ground[i], state)
-    depth = free_depth_per_sector(state, su, sv, n_sectors)
+    depth = free_depth_per_sector(state, su, sv, n_depth_sectors)
     for i in range(n):
-        s = sector[i]
-        if longest[s] == i:
+        if longest[sector[i]] == i:
             continue
-        r0 = depth[s] - 1e-6
+        r0 = depth[depth_sector[i]] - 1e-6
         if r0 <= 0.0:
             trace_free(su, sv, u[i], v[i], is_ground[i], state)
             continue
