@@ -525,3 +525,19 @@ def test_transforms_refuse_bad_input_as_image_similarity_does():
         lane_transforms(np.zeros((4, 4), np.int64))
     with pytest.raises(ValueError, match="free_threshold"):
         lane_transforms(GOOD, free_threshold=0.9)
+
+
+@pytest.mark.parametrize("threshold", [0.85, 0.7, 0.3])
+def test_the_plain_reference_agrees_with_the_kernel_on_float32_grids_at_any_threshold(threshold):
+    """``ogmbench bench kernels`` checks the kernel against ``reference_image_similarity``; on
+    float32 grids holding float32(t) itself the reference must not move the class boundary
+    (NumPy would compare with t rounded to float32: 0.7 becomes 0.69999999)."""
+    from ogmbench.bench.metrics_bench import reference_image_similarity
+
+    rng = np.random.default_rng(0)
+    values = np.array([0.1, 0.5, threshold, 0.95], np.float32)
+    a, b = rng.choice(values, (32, 32)), rng.choice(values, (32, 32))
+    want = reference_image_similarity(a.astype(np.float64), b.astype(np.float64),
+                                      occupied_threshold=threshold)
+    assert reference_image_similarity(a, b, occupied_threshold=threshold) == pytest.approx(want)
+    assert image_similarity(a, b, occupied_threshold=threshold) == pytest.approx(want)

@@ -129,6 +129,9 @@ def reference_image_similarity(m1: np.ndarray, m2: np.ndarray, occupied_threshol
 
     :param m1: <np.float: H, W> probabilities; ``m2`` likewise.
     """
+    # In float64: NumPy would compare float32 grids with the threshold rounded to float32 (0.7
+    # becomes 0.69999999), a class boundary the metric does not have.
+    m1, m2 = np.asarray(m1, np.float64), np.asarray(m2, np.float64)
     h, w = m1.shape
 
     def classes(m):

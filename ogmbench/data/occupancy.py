@@ -57,7 +57,8 @@ def select_returns(points, ego_from_sensor, min_range, body, use_body):
     NumPy equivalent::
 
         finite = isfinite(points[:3]).all(0)
-        close = hypot(points[0], points[1]) < min_range
+        x, y = points[0].astype(float64), points[1].astype(float64)
+        close = x * x + y * y < min_range * min_range   # not hypot: it rounds otherwise
         ego = ego_from_sensor[:3, :3] @ points[:3] + ego_from_sensor[:3, 3:]
         on_body = use_body & (body[0] <= ego[0] <= body[1]) & (body[2] <= ego[1] <= body[3])
         keep = finite & ~close & ~on_body
