@@ -496,20 +496,11 @@ def _forecast_protocol(model: Forecaster, checkpoint: Checkpoint | None) -> dict
 def _choice_applied(chosen, described: dict) -> bool:
     """Whether a calibration record's ``chosen`` (a constant sharpness, or [start, end] of a
     line) is the sharpness ``described`` (:func:`describe_protocol`) applies."""
-    if isinstance(chosen, (list, tuple)):
-        if len(chosen) != 2:
-            return False
-        start, end = chosen
-    else:
-        start, end = chosen, None
-    try:
-        same_start = math.isclose(float(start), float(described["sharpness"]))
-    except (TypeError, ValueError):
-        return False
-    applied_end = described.get("sharpness_end")
-    if end is None or applied_end is None:
-        return same_start and end is None and applied_end is None
-    return same_start and math.isclose(float(end), float(applied_end))
+    wanted = tuple(chosen) if isinstance(chosen, (list, tuple)) else (chosen, None)
+    applied = (described["sharpness"], described.get("sharpness_end"))
+    return len(wanted) == 2 and all(
+        (w is None) == (a is None) and (w is None or math.isclose(float(w), float(a)))
+        for w, a in zip(wanted, applied))
 
 
 def run_protocol(config: EvalConfig, k: int, agents_computed: bool) -> Protocol:

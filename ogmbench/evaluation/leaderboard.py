@@ -23,8 +23,9 @@ the model reads (``ego_pose`` marks rows that use the ego's own motion). The pro
 say how the forecast was framed (``ogmbench.models.frames``): ``protocol`` paper / compensated
 / own (a model that moves its forecast itself), ``frame`` ego / last_past / own, ``fill`` of
 the cells that come into view, ``calibration`` none / constant / line (the sharpness chosen on
-val; ``none (chosen on val)``: calibrated, and no sharpening scored best), and ``samples_vary``: what the K samples of a best-of-K row differ in (z, ego speed,
-both, or - for one sample).
+val; ``none (chosen on val)``: calibrated, and no sharpening scored best), and
+``samples_vary``: what the K samples of a best-of-K row differ in (z, ego speed, both, or - for
+one sample).
 
 Runs are checked before they share a table: one protocol (split, windows, thresholds, rule,
 grid) and stores built alike (the store's ``source`` and recorded ``build`` options, the scene
